@@ -1,0 +1,140 @@
+"""Collect benchmark run directories into the files ``docs/results.md`` shows.
+
+    python docs/results/collect.py RUNS [--bootstrap 1000]
+
+``RUNS`` holds one directory per pane under ``quick/`` and ``full/``, each with the
+``results.db`` that ``galilai bench run SWEEP --out RUNS/<group>/<pane>`` wrote (the commands are
+in ``docs/results/run.sh``). For each pane this writes, under ``docs/results/<group>/<pane>/``,
+the heatmaps and detection-vs-shift PNGs, ``metrics.csv`` and ``results.csv`` (the raw rows), and
+prints one Markdown table per group (pasted into ``docs/results.md``).
+
+A pane's store may hold the same sweep registered with different seed counts (a run extended
+with ``--seeds``); the report uses, per detector, the most seeds whose rows are all there, so a
+seed cut off by an interrupted run never appears as a partial count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import shutil
+from pathlib import Path
+
+from galilai_detect.bench.metrics import detector_metrics, write_metrics_csv
+from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
+from galilai_detect.bench.store import RESULT_COLUMNS, ResultStore
+
+OUT = Path(__file__).resolve().parent
+_DROP = {"info", "traceback", "versions", "params"}  # bulky columns; one `versions` row is kept in the table
+
+
+def _complete_seeds(rows: list[dict], n_cells: int) -> list[int]:
+    """Seeds 0..k-1 for the largest k whose rows cover every cell (ok or error)."""
+    per_seed: dict[int, int] = {}
+    for r in rows:
+        per_seed[r["seed"]] = per_seed.get(r["seed"], 0) + 1
+    seeds = []
+    while per_seed.get(len(seeds), 0) >= n_cells:
+        seeds.append(len(seeds))
+    return seeds
+
+
+def collect_pane(run_dir: Path, dest: Path, n_bootstrap: int) -> list[dict]:
+    """Write one pane's files into ``dest``; return a summary row per detector."""
+    summaries, metrics = [], []
+    with ResultStore(run_dir / "results.db") as store:
+        sweep = max(store.sweeps(), key=lambda s: len(s.seeds))
+        all_rows = store.rows(sweep)
+        counts, kept_rows = {}, []
+        for det in sweep.detectors:
+            det_rows = [r for r in all_rows if r["detector"] == det.key]
+            seeds = _complete_seeds(det_rows, len(sweep.cells))
+            if not seeds:
+                continue
+            det_rows = [r for r in det_rows if r["seed"] in seeds]
+            kept_rows += det_rows
+            m = detector_metrics(det_rows, sweep.unseen_values, sweep.seen_test_values, sweep=sweep.name,
+                                 sweep_id=sweep.identity(), detector=det.key, n_seeds=len(seeds),
+                                 n_bootstrap=n_bootstrap)
+            metrics.append(m)
+            counts[det.key] = (m.flagged, m.total)
+            ok = [r for r in det_rows if r["status"] == "ok"]
+            summaries.append({
+                "pane": sweep.name, "detector": det.key, "seeds": len(seeds), "rows": m.n_rows, "errors": m.n_errors,
+                **m.values, "ci": m.ci,
+                "detect_s": sum(r["detect_time"] or 0 for r in ok) / max(len(ok), 1),
+                "fit_s": max((r["fit_time"] or 0 for r in ok), default=0.0),
+                # each work unit fits once: its fit time is repeated on its rows
+                "worker_min": (sum(r["wall_time"] or 0 for r in det_rows)
+                               + sum(t for _, t in {(r["seed"], r["fit_time"]) for r in ok})) / 60,
+                "versions": ok[0]["versions"] if ok else {},
+            })
+    if not metrics:
+        return []
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    n_seeds = max(m.n_seeds for m in metrics)
+    title = f"{sweep.name}: {sweep.env_id}, {n_seeds} seed{'s' if n_seeds > 1 else ''}"
+    # counts are shown "of n_seeds"; a detector with fewer complete seeds is drawn on its own scale
+    for group in sorted({m.n_seeds for m in metrics}, reverse=True):
+        sub = {k: v for k, v in counts.items() if next(m for m in metrics if m.detector == k).n_seeds == group}
+        suffix = "" if group == n_seeds else f"-{group}seeds"
+        plot_heatmaps(sub, sweep.unseen_values, sweep.seen_test_values, sweep.nominal, group,
+                      dest / f"heatmaps{suffix}.png", unseen_factor=sweep.unseen_factor,
+                      seen_factor=sweep.seen_factor, title=title if not suffix else f"{sweep.name}, {group} seeds")
+    plot_detection_vs_shift(counts, sweep.unseen_values, sweep.nominal, dest / "detection-vs-shift.png",
+                            unseen_factor=sweep.unseen_factor, title=title)
+    write_metrics_csv(metrics, dest / "metrics.csv")
+    columns = [c for c in RESULT_COLUMNS if c not in _DROP]
+    with (dest / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(kept_rows)
+    (dest / "sweep.toml").write_text(dataclasses.replace(sweep, seeds=tuple(range(n_seeds))).to_toml())
+    return summaries
+
+
+def _fmt(v: float, ci: tuple[float, float] | None = None) -> str:
+    if v != v:  # nan
+        return "n/a"
+    return f"{v:.2f}" if ci is None or ci[0] != ci[0] else f"{v:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def markdown(summaries: list[dict], group: str) -> str:
+    lines = ["| pane | detector | seeds | cells | FPR (ID column) | detection rate | AUROC | FPR@95%TPR | fit (s) | s / detection | worker-minutes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        ci = s["ci"]
+        errors = f" (+{s['errors']} errors)" if s["errors"] else ""
+        lines.append(f"| [{s['pane']}]({group}/{s['pane']}/heatmaps.png) | {s['detector']} | {s['seeds']} | "
+                     f"{s['rows']}{errors} | "
+                     f"{_fmt(s['fpr'], ci['fpr'])} | {_fmt(s['detection_rate'], ci['detection_rate'])} | "
+                     f"{_fmt(s['auroc'], ci['auroc'])} | {_fmt(s['fpr_at_95tpr'])} | {s['fit_s']:.0f} | "
+                     f"{s['detect_s']:.1f} | {s['worker_min']:.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path)
+    parser.add_argument("--bootstrap", type=int, default=1000)
+    args = parser.parse_args()
+    versions = None
+    for group in ("full", "quick"):
+        root = args.runs / group
+        if not root.is_dir():
+            continue
+        summaries = []
+        for run_dir in sorted(p for p in root.iterdir() if (p / "results.db").exists()):
+            found = collect_pane(run_dir, OUT / group / run_dir.name, args.bootstrap)
+            summaries += found
+            versions = versions or next((s["versions"] for s in found if s["versions"]), None)
+        print(f"\n## {group}\n\n{markdown(summaries, 'results/' + group)}")
+    if versions:
+        print("\nversions: " + ", ".join(f"{k} {v}" for k, v in versions.items()))
+
+
+if __name__ == "__main__":
+    main()
