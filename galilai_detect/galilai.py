@@ -78,7 +78,7 @@ class GalilAIDetector:
         distance: trajectory distance, ``"standardized"`` (default), ``"euclidean"`` or a callable
             ``(plans, envs, frames, obs_dim) -> (plans, envs, envs)``.
         belief: belief-set rule, ``"knn"`` (default), ``"cluster"`` or ``"epsilon"``.
-        k: belief-set size for ``"knn"``.
+        k: belief-set size for ``"knn"`` (at most the number of training envs).
         epsilon: radius for ``"epsilon"``.
         backend: force an experiment backend by name (default: the fastest that runs the env).
         n_threads: threads for the MuJoCo backend (default: every core). Results do not depend on it.
@@ -181,7 +181,8 @@ class GalilAIDetector:
                              "test env's simulation diverge, which it did in no training env"})
         together = np.concatenate([exp.trajectories, outcome.obs[0]])[None]
         to_test = self._distance_fn(together)[0, -1, :-1]
-        belief = belief_set(to_test, exp.labels, self.belief, self.k, self.epsilon)
+        # k is an upper bound: with k or fewer training envs the belief set holds them all
+        belief = belief_set(to_test, exp.labels, self.belief, min(self.k, len(to_test)), self.epsilon)
         rng = np.random.default_rng([fitted.seed, 1] if seed is None else [int(seed), 1])
         copies = [fitted.copies[i] for i in belief] + [test_copy]
         second = self._search(cls, copies, exp.hold, self.detect_search, rng, "GalilAI detect", isolate=True)

@@ -53,3 +53,24 @@ def test_ray_matches_inline(inline_rows, tmp_path):
     finally:
         ray.shutdown()
     assert _keyed(tmp_path, sweep) == inline_rows
+
+
+def test_local_workers_may_start_processes(tmp_path):
+    """A detector may use a process pool of its own (the pybullet backend does with n_threads > 1):
+    local workers are not daemonic, so it runs, and its rows equal the inline executor's."""
+    pytest.importorskip("pybullet")
+    from galilai_detect.bench import Sweep
+
+    spec = DetectorSpec("galilai", {"search": {"n_plans": 2, "n_iterations": 1}, "n_threads": 2})
+    sweep = Sweep(name="trifinger-pool", env_id="GalilAI/TriFingerPush-v0", seen_factor="block_mass",
+                  train_values=(0.2, 0.5, 0.8), seen_test_values=(0.4,), unseen_factor="perception_frequency",
+                  unseen_values=(1.0, 0.3), nominal=1.0, detectors=[spec], seeds=1)
+    run_sweep(sweep, tmp_path / "local", executor="local", workers=1, progress=False)
+    run_sweep(sweep, tmp_path / "inline", executor="inline", progress=False)
+    rows = {}
+    for name in ("local", "inline"):
+        with ResultStore(tmp_path / name / DB_NAME) as store:
+            got = store.rows(sweep)
+        assert len(got) == 2 and all(r["status"] == "ok" for r in got), [r["error"] for r in got]
+        rows[name] = keyed(got)
+    assert rows["local"] == rows["inline"]

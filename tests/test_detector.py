@@ -122,6 +122,12 @@ def test_belief_rules(fitted):
         tight.detect(hopper(gravity_x=10.0))
 
 
+def test_knn_with_fewer_training_envs_than_k_uses_them_all():
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False)  # k = 3
+    det.fit([hopper(mass=0.5), hopper(mass=1.5)], seed=0)
+    assert sorted(det.detect(hopper(mass=1.0)).info["belief_set"]) == [0, 1]
+
+
 def test_clear_errors():
     det = GalilAIDetector(search=SMALL, progress=False)
     with pytest.raises(RuntimeError, match="fit"):

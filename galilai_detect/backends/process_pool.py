@@ -67,6 +67,7 @@ class ProcessPoolBackend(ExperimentBackend):
         check_compatible(type(self), self.copies)
         self._workers = max(1, n_threads or os.cpu_count() or 1)
         self._pool: ProcessPoolExecutor | None = None
+        self._local: StepLoopBackend | None = None  # one worker: the step loop runs in this process
 
     @classmethod
     def supports(cls, env: gym.Env) -> bool:
@@ -91,6 +92,10 @@ class ProcessPoolBackend(ExperimentBackend):
 
     def rollout(self, actions: np.ndarray) -> Trajectories:
         actions = self._check_actions(actions)
+        if self._workers == 1:  # a pool of one only adds a process and the pickling of every batch
+            if self._local is None:
+                self._local = StepLoopBackend([pickle.loads(c.blob) for c in self.copies])
+            return self._local.rollout(actions)
         if self._pool is None:
             self._pool = ProcessPoolExecutor(self._workers, mp_context=_context(),
                                              initializer=_start_worker, initargs=([c.blob for c in self.copies],))
@@ -99,6 +104,10 @@ class ProcessPoolBackend(ExperimentBackend):
         return Trajectories(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("obs", "valid", "initial")))
 
     def close(self) -> None:
+        if self._local is not None:
+            for env in self._local.copies:
+                env.close()  # its own simulator client
+            self._local = None
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None

@@ -118,6 +118,10 @@ class InlineExecutor(Executor):
 def _local_worker(conn: multiprocessing.connection.Connection) -> None:
     """Worker loop: receive a unit, stream its rows, repeat; exit when the driver is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
+    if hasattr(os, "setpgrp"):
+        # Its own process group, so that stopping the worker also stops the processes a detector
+        # starts (a pybullet rollout pool, say): see _stop.
+        os.setpgrp()
     try:
         conn.send(("ready", None, os.getpid()))
     except (BrokenPipeError, ConnectionError, OSError):
@@ -140,6 +144,15 @@ def _local_worker(conn: multiprocessing.connection.Connection) -> None:
                 conn.send(("failed", unit.unit_id, traceback.format_exc()))
         except (BrokenPipeError, ConnectionError, EOFError, OSError):
             return  # the driver went away
+
+
+def _stop(process: Any) -> None:
+    """Terminate a worker and the processes it started (its process group, where there are groups)."""
+    if hasattr(os, "killpg") and process.pid is not None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(process.pid, signal.SIGTERM)
+            return
+    process.terminate()
 
 
 @dataclass
@@ -201,7 +214,9 @@ class LocalExecutor(Executor):
 
     def _start(self) -> _Worker:
         parent, child = self._ctx.Pipe(duplex=True)
-        process = self._ctx.Process(target=_local_worker, args=(child,), daemon=True, name="galilai-bench-worker")
+        # Not daemonic: a daemonic process may not start children, and detectors may (the pybullet
+        # backend's rollout pool). Workers still end with the driver: they exit on the pipe's EOF.
+        process = self._ctx.Process(target=_local_worker, args=(child,), daemon=False, name="galilai-bench-worker")
         with _environ(_THREAD_ENV):
             process.start()
         child.close()  # only the worker holds its end: its death is then an EOF here
@@ -286,14 +301,14 @@ class LocalExecutor(Executor):
         self._closed = True
         for w in self._pool:
             if cancel:
-                w.process.terminate()
+                _stop(w.process)
             else:
                 with contextlib.suppress(Exception):
                     w.conn.send(None)
         for w in self._pool:
             w.process.join(timeout=10)
             if w.process.is_alive():
-                w.process.terminate()
+                _stop(w.process)
                 w.process.join(timeout=5)
             w.conn.close()
 
