@@ -7,13 +7,13 @@ PY     := $(VENV)/bin/python
 # requirement would otherwise pull a multi-GB CUDA build.
 TORCH_CPU ?= torch==2.13.0
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench docs serve-docs clean
 
 $(VENV)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q $(TORCH_CPU)
-	$(PY) -m pip install -q -e ".[test,manipulation,ray]"
+	$(PY) -m pip install -q -e ".[test,manipulation,ray,docs]"
 	touch $@
 
 demo: $(VENV)/.installed
@@ -22,8 +22,15 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
+# The site into site/; --strict: a warning (broken link, missing include, docstring problem) fails.
+docs: $(VENV)/.installed
+	$(VENV)/bin/mkdocs build --strict
+
+serve-docs: $(VENV)/.installed
+	$(VENV)/bin/mkdocs serve --strict
+
 bench: $(VENV)/.installed
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build site *.egg-info

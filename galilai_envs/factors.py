@@ -85,11 +85,20 @@ def specs_by_name(*specs: FactorSpec) -> Mapping[str, FactorSpec]:
     return MappingProxyType({spec.name: spec for spec in specs})
 
 
-def factor_table(specs: Mapping[str, FactorSpec]) -> str:
-    """The specifications as a Markdown table (used in docstrings, docs and ``galilai envs``)."""
-    rows = ["| factor | nominal | bounds | unit | what it changes |", "|---|---|---|---|---|"]
+def factor_table(specs: Mapping[str, FactorSpec], fields: bool = False) -> str:
+    """The specifications as a Markdown table (used in docstrings, docs and ``galilai envs``).
+
+    Args:
+        specs: name -> specification, in the order the rows should have.
+        fields: add a column with the simulator field each factor writes (``FactorSpec.field``).
+    """
+    header, rule = "| factor | nominal | bounds | unit | what it changes |", "|---|---|---|---|---|"
+    if fields:
+        header, rule = header + " simulator field |", rule + "---|"
+    rows = [header, rule]
     for s in specs.values():
-        rows.append(f"| `{s.name}` | {s.nominal:g} | [{s.low:g}, {s.high:g}] | {s.unit} | {s.description} |")
+        row = f"| `{s.name}` | {s.nominal:g} | [{s.low:g}, {s.high:g}] | {s.unit} | {s.description} |"
+        rows.append(row + f" {s.field} |" if fields else row)
     return "\n".join(rows)
 
 

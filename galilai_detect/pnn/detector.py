@@ -42,12 +42,17 @@ class PNNDetector:
     Args:
         search: CEM parameters of the first-round search that generates the experiments (the
             same as GalilAI's by default, so both detectors see the same actions).
-        ensemble_size, hidden_sizes, epochs, batch_size, lr: the ensembles (the paper: M = 10,
-            40 epochs, Adam at 1e-3; hidden sizes and batch size are not given there).
+        ensemble_size: members of each ensemble (the paper: M = 10).
+        hidden_sizes: hidden-layer widths of every member (not given in the paper).
+        epochs: training epochs of each ensemble (the paper: 40).
+        batch_size: minibatch size (not given in the paper).
+        lr: Adam's learning rate (the paper: 1e-3).
         calibration_seeds: held-out seeds averaged for the threshold (the paper: 5).
         calibration_envs: how many training envs probe the threshold when no envs are given.
         threshold: a fixed threshold instead of calibration.
-        backend, n_threads, progress: as for :class:`~galilai_detect.GalilAIDetector`.
+        backend: as for :class:`~galilai_detect.GalilAIDetector`.
+        n_threads: as for :class:`~galilai_detect.GalilAIDetector`.
+        progress: as for :class:`~galilai_detect.GalilAIDetector`.
     """
 
     def __init__(self, search: CEMConfig | dict | None = None, ensemble_size: int = 10,

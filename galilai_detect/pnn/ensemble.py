@@ -80,8 +80,9 @@ class ProbabilisticEnsemble(torch.nn.Module):
         bootstrap: Train each member on its own resample (with replacement) of the data, as in
             Lakshminarayanan et al. and PETS; if False, all members see the same minibatches and
             differ only by their initial weights.
-        init_max_logvar, init_min_logvar: Initial soft bounds of the log-variance, in the
-            standardised target space. Both are learned, per member and output dimension.
+        init_max_logvar: Initial soft upper bound of the log-variance, in the standardised
+            target space. Learned, per member and output dimension.
+        init_min_logvar: Initial soft lower bound of the log-variance, likewise learned.
         logvar_bound_penalty: Weight of ``sum(max_logvar) - sum(min_logvar)`` added to the loss,
             which keeps the learned bounds from drifting apart.
 
@@ -231,8 +232,9 @@ class ProbabilisticEnsemble(torch.nn.Module):
         recorded in ``fit_info["seed"]``.
 
         Args:
-            states, actions, next_states: Arrays of shape (N, state_dim), (N, action_dim),
-                (N, state_dim), finite, N >= 2.
+            states: Array of shape (N, state_dim), finite, N >= 2.
+            actions: Array of shape (N, action_dim), finite.
+            next_states: Array of shape (N, state_dim), finite.
             epochs: Full passes over the data (the paper: 40).
             batch_size: Minibatch size per member.
             lr: Adam's learning rate (the paper: 1e-3).
