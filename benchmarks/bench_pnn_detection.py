@@ -3,7 +3,7 @@
 The PNN detector's `detect` rolls the first-round experiments (20 x 20 plans of the paper's
 search) out in the test env, trains a 10-member ensemble on those 24,000 transitions for 40
 epochs and computes KL(f_test || f_train). The training-env model only has to exist for that, so
-it is trained for one epoch here (its 40-epoch cost is printed from that epoch), and the threshold
+it is trained for one epoch here (the fit's time printed is that one-epoch fit's), and the threshold
 is fixed (calibration repeats `detect`'s work once per calibration env and seed).
 
     python benchmarks/bench_pnn_detection.py [--threads N]

@@ -7,7 +7,7 @@ the nearest training env's, relative to how far training envs lie from each othe
 `fit(train_envs, seed=...)` and `detect(test_env) -> Detection` is a detector: the benchmark loads
 it by its name, `"module:Class"`.
 
-    python examples/custom_detector.py [--out runs/custom] [--seeds 2]
+    python examples/custom_detector.py [--out runs/custom-detector] [--seeds 2]
 """
 
 from __future__ import annotations

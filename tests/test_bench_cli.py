@@ -80,3 +80,22 @@ def test_plots_have_the_expected_size(tmp_path, n_detectors):
     assert png_size(heat) == tuple(round(x * DPI) for x in heatmap_size(n_detectors, 4, 3))
     assert png_size(curve) == (600, 400)
     assert heat.stat().st_size > 5000 and curve.stat().st_size > 5000
+
+
+def test_run_finds_a_detector_module_in_the_working_directory(tmp_path):
+    """`galilai bench run` (the console script) resolves "module:Class" from the current directory,
+    in the driver and in local workers, as `python -m` would."""
+    import subprocess
+    import sys
+
+    (tmp_path / "my_detectors.py").write_text(
+        "from galilai_detect import Detection\n\n"
+        "class Always:\n"
+        "    def fit(self, train_envs, seed=None):\n        return self\n"
+        "    def detect(self, test_env):\n        return Detection(True, 1.0, {})\n")
+    path = tiny_sweep(name="cwd", seeds=1, detectors=[DetectorSpec("my_detectors:Always")]).save(tmp_path / "cwd.toml")
+    script = Path(sys.executable).parent / "galilai"
+    done = subprocess.run([str(script), "bench", "run", "cwd.toml", "--out", "out", "--workers", "1", "--no-progress"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "cwd: 4 ok, 0 errors" in done.stdout

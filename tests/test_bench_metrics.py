@@ -117,3 +117,13 @@ def test_detector_metrics_skips_errors_and_nan_scores(tmp_path):
         (line,) = list(csv.DictReader(f))
     assert line["detector"] == "d" and float(line["auroc"]) == pytest.approx(0.5)
     assert {"auroc_lo", "auroc_hi", "n_bootstrap", "fpr_at_95tpr"} <= set(line)
+
+
+def test_bootstrap_leaves_out_resamples_without_negatives_for_average_precision():
+    # one negative among 10 rows, scored highest: every resample holding it has AP < 1; the third
+    # that lack it (AP would be 1) must be left out rather than pull the interval up to 1
+    scores = [0.9, 0.1, 0.8, 0.2, 0.7, 0.3, 0.6, 0.4, 0.5, 0.95]
+    labels = [True] * 9 + [False]
+    ci = bootstrap_ci([True] * 10, labels, scores, n_bootstrap=400, seed=0)
+    assert ci["average_precision"][1] < 1.0
+    assert ci["average_precision"][0] <= average_precision(scores, labels) <= ci["average_precision"][1]

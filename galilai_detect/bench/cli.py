@@ -8,6 +8,7 @@ errors (rerun the same command to retry them), 2 for bad arguments, 130 when int
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 
@@ -37,6 +38,10 @@ def _run(args: argparse.Namespace) -> int:
     from galilai_detect.bench.runner import run_sweep
     from galilai_detect.bench.sweep import resolve_sweep
 
+    # Detectors named "module:Class" are imported here and in the local workers (spawned with
+    # this sys.path): let a module in the working directory resolve, as under `python -m`.
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     try:
         sweep = resolve_sweep(args.sweep)
         if args.seeds is not None:

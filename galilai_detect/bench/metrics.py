@@ -149,8 +149,10 @@ def bootstrap_ci(flags: Sequence[bool], labels: Sequence[bool], scores: Sequence
     draws = {m: np.full(n_bootstrap, math.nan) for m in METRICS}
     for b in range(n_bootstrap):
         idx = rng.integers(0, n, n)
+        both = bool(y[idx].any() and (~y[idx]).any())
         for m, v in _all_metrics(f[idx], y[idx], s[idx]).items():
-            draws[m][b] = v
+            # AP alone is defined without negatives (it is then 1): keep the documented rule for all
+            draws[m][b] = v if both or m != "average_precision" else math.nan
     lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
     out = {}
     for m, d in draws.items():

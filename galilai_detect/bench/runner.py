@@ -155,30 +155,38 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
         warnings.warn(f"skipping detector {label!r}: {why}", stacklevel=2)
     if not specs:
         raise ValueError(f"none of the sweep's detectors can be imported: {skipped}")
-    if isinstance(executor, Executor):
-        n_workers = executor.workers
-    else:
-        n_workers = 1 if executor == "inline" else max(1, workers or os.cpu_count() or 1)
-    with ResultStore(out / DB_NAME) as store:
-        sweep_id = store.register_sweep(sweep)
-        summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
-        units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
-        summary.planned = sum(len(u.cells) for u in units)
-        summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
-        summary.units = len(units)
-        if units:
-            own = isinstance(executor, str)
-            # no more local workers than units (each would only pay its start-up)
-            n = min(n_workers, len(units)) if executor == "local" else workers
-            pool = make_executor(executor, n, address) if isinstance(executor, str) else executor
-            try:
-                _drive(pool, units, store, summary, progress)
-            except BaseException:
+    ray_pool = None
+    if executor == "ray" and workers is None:
+        # the cluster's CPUs, not this driver's, decide how finely the work is split
+        executor = ray_pool = make_executor("ray", None, address)
+    try:
+        if isinstance(executor, Executor):
+            n_workers = executor.workers
+        else:
+            n_workers = 1 if executor == "inline" else max(1, workers or os.cpu_count() or 1)
+        with ResultStore(out / DB_NAME) as store:
+            sweep_id = store.register_sweep(sweep)
+            summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
+            units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
+            summary.planned = sum(len(u.cells) for u in units)
+            summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
+            summary.units = len(units)
+            if units:
+                own = isinstance(executor, str)
+                # no more local workers than units (each would only pay its start-up)
+                n = min(n_workers, len(units)) if executor == "local" else workers
+                pool = make_executor(executor, n, address) if isinstance(executor, str) else executor
+                try:
+                    _drive(pool, units, store, summary, progress)
+                except BaseException:
+                    if own:
+                        pool.close(cancel=True)
+                    raise
                 if own:
-                    pool.close(cancel=True)
-                raise
-            if own:
-                pool.close()
+                    pool.close()
+    finally:
+        if ray_pool is not None:
+            ray_pool.close()
     summary.seconds = time.perf_counter() - t0
     return summary
 
