@@ -8,29 +8,31 @@ RUNS=${1:?usage: run.sh RUNS_DIR}
 HERE=$(cd "$(dirname "$0")" && pwd)
 
 # 1. The quick variants of all twelve panes, GalilAI and the PNN (2 seeds each, reduced searches).
+quick() { galilai bench run "$1-quick" --out "$RUNS/quick/$1-quick" --workers 2; }
 for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction \
             walker2d-gravity_x-mass walker2d-gravity-mass walker2d-mass-friction \
-            halfcheetah-gravity_x-mass halfcheetah-gravity-mass halfcheetah-mass-friction \
-            trifinger-perception_frequency-block_mass trifinger-damping-block_mass trifinger-block_mass-block_size; do
-  galilai bench run "$pane-quick" --out "$RUNS/quick/$pane-quick" --workers 2
+            halfcheetah-gravity_x-mass halfcheetah-gravity-mass halfcheetah-mass-friction; do
+  quick "$pane"
 done
 
 # 2. The paper's full protocol (20 x 20 plan search, full grids) for the three Hopper panes,
 #    GalilAI, seed 0 first; more seeds are added at the end while time allows.
-for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do
-  galilai bench run "$pane" --out "$RUNS/full/$pane" --detector galilai --seeds 1 --workers 2
+full() { galilai bench run "$1" --out "$RUNS/full/$1" --detector galilai --seeds "$2" --workers 2; }
+for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do full "$pane" 1; done
+
+# 3. The TriFinger quick panes (after a fix that lets their workers start processes).
+for pane in trifinger-perception_frequency-block_mass trifinger-damping-block_mass trifinger-block_mass-block_size; do
+  quick "$pane"
 done
 
-# 3. Full protocol on sub-grids, for what a full grid would cost too much here: GalilAI on the
+# 4. Full protocol on sub-grids, where a full grid costs too much on two cores: GalilAI on the
 #    TriFinger perception pane, the PNN on the Hopper horizontal-gravity pane.
 galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-subgrid.toml" \
   --out "$RUNS/full/trifinger-perception_frequency-block_mass-subgrid" --workers 1
 galilai bench run "$HERE/sweeps/hopper-gravity_x-mass-pnn-subgrid.toml" \
   --out "$RUNS/full/hopper-gravity_x-mass-pnn-subgrid" --workers 1
 
-# 4. More seeds for the Hopper panes (the paper used 10: --seeds 10).
-for n in 2 3 4; do
-  for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do
-    galilai bench run "$pane" --out "$RUNS/full/$pane" --detector galilai --seeds "$n" --workers 2
-  done
+# 5. More seeds for the Hopper panes while time allowed (the paper used 10: full PANE 10).
+for n in 2 3; do
+  for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do full "$pane" "$n"; done
 done
