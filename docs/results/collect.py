@@ -5,8 +5,9 @@
 ``RUNS`` holds one directory per pane under ``quick/`` and ``full/``, each with the
 ``results.db`` that ``galilai bench run SWEEP --out RUNS/<group>/<pane>`` wrote (the commands are
 in ``docs/results/run.sh``). For each pane this writes, under ``docs/results/<group>/<pane>/``,
-the heatmaps and detection-vs-shift PNGs, ``metrics.csv`` and ``results.csv`` (the raw rows), and
-prints one Markdown table per group (pasted into ``docs/results.md``).
+the heatmaps and detection-vs-shift PNGs, ``metrics.csv``, ``results.csv`` (the raw rows) and
+``sweep.toml``; and per group a Markdown table and a list of heatmaps
+(``docs/results/<group>-table.txt``, ``<group>-images.txt``) that ``docs/results.md`` includes.
 
 A pane's store may hold the same sweep registered with different seed counts (a run extended
 with ``--seeds``); the report uses, per detector, the most seeds whose rows are all there, so a
@@ -116,6 +117,11 @@ def markdown(summaries: list[dict], group: str) -> str:
     return "\n".join(lines)
 
 
+def images(summaries: list[dict], group: str) -> str:
+    panes = dict.fromkeys(s["pane"] for s in summaries)
+    return "\n\n".join(f"**{p}**\n\n![{p}]({group}/{p}/heatmaps.png)" for p in panes)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path)
@@ -131,9 +137,15 @@ def main() -> None:
             found = collect_pane(run_dir, OUT / group / run_dir.name, args.bootstrap)
             summaries += found
             versions = versions or next((s["versions"] for s in found if s["versions"]), None)
-        print(f"\n## {group}\n\n{markdown(summaries, 'results/' + group)}")
+        # .txt, not .md: included into results.md by pymdownx.snippets, not pages of their own
+        table = markdown(summaries, "results/" + group)
+        (OUT / f"{group}-table.txt").write_text(table + "\n")
+        (OUT / f"{group}-images.txt").write_text(images(summaries, "results/" + group) + "\n")
+        print(f"\n## {group}\n\n{table}")
     if versions:
-        print("\nversions: " + ", ".join(f"{k} {v}" for k, v in versions.items()))
+        text = ", ".join(f"{k} {v}" for k, v in versions.items())
+        (OUT / "versions.txt").write_text(text + "\n")
+        print("\nversions: " + text)
 
 
 if __name__ == "__main__":
