@@ -25,14 +25,12 @@ for pane in trifinger-perception_frequency-block_mass trifinger-damping-block_ma
   quick "$pane"
 done
 
-# 4. Full protocol on sub-grids, where a full grid costs too much on two cores: GalilAI on the
-#    TriFinger perception pane, the PNN on the Hopper horizontal-gravity pane.
-galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-subgrid.toml" \
-  --out "$RUNS/full/trifinger-perception_frequency-block_mass-subgrid" --workers 1
+# 4. Full protocol on sub-grids, where a full grid costs too much on two cores: the PNN on the
+#    Hopper horizontal-gravity pane, GalilAI on the TriFinger perception pane (the two overlapped).
 galilai bench run "$HERE/sweeps/hopper-gravity_x-mass-pnn-subgrid.toml" \
   --out "$RUNS/full/hopper-gravity_x-mass-pnn-subgrid" --workers 1
+galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-subgrid.toml" \
+  --out "$RUNS/full/trifinger-perception_frequency-block_mass-subgrid" --workers 1
 
-# 5. More seeds for the Hopper panes while time allowed (the paper used 10: full PANE 10).
-for n in 2 3; do
-  for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do full "$pane" "$n"; done
-done
+# 5. Not run yet: more seeds for the Hopper panes (the paper used 10: `full PANE 10`).
+for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do full "$pane" 10; done
