@@ -5,8 +5,8 @@
 ``RUNS`` holds one directory per pane under ``quick/`` and ``full/``, each with the
 ``results.db`` that ``galilai bench run SWEEP --out RUNS/<group>/<pane>`` wrote (the commands are
 in ``docs/results/run.sh``). For each pane this writes, under ``docs/results/<group>/<pane>/``,
-the heatmaps and detection-vs-shift PNGs, ``metrics.csv``, ``results.csv`` (the raw rows) and
-``sweep.toml``; and per group a Markdown table and a list of heatmaps
+the heatmaps and detection-vs-shift PNGs, ``metrics.csv``, ``results.csv`` (the raw rows),
+``info.jsonl`` (each detection's diagnostics) and ``sweep.toml``; and per group a Markdown table and a list of heatmaps
 (``docs/results/<group>-table.txt``, ``<group>-images.txt``) that ``docs/results.md`` includes.
 
 A pane's store may hold the same sweep registered with different seed counts (a run extended
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
@@ -93,6 +94,10 @@ def collect_pane(run_dir: Path, dest: Path, n_bootstrap: int) -> list[dict]:
         writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(kept_rows)
+    with (dest / "info.jsonl").open("w") as f:  # each detection's diagnostics (belief set, distances, ...)
+        for r in kept_rows:
+            key = {k: r[k] for k in ("detector", "seed", "unseen_value", "seen_value", "is_ootd", "score")}
+            f.write(json.dumps({**key, "info": r["info"]}) + "\n")
     (dest / "sweep.toml").write_text(dataclasses.replace(sweep, seeds=tuple(range(n_seeds))).to_toml())
     return summaries
 
