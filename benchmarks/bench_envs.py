@@ -13,21 +13,12 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from _timing import env_steps_per_second  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401  (registers the GalilAI/* ids)
 
 BASE = {"GalilAI/Hopper-v0": "Hopper-v5", "GalilAI/Walker2d-v0": "Walker2d-v5",
         "GalilAI/HalfCheetah-v0": "HalfCheetah-v5"}
-
-
-def steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
-    env.reset(seed=0)
-    start = time.perf_counter()
-    for action in actions:
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            env.reset()
-    return len(actions) / (time.perf_counter() - start)
 
 
 def resets_per_second(env: gym.Env, n: int) -> float:
@@ -50,8 +41,8 @@ def main() -> None:
                               size=(args.steps, *ours.action_space.shape)).astype(np.float32)
         best_ours = best_base = 0.0
         for _ in range(args.rounds):  # alternate so drift in machine load hits both alike
-            best_base = max(best_base, steps_per_second(base, actions))
-            best_ours = max(best_ours, steps_per_second(ours, actions))
+            best_base = max(best_base, env_steps_per_second(base, actions))
+            best_ours = max(best_ours, env_steps_per_second(ours, actions))
         print(f"{ours_id:24s} {best_ours:13,.0f} {best_base:11,.0f} {best_ours / best_base:8.3f} "
               f"{resets_per_second(ours, 2000):12,.0f}")
 

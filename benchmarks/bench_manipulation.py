@@ -24,21 +24,12 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pybullet as pb
+from _timing import env_steps_per_second  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401  (registers the ids)
 from galilai_envs.trifinger import MAX_TORQUE
 
 warnings.filterwarnings("ignore", category=UserWarning)
-
-
-def env_steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
-    env.reset(seed=0)
-    start = time.perf_counter()
-    for action in actions:
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            env.reset()
-    return len(actions) / (time.perf_counter() - start)
 
 
 def raw_bullet_steps_per_second(env, actions: np.ndarray) -> float:

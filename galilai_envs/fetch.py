@@ -43,6 +43,14 @@ _QVEL_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BAL
                int(mujoco.mjtJoint.mjJNT_SLIDE): 1, int(mujoco.mjtJoint.mjJNT_HINGE): 1}
 
 
+def _write(buffer: np.ndarray, where: slice, name: str, value: Any) -> None:
+    """Write a joint's value into ``buffer[where]``; a non-scalar must have the joint's width."""
+    value = np.asarray(value)
+    if value.size > 1 and value.shape != (where.stop - where.start,):
+        raise ValueError(f"Value has incorrect shape {name}: {value}")
+    buffer[where] = value
+
+
 class JointTypeSafeUtils:
     """gymnasium-robotics' ``mujoco_utils`` module with joint-type checks that work on mujoco 4.
 
@@ -80,18 +88,10 @@ class JointTypeSafeUtils:
         return data.qvel[self._qvel_slice(model, name)].copy()
 
     def set_joint_qpos(self, model: mujoco.MjModel, data: mujoco.MjData, name: str, value: Any) -> None:
-        where = self._qpos_slice(model, name)
-        value = np.asarray(value)
-        if value.size > 1 and value.shape != (where.stop - where.start,):
-            raise ValueError(f"Value has incorrect shape {name}: {value}")
-        data.qpos[where] = value
+        _write(data.qpos, self._qpos_slice(model, name), name, value)
 
     def set_joint_qvel(self, model: mujoco.MjModel, data: mujoco.MjData, name: str, value: Any) -> None:
-        where = self._qvel_slice(model, name)
-        value = np.asarray(value)
-        if value.size > 1 and value.shape != (where.stop - where.start,):
-            raise ValueError(f"Value has incorrect shape {name}: {value}")
-        data.qvel[where] = value
+        _write(data.qvel, self._qvel_slice(model, name), name, value)
 
     def robot_get_obs(self, model: mujoco.MjModel, data: mujoco.MjData,
                       joint_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -172,7 +172,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
             summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
             summary.units = len(units)
             if units:
-                own = isinstance(executor, str)
+                own = isinstance(executor, str) or executor is ray_pool  # cancelled here on error
                 # no more local workers than units (each would only pay its start-up)
                 n = min(n_workers, len(units)) if executor == "local" else workers
                 pool = make_executor(executor, n, address) if isinstance(executor, str) else executor
