@@ -2,7 +2,9 @@
 
 Everything here is simulator-agnostic. A simulator-specific env mixes in
 :class:`CausalFactorsMixin` and implements two hooks: ``_write_factors`` (put values into the
-simulator) and ``_read_factors`` (read them back from it).
+simulator) and ``_read_factors`` (read them back from it). The mixin's ``reset`` applies the
+interventions and then starts the episode through a third hook, ``_reset_episode``, which by
+default is the base env's own ``reset``.
 """
 
 from __future__ import annotations
@@ -124,7 +126,8 @@ class CausalFactorsMixin:
     """Adds ``do`` / ``undo`` / ``randomize`` interventions to a Gymnasium env.
 
     Put it before the base env class in the bases and call :meth:`_init_factors` at the end of
-    ``__init__``. Semantics:
+    ``__init__``. It gives the env its ``reset``, which applies the interventions, starts the
+    episode with :meth:`_reset_episode` and adds ``info["causal_factors"]``. Semantics:
 
     * ``reset(options={"do": {...}})`` sets factors that stay in force across later resets
       without options (vector-env autoreset calls ``reset()`` with none);
@@ -150,6 +153,16 @@ class CausalFactorsMixin:
     def _read_factors(self) -> dict[str, float]:
         """Read the values in force back from the simulator."""
         raise NotImplementedError
+
+    def _reset_episode(self) -> tuple[Any, dict[str, Any]]:
+        """Start a new episode once the factors are written; return its first observation and info.
+
+        Initial-state noise must come from ``self.np_random``, which ``reset`` has already seeded.
+        The default is the base env's own ``reset`` (the next class in the MRO), unseeded so that
+        the factor draws and that noise come from one stream; an env that owns its simulation
+        (no base env to reset) overrides it, as Gymnasium's ``MujocoEnv`` has ``reset_model``.
+        """
+        return super().reset(seed=None)  # type: ignore[misc]  # seeded by reset
 
     # -- validation (pure: never changes the env) -----------------------------------------------
     def _spec(self, name: object) -> FactorSpec:
@@ -224,12 +237,28 @@ class CausalFactorsMixin:
         """The ranges drawn from at every reset (a fresh dict)."""
         return dict(self._randomize)
 
-    def _intervene_at_reset(self, seed: int | None, options: object) -> None:
-        """Validate ``options``, seed the generator, draw and write the factors of this episode.
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the episode, applying interventions from ``options`` (see the class docstring).
 
-        Call at the start of ``reset`` and then reset the base env *without* the seed, so the
-        draws and the base env's initial-state noise come from one seeded stream.
+        Args:
+            seed: Seeds the env's generator, from which both the ``randomize`` draws and the
+                episode's initial state come.
+            options: ``{"do": {...}}`` and/or ``{"undo": True}``; ``None`` keeps what is in force.
+
+        Returns:
+            The first observation, and the info of the base env (or of :meth:`_reset_episode`)
+            with ``"causal_factors"``: the values read back from the simulator.
+
+        Raises:
+            ValueError: ``options`` is malformed; nothing has changed then.
         """
+        self._intervene_at_reset(seed, options)
+        obs, info = self._reset_episode()
+        info["causal_factors"] = self._read_factors()
+        return obs, info
+
+    def _intervene_at_reset(self, seed: int | None, options: object) -> None:
+        """Validate ``options``, seed the generator, draw and write the factors of this episode."""
         undo, do = self._check_options(options)  # raises before any change
         gym.Env.reset(self, seed=seed)  # type: ignore[arg-type]  # seeds self.np_random only
         sticky = {} if undo else dict(self._sticky)

@@ -22,8 +22,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from galilai_envs.factors import CausalFactorsMixin, factor_table, intervention_table
+from galilai_envs.factors import factor_table, intervention_table
 from galilai_envs.fetch_factors import FETCH_FACTORS, FetchFactorWriter
+from galilai_envs.mujoco_env import MujocoFactorsMixin
 
 try:
     from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
@@ -35,7 +36,6 @@ except ImportError as err:  # pragma: no cover - exercised in a subprocess by th
 
 __all__ = ["FETCH_FACTORS", "CausalFetchPushEnv", "FetchMujoco4CompatMixin", "JointTypeSafeUtils"]
 
-_FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 # Address width of a joint in qpos and in qvel, by joint type (free, ball, slide, hinge).
 _QPOS_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4,
                int(mujoco.mjtJoint.mjJNT_SLIDE): 1, int(mujoco.mjtJoint.mjJNT_HINGE): 1}
@@ -120,10 +120,11 @@ class FetchMujoco4CompatMixin:
         self.__dict__["_galilai_utils"] = wrapped
 
 
-class CausalFetchPushEnv(CausalFactorsMixin, FetchMujoco4CompatMixin, MujocoFetchPushEnv):
+class CausalFetchPushEnv(MujocoFactorsMixin, FetchMujoco4CompatMixin, MujocoFetchPushEnv):
     # __doc__ is set below the class, from the factor table.
 
     factor_specs = FETCH_FACTORS
+    _writer: FetchFactorWriter
 
     def __init__(self, do: Mapping[str, float] | None = None,
                  randomize: Mapping[str, tuple[float, float]] | None = None,
@@ -132,38 +133,25 @@ class CausalFetchPushEnv(CausalFactorsMixin, FetchMujoco4CompatMixin, MujocoFetc
         gym.utils.EzPickle.__init__(self, do=do, randomize=randomize, reward_type=reward_type, **kwargs)
         self._writer = FetchFactorWriter(self.model)
         # Where the block starts and where goals are drawn (its resting centre), at nominal size.
-        self._object_z = self._model_names.joint_name2id["object0:joint"]
-        self._object_z = int(self.model.jnt_qposadr[self._object_z]) + 2
+        block = self._model_names.joint_name2id["object0:joint"]
+        self._object_z = int(self.model.jnt_qposadr[block]) + 2  # a free joint's qpos: x, y, z, quaternion
         self._nominal_start_z = float(self.initial_qpos[self._object_z])
         self._nominal_height_offset = float(self.height_offset)
         self._init_factors(do, randomize)
 
     def _write_factors(self, values: Mapping[str, float]) -> None:
-        self._writer.write(self.model, self.data, values)
+        super()._write_factors(values)
         lift = self._writer.half_edge_change(values)  # the block rests on the table whatever its size
         self.initial_qpos[self._object_z] = self._nominal_start_z + lift
         self.height_offset = self._nominal_height_offset + lift
 
-    def _read_factors(self) -> dict[str, float]:
-        return self._writer.read(self.model)
+    # The goal is drawn at reset and kept outside MuJoCo's state: copies carry it beside that state.
+    def _get_sim_state(self) -> dict[str, np.ndarray]:  # type: ignore[override]
+        return {"mujoco": super()._get_sim_state(), "goal": np.array(self.goal, dtype=np.float64)}
 
-    def _get_sim_state(self) -> dict[str, np.ndarray]:
-        state = np.empty(mujoco.mj_stateSize(self.model, _FULL_STATE))
-        mujoco.mj_getState(self.model, self.data, state, _FULL_STATE)
-        return {"mujoco": state, "goal": np.array(self.goal, dtype=np.float64)}
-
-    def _set_sim_state(self, state: dict[str, np.ndarray]) -> None:
-        mujoco.mj_setState(self.model, self.data, state["mujoco"], _FULL_STATE)
-        mujoco.mj_forward(self.model, self.data)
+    def _set_sim_state(self, state: dict[str, np.ndarray]) -> None:  # type: ignore[override]
+        super()._set_sim_state(state["mujoco"])
         self.goal = np.array(state["goal"], dtype=np.float64)
-
-    def reset(self, *, seed: int | None = None,
-              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Reset the episode, applying interventions from ``options`` (see the class docstring)."""
-        self._intervene_at_reset(seed, options)
-        obs, info = super().reset(seed=None)  # already seeded above
-        info["causal_factors"] = self._read_factors()
-        return obs, info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         """The base env's step, with a Python ``float`` reward and ``bool`` flags."""

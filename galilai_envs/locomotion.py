@@ -6,29 +6,26 @@ from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
-import mujoco
-import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
-from galilai_envs.factors import CausalFactorsMixin, factor_table, intervention_table
+from galilai_envs.factors import factor_table, intervention_table
+from galilai_envs.mujoco_env import MujocoFactorsMixin
 from galilai_envs.mujoco_factors import LOCOMOTION_FACTORS, MujocoFactorWriter
 
 __all__ = ["CausalMujocoMixin", "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv"]
 
-_FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
+class CausalMujocoMixin(MujocoFactorsMixin):
+    """The locomotion factors for a Gymnasium ``MujocoEnv``: writes them into ``self.model``.
 
-class CausalMujocoMixin(CausalFactorsMixin):
-    """Causal factors for a Gymnasium ``MujocoEnv``: writes them into ``self.model``.
-
-    Stepping is the base env's own ``step``: interventions cost nothing per step.
+    Put it before the env class in the bases; ``do`` and ``randomize`` are its constructor's own
+    arguments, the others go to the env's. Stepping is the base env's own ``step``: interventions
+    cost nothing per step.
     """
 
     factor_specs = LOCOMOTION_FACTORS
-    model: mujoco.MjModel
-    data: mujoco.MjData
 
     def __init__(self, do: Mapping[str, float] | None = None,
                  randomize: Mapping[str, tuple[float, float]] | None = None, **kwargs: Any) -> None:
@@ -36,28 +33,6 @@ class CausalMujocoMixin(CausalFactorsMixin):
         gym.utils.EzPickle.__init__(self, do=do, randomize=randomize, **kwargs)  # pickles rebuild from these
         self._writer = MujocoFactorWriter(self.model)
         self._init_factors(do, randomize)
-
-    def _write_factors(self, values: Mapping[str, float]) -> None:
-        self._writer.write(self.model, self.data, values)
-
-    def _read_factors(self) -> dict[str, float]:
-        return self._writer.read(self.model)
-
-    def _get_sim_state(self) -> np.ndarray:
-        state = np.empty(mujoco.mj_stateSize(self.model, _FULL_STATE))
-        mujoco.mj_getState(self.model, self.data, state, _FULL_STATE)
-        return state
-
-    def _set_sim_state(self, state: np.ndarray) -> None:
-        mujoco.mj_setState(self.model, self.data, state, _FULL_STATE)
-        mujoco.mj_forward(self.model, self.data)
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset the episode, applying interventions from ``options`` (see the class docstring)."""
-        self._intervene_at_reset(seed, options)
-        obs, info = super().reset(seed=None)  # type: ignore[misc]  # already seeded above
-        info["causal_factors"] = self._read_factors()
-        return obs, info
 
 
 def _docstring(name: str, base: str, summary: str) -> str:

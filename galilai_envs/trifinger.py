@@ -19,14 +19,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from galilai_envs.factors import CausalFactorsMixin, FactorSpec, factor_table, intervention_table, specs_by_name
+from galilai_envs.factors import CausalFactorsMixin, factor_table, intervention_table
+from galilai_envs.trifinger_factors import TRIFINGER_FACTORS
+
+_EXTRA_HINT = 'install the manipulation extra, pip install "galilai[manipulation]"'
 
 try:
     import pybullet as pb
 except ImportError as err:  # pragma: no cover - exercised in a subprocess by the tests
     raise gym.error.DependencyNotInstalled(
-        f"{err}. GalilAI/TriFingerPush-v0 needs pybullet and robot-properties-fingers: "
-        'install the manipulation extra, pip install "galilai[manipulation]"'
+        f"{err}. GalilAI/TriFingerPush-v0 needs pybullet and robot-properties-fingers: {_EXTRA_HINT}"
     ) from err
 
 __all__ = ["TRIFINGER_FACTORS", "CausalTriFingerPushEnv", "trifinger_assets"]
@@ -41,28 +43,8 @@ REST_POSE = (0.0, 1.0, -2.0)
 SPAWN_RADIUS = 0.02  # m
 #: Where the cube should be pushed to (x, y on the table).
 GOAL_XY = (0.1, 0.0)  # m
-#: Cube bodies an env makes (one per reset) before it rebuilds its whole scene (see ``reset``).
+#: Cube bodies an env makes (one per reset) before it rebuilds its whole scene (see ``_reset_episode``).
 SCENE_REBUILD_PERIOD = 256
-
-TRIFINGER_FACTORS = specs_by_name(
-    FactorSpec("block_mass", 0.5, 0.05, 2.0, "kg",
-               "mass of the cube (its inertia follows: a solid cube)", "cube: mass, localInertiaDiagonal"),
-    FactorSpec("block_size", 0.065, 0.03, 0.1, "m",
-               "edge length of the cube (collision and visual shape rebuilt)", "cube: box collision shape"),
-    FactorSpec("block_friction", 0.1, 0.0, 2.0, "1",
-               "lateral friction coefficient of the cube; bullet multiplies it with the table's 1.0",
-               "cube: lateralFriction"),
-    FactorSpec("damping", 0.5, 0.0, 2.0, "N m s/rad",
-               "viscous damping of each of the nine finger joints, integrated implicitly",
-               "env: joint damping torque"),
-    FactorSpec("perception_frequency", 1.0, 0.01, 1.0, "refreshes/step",
-               "how often the sensors refresh: 1 = every control step, 0.5 = every second step "
-               "(the observation is held in between)", "env: observation refresh"),
-    FactorSpec("gravity", -9.81, -30.0, 0.0, "m/s^2",
-               "vertical gravity (negative pulls down)", "setGravity z"),
-)
-
-_EXTRA_HINT = 'install the manipulation extra, pip install "galilai[manipulation]"'
 
 
 def trifinger_assets() -> Path:
@@ -91,10 +73,6 @@ class _Client:
 
     def __init__(self) -> None:
         self.id: int = pb.connect(pb.DIRECT)
-
-    @property
-    def connected(self) -> bool:
-        return self.id >= 0 and bool(pb.isConnected(self.id))
 
     def close(self) -> None:
         if self.id >= 0:
@@ -134,6 +112,12 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         self.dt = SIM_TIMESTEP * action_repeat
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
 
+        # The factors the simulation reads from the env, nominal until _init_factors writes them.
+        self._block_mass = TRIFINGER_FACTORS["block_mass"].nominal
+        self._block_friction = TRIFINGER_FACTORS["block_friction"].nominal
+        self._damping = TRIFINGER_FACTORS["damping"].nominal
+        self._perception_frequency = TRIFINGER_FACTORS["perception_frequency"].nominal
+
         self._assets = trifinger_assets()
         self._client = _Client()
         self._build_scene()
@@ -141,9 +125,7 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         self.action_space = spaces.Box(-1.0, 1.0, shape=(9,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(31,), dtype=np.float64)
 
-        self._damping = TRIFINGER_FACTORS["damping"].nominal
-        self._perception_frequency = 1.0
-        self._phase = 0.0
+        self._phase = 0.0  # the fraction of a sensor refresh accumulated since the last one
         self._held = self._measure()
         gym.utils.EzPickle.__init__(self, do=do, randomize=randomize, action_repeat=action_repeat,
                                     reset_noise_scale=reset_noise_scale, render_mode=render_mode,
@@ -165,16 +147,14 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         flags = 0 if self.render_mode else pb.URDF_IGNORE_VISUAL_SHAPES  # visuals cost ~40 ms to load
         self._robot = pb.loadURDF(str(self._assets / "urdf" / "pro" / "trifingerpro.urdf"), useFixedBase=True,
                                   flags=flags, physicsClientId=cid)
-        joints, tips, lower, upper = [], [], [], []
+        joints, lower, upper = [], [], []
         for j in range(pb.getNumJoints(self._robot, physicsClientId=cid)):
             info = pb.getJointInfo(self._robot, j, physicsClientId=cid)
             if info[2] == pb.JOINT_REVOLUTE:
                 joints.append(j)
                 lower.append(info[8])
                 upper.append(info[9])
-            elif info[12].decode().startswith("finger_tip_link"):
-                tips.append(j)
-        self._joints, self._tips = joints, tips
+        self._joints = joints
         self.joint_lower, self.joint_upper = np.array(lower), np.array(upper)
         # Free the joints from pybullet's default velocity motors: pure torque control.
         pb.setJointMotorControlArray(self._robot, joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(joints),
@@ -216,11 +196,9 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         self._apply_cube_dynamics()
 
     def _apply_cube_dynamics(self) -> None:
-        mass = getattr(self, "_block_mass", TRIFINGER_FACTORS["block_mass"].nominal)
-        friction = getattr(self, "_block_friction", TRIFINGER_FACTORS["block_friction"].nominal)
-        inertia = mass * self._cube_size ** 2 / 6.0  # solid cube, about any axis through its centre
-        pb.changeDynamics(self._cube, -1, mass=mass, localInertiaDiagonal=[inertia] * 3,
-                          lateralFriction=friction, physicsClientId=self._client.id)
+        inertia = self._block_mass * self._cube_size ** 2 / 6.0  # solid cube, about any axis through its centre
+        pb.changeDynamics(self._cube, -1, mass=self._block_mass, localInertiaDiagonal=[inertia] * 3,
+                          lateralFriction=self._block_friction, physicsClientId=self._client.id)
 
     def _cube_pose(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         cid = self._client.id
@@ -258,10 +236,9 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
     # -- the Gymnasium API ----------------------------------------------------------------------------
     def _measure(self) -> np.ndarray:
         """What the sensors read now: joint positions, velocities, cube pose and velocity."""
-        states = pb.getJointStates(self._robot, self._joints, physicsClientId=self._client.id)
+        q, qvel = self._joint_state()
         pos, orn, lin, ang = self._cube_pose()
-        return np.array([*(s[0] for s in states), *(s[1] for s in states), *pos, *orn, *lin, *ang],
-                        dtype=np.float64)
+        return np.array([*q, *qvel, *pos, *orn, *lin, *ang], dtype=np.float64)
 
     def _joint_state(self) -> tuple[list[float], list[float]]:
         states = pb.getJointStates(self._robot, self._joints, physicsClientId=self._client.id)
@@ -286,10 +263,8 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         pos, _ = pb.getBasePositionAndOrientation(self._cube, physicsClientId=self._client.id)
         return math.hypot(pos[0] - GOAL_XY[0], pos[1] - GOAL_XY[1])
 
-    def reset(self, *, seed: int | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset the episode, applying interventions from ``options`` (see the class docstring)."""
-        self._intervene_at_reset(seed, options)  # seeds self.np_random, then writes the factors
+    def _reset_episode(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """Fingers and a fresh cube at their starting state, drawn from ``self.np_random``."""
         rng = self.np_random
         cid = self._client.id
         if self._cube_serial >= SCENE_REBUILD_PERIOD:
@@ -310,7 +285,7 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
                         _cube_quat(float(yaw)))
         self._phase = 0.0
         self._held = self._measure()
-        return self._held.copy(), {"causal_factors": self._read_factors(), "distance": self._goal_distance()}
+        return self._held.copy(), {"distance": self._goal_distance()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Hold the joint torques ``action * 0.36 N m`` for ``action_repeat`` physics steps."""

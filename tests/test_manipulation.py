@@ -612,7 +612,9 @@ def run_python(code: str) -> subprocess.CompletedProcess:
 
 
 def test_importing_the_package_imports_no_optional_dependency():
-    result = run_python("import sys, galilai_envs; print(sorted(m for m in ('pybullet', 'gymnasium_robotics', "
+    # the factor tables too: they can be read without the extra
+    result = run_python("import sys, galilai_envs, galilai_envs.trifinger_factors, galilai_envs.fetch_factors; "
+                        "print(sorted(m for m in ('pybullet', 'gymnasium_robotics', "
                         "'robot_properties_fingers', 'pinocchio') if m in sys.modules))")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]"

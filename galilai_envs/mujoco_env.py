@@ -1,0 +1,61 @@
+"""What every MuJoCo-based env with causal factors shares: a factor writer and full-state copies.
+
+The locomotion envs (:mod:`galilai_envs.locomotion`) and FetchPush (:mod:`galilai_envs.fetch`)
+differ only in their factors, hence in their writer, and in what they keep outside MuJoCo's state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from galilai_envs.factors import CausalFactorsMixin
+
+__all__ = ["FULL_STATE", "ModelFactorWriter", "MujocoFactorsMixin"]
+
+#: What a copy restores: MuJoCo's whole integration state (time, positions, velocities,
+#: activations, controls, applied forces, the solver's warm start and the mocap bodies' poses,
+#: through which Fetch's gripper is driven).
+FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+class ModelFactorWriter(Protocol):
+    """Writes factors into an ``MjModel`` and reads them back (``MujocoFactorWriter``, ``FetchFactorWriter``)."""
+
+    def write(self, model: mujoco.MjModel, data: mujoco.MjData, values: Mapping[str, float]) -> None:
+        """Write every factor's value into ``model``; ``data`` is scratch space."""
+
+    def read(self, model: mujoco.MjModel) -> dict[str, float]:
+        """Read every factor back from ``model``."""
+
+
+class MujocoFactorsMixin(CausalFactorsMixin):
+    """Causal factors for an env that holds a MuJoCo ``model`` and ``data`` (a Gymnasium ``MujocoEnv``,
+    a gymnasium-robotics ``MujocoRobotEnv``).
+
+    The env's ``__init__`` sets ``self._writer`` before calling ``_init_factors``. Factors go into
+    ``self.model`` only, so stepping is the base env's own ``step`` and costs nothing extra.
+    Pickles and deep copies restore MuJoCo's :data:`FULL_STATE`.
+    """
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    _writer: ModelFactorWriter
+
+    def _write_factors(self, values: Mapping[str, float]) -> None:
+        self._writer.write(self.model, self.data, values)
+
+    def _read_factors(self) -> dict[str, float]:
+        return self._writer.read(self.model)
+
+    def _get_sim_state(self) -> np.ndarray:
+        state = np.empty(mujoco.mj_stateSize(self.model, FULL_STATE))
+        mujoco.mj_getState(self.model, self.data, state, FULL_STATE)
+        return state
+
+    def _set_sim_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, state, FULL_STATE)
+        mujoco.mj_forward(self.model, self.data)  # derived quantities (site positions...) for the next obs
