@@ -20,13 +20,16 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from galilai_detect.pnn import ProbabilisticEnsemble
-from galilai_detect.pnn.reference import MemberwiseEnsemble
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the member-by-member reference lives with the tests
+from memberwise_ensemble import MemberwiseEnsemble  # noqa: E402
 
 STATE_DIM, ACTION_DIM = 11, 3
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from galilai_detect import Detection
 from galilai_detect.backends import backend_for
-from galilai_detect.distances import standardized_euclidean
+from galilai_detect.galilai.distances import standardized_euclidean
 
 
 class RandomProbeNN:
@@ -64,7 +64,8 @@ class RandomProbeNN:
         self._scale = float(d.min(axis=1).max())  # the most isolated training env's nearest neighbour
         return self
 
-    def detect(self, test_env: gym.Env) -> Detection:
+    def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
+        # Deterministic: the probes were drawn at fit time, so ``seed`` has nothing to seed.
         if self._actions is None:
             raise RuntimeError("call fit(train_envs) before detect")
         d = self._probe([*self._copies, self._backend_cls.copy_env(test_env)])

@@ -1,102 +1,113 @@
-"""Saving and loading fitted detectors without pickle.
+"""Saving and loading fitted detectors, every kind the same way, without pickle.
 
-A saved GalilAI detector is a directory:
+A detector gives its fitted state as a :class:`DetectorState` (``get_state()``) and is rebuilt
+from one (``from_state(state)``); this module writes that state to a directory and reads it back:
 
 | file | content |
 |---|---|
-| `detector.json` | format version, parameters, seed, backend, the experiment's scalars and labels, search record |
-| `arrays.npz` | the experiment plan and the training trajectories under it (`allow_pickle=False`) |
-| `train_<i>.mjb`, `train_<i>.npz` | MuJoCo backend only: each training env's compiled model and initial state |
+| `detector.json` | format version, the detector's registry name, its constructor parameters, fitted scalars and lists, the backend's name |
+| `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
+| the backend's files | copies of the training envs, where the detector keeps them and the backend can store them (MuJoCo: `train_<i>.mjb` and `train_<i>.npz`) |
 
-Backends that cannot store their copies (the generic step loop) need the training envs again at
-load time, in the same order.
+A detector whose backend cannot store its copies (the step loop, the process pool) needs the
+training envs again at load time, in the same order.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 
-from galilai_detect.backends import BACKENDS, MujocoBackend, MujocoCopy
-from galilai_detect.planner import CEMConfig, CEMResult
+__all__ = ["DetectorState", "StatefulDetector", "save_detector", "load_detector", "FORMAT", "FORMAT_VERSION"]
 
-if TYPE_CHECKING:
-    from galilai_detect.galilai import GalilAIDetector
-
-__all__ = ["save_detector", "load_detector", "FORMAT_VERSION"]
-
-FORMAT_VERSION = 1
+FORMAT = "galilai-detector"
+#: 2: one layout for every detector (1: GalilAI and the PNN each had their own).
+FORMAT_VERSION = 2
 
 
-def save_detector(detector: "GalilAIDetector", path: str | Path) -> Path:
-    """Write a fitted detector to the directory ``path`` (created if needed)."""
-    from galilai_detect.galilai import GalilAIDetector
+@dataclass
+class DetectorState:
+    """A fitted detector as plain data.
 
-    if not isinstance(detector, GalilAIDetector):
-        raise TypeError("save_detector saves GalilAIDetector instances")
-    fitted = detector._require_fitted()
-    if not isinstance(detector.distance, str):
-        raise ValueError("a detector with a custom distance callable cannot be saved; use a named distance")
+    Attributes:
+        detector: the detector's registry name (``"galilai"``, ``"pnn"`` or ``"module:Class"``).
+        params: its constructor arguments, JSON-ready.
+        meta: what fitting learned, as JSON-ready scalars, lists and dicts.
+        arrays: what fitting learned, as numeric arrays.
+        backend: the name of the experiment backend the training envs ran on.
+        copies: the backend's copies of the training envs, where the detector keeps them.
+    """
+
+    detector: str
+    params: dict[str, Any]
+    meta: dict[str, Any]
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    backend: str = ""
+    copies: Sequence[Any] = ()
+
+
+class StatefulDetector(Protocol):
+    """A detector that :func:`save_detector` can save."""
+
+    def get_state(self) -> DetectorState: ...
+
+    @classmethod
+    def from_state(cls, state: DetectorState) -> Any: ...
+
+
+def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
+    """Write ``detector.get_state()`` to the directory ``path`` (created if needed)."""
+    from galilai_detect.backends import BACKENDS
+
+    state = detector.get_state()
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    exp = fitted.experiment
-    meta = {
-        "format": "galilai-detector", "version": FORMAT_VERSION,
-        "params": detector.get_params(), "seed": fitted.seed, "backend": fitted.backend_cls.name,
-        "n_train": len(fitted.copies), "hold": exp.hold, "reward": exp.reward,
-        "labels": exp.labels.tolist(),
-        "search": {"best_reward": exp.search.best_reward, "best_rewards": exp.search.best_rewards,
-                   "mean_rewards": exp.search.mean_rewards},
-        "stores_copies": fitted.backend_cls is MujocoBackend,
-    }
-    np.savez(path / "arrays.npz", plan=exp.plan, trajectories=exp.trajectories)
-    if fitted.backend_cls is MujocoBackend:
-        for i, c in enumerate(fitted.copies):
-            mujoco.mj_saveModel(c.model, str(path / f"train_{i}.mjb"))
-            np.savez(path / f"train_{i}.npz", initial_state=c.initial_state, frame_skip=c.frame_skip,
-                     action_low=c.action_low, action_high=c.action_high)
+    stored = bool(state.copies) and BACKENDS[state.backend].save_copies(state.copies, path)
+    np.savez(path / "arrays.npz", **state.arrays)
+    meta = {"format": FORMAT, "version": FORMAT_VERSION, "detector": state.detector, "params": state.params,
+            "meta": state.meta, "backend": state.backend, "n_copies": len(state.copies), "copies_stored": stored}
     (path / "detector.json").write_text(json.dumps(meta, indent=2))
     return path
 
 
-def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> "GalilAIDetector":
-    """Read a detector written by :func:`save_detector`."""
-    from galilai_detect.galilai import Experiment, GalilAIDetector, _Fitted
+def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> Any:
+    """Read a detector written by :func:`save_detector`, of whatever kind it is.
+
+    Args:
+        path: the directory.
+        train_envs: the training envs, in the order of the fit, for a detector whose backend
+            could not store its copies of them.
+    """
+    from galilai_detect.backends import BACKENDS
+    from galilai_detect.registry import resolve_detector_class
 
     path = Path(path)
     meta_file = path / "detector.json"
     if not meta_file.is_file():
         raise FileNotFoundError(f"no saved detector at {path} (missing detector.json)")
     meta = json.loads(meta_file.read_text())
-    if meta.get("format") != "galilai-detector" or meta.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{meta_file} is not a galilai detector of format version {FORMAT_VERSION}")
-    params = dict(meta["params"])
-    params["search"] = CEMConfig(**params["search"])
-    params["detect_search"] = CEMConfig(**params["detect_search"])
-    detector = GalilAIDetector(**params)
-    backend_cls = BACKENDS[meta["backend"]]
-    if meta["stores_copies"]:
-        copies = []
-        for i in range(meta["n_train"]):
-            with np.load(path / f"train_{i}.npz", allow_pickle=False) as z:
-                copies.append(MujocoCopy(mujoco.MjModel.from_binary_path(str(path / f"train_{i}.mjb")),
-                                         z["initial_state"], int(z["frame_skip"]), z["action_low"], z["action_high"]))
-    else:
-        if train_envs is None or len(train_envs) != meta["n_train"]:
+    if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{meta_file} is not a saved detector of format version {FORMAT_VERSION} "
+                         f"(found {meta.get('format')!r} version {meta.get('version')!r}; fit and save it again)")
+    backend_cls = BACKENDS[meta["backend"]] if meta["backend"] else None
+    n = int(meta["n_copies"])
+    copies: list[Any] = []
+    if n and meta["copies_stored"]:
+        assert backend_cls is not None
+        copies = backend_cls.load_copies(path, n)
+    elif n:
+        if train_envs is None or len(train_envs) != n:
             raise ValueError(f"this detector's backend ({meta['backend']}) does not store its training envs: "
-                             f"pass the same {meta['n_train']} train_envs, in the same order")
+                             f"pass the same {n} train_envs, in the same order")
+        assert backend_cls is not None
         copies = [backend_cls.copy_env(env) for env in train_envs]
     with np.load(path / "arrays.npz", allow_pickle=False) as z:
-        plan, trajectories = z["plan"], z["trajectories"]
-    s = meta["search"]
-    search = CEMResult(plan, s["best_reward"], s["best_rewards"], s["mean_rewards"])
-    exp = Experiment(plan, int(meta["hold"]), float(meta["reward"]), np.asarray(meta["labels"], dtype=np.int8),
-                     trajectories, search)
-    detector._fitted = _Fitted(backend_cls, copies, exp, int(meta["seed"]))
-    return detector
+        arrays = {k: z[k] for k in z.files}
+    state = DetectorState(meta["detector"], meta["params"], meta["meta"], arrays, meta["backend"], copies)
+    return resolve_detector_class(state.detector).from_state(state)

@@ -15,7 +15,7 @@ __all__ = ["DETECTORS", "make_detector", "resolve_detector_class"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
 DETECTORS: dict[str, str] = {
-    "galilai": "galilai_detect.galilai:GalilAIDetector",
+    "galilai": "galilai_detect.galilai.detector:GalilAIDetector",
     "pnn": "galilai_detect.pnn.detector:PNNDetector",
 }
 

@@ -18,7 +18,7 @@ from galilai_detect.backends import MujocoBackend, MujocoCopy
 
 if TYPE_CHECKING:
     from galilai_detect.detection import Detection
-    from galilai_detect.galilai import GalilAIDetector
+    from galilai_detect.galilai.detector import GalilAIDetector
 
 __all__ = ["render_rollouts", "render_detection"]
 
@@ -68,8 +68,8 @@ def render_rollouts(envs: Sequence[gym.Env | MujocoCopy], actions: np.ndarray, p
 def render_detection(detector: "GalilAIDetector", test_env: gym.Env, detection: "Detection", path: str | Path,
                      **kwargs: int) -> Path:
     """The second search's experiment in the belief-set envs (left) and the test env (right)."""
-    fitted = detector._require_fitted()
-    if fitted.backend_cls is not MujocoBackend:
+    fitted = detector.fitted
+    if fitted.backend is not MujocoBackend:
         raise ValueError("rendering needs MuJoCo envs")
     belief = [fitted.copies[i] for i in detection.info["belief_set"]]
     plan = np.asarray(detection.info["experiment"])

@@ -59,7 +59,7 @@ def test_copies_are_independent_of_the_env_and_its_episode():
 
 def test_results_do_not_depend_on_the_thread_count():
     copies = [MujocoBackend.copy_env(hopper(mass=m)) for m in (0.5, 1.0, 1.5)]
-    with MujocoBackend(copies, n_threads=1) as one, MujocoBackend(copies, n_threads=2) as two:
+    with MujocoBackend(copies, n_workers=1) as one, MujocoBackend(copies, n_workers=2) as two:
         np.testing.assert_array_equal(one.rollout(actions(5)).obs, two.rollout(actions(5)).obs)
 
 
@@ -108,7 +108,7 @@ def test_process_pool_equals_the_step_loop_whatever_the_split():
     with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as loop:
         expected = loop.rollout(acts)
     for workers in (1, 2):
-        with ProcessPoolBackend([ProcessPoolBackend.copy_env(e) for e in envs], n_threads=workers) as pool:
+        with ProcessPoolBackend([ProcessPoolBackend.copy_env(e) for e in envs], n_workers=workers) as pool:
             got = pool.rollout(acts)
             np.testing.assert_array_equal(got.obs, expected.obs)
             np.testing.assert_array_equal(got.initial, expected.initial)
@@ -117,13 +117,13 @@ def test_process_pool_equals_the_step_loop_whatever_the_split():
 
 def test_pybullet_envs_run_in_the_process_pool_like_the_step_loop():
     pytest.importorskip("pybullet")
-    from galilai_detect.backends import PybulletBackend
+    from galilai_detect.backends import ProcessPoolBackend
     envs = [gym.make("GalilAI/TriFingerPush-v0", do={"damping": d}) for d in (0.1, 1.5)]
-    assert backend_for(envs[0]) is PybulletBackend
+    assert backend_for(envs[0]) is ProcessPoolBackend and backend_for(envs[0], "pybullet") is ProcessPoolBackend
     acts = np.random.default_rng(2).uniform(-1, 1, (3, 8, 9))
     with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as loop:
         expected = loop.rollout(acts)
-    with PybulletBackend([PybulletBackend.copy_env(e) for e in envs], n_threads=2) as pool:
+    with ProcessPoolBackend([ProcessPoolBackend.copy_env(e) for e in envs], n_workers=2) as pool:
         got = pool.rollout(acts)
     np.testing.assert_array_equal(got.obs, expected.obs)
     assert got.valid.all() and not np.array_equal(got.obs[:, 0], got.obs[:, 1])

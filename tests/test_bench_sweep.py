@@ -13,7 +13,7 @@ from galilai_detect.bench.sweep import (
     DetectorSpec, Sweep, canonical_json, check_against_env, env_factor_specs, load_sweep, resolve_sweep, shipped_sweeps,
 )
 from galilai_detect.bench.work import cell_seed, detector_kwargs
-from galilai_detect.planner import CEMConfig
+from galilai_detect.galilai.planner import CEMConfig
 
 
 def _sweep(**kw):

@@ -7,15 +7,15 @@ import itertools
 import numpy as np
 import pytest
 
-from galilai_detect.curiosity import (
+from galilai_detect.galilai.curiosity import (
     EXACT_MAX_ENVS,
     all_bipartitions,
     best_bipartitions,
     bipartition_rewards,
     candidate_bipartitions,
 )
-from galilai_detect.distances import euclidean, resolve_distance, standardized_euclidean
-from galilai_detect.verdict import is_alone, isolation_mask
+from galilai_detect.galilai.distances import euclidean, resolve_distance, standardized_euclidean
+from galilai_detect.galilai.verdict import is_alone, isolation_mask
 
 
 def paper_reward(d: np.ndarray, c1: list[int], c2: list[int]) -> float:

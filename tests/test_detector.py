@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -98,7 +99,7 @@ def test_save_and_load_without_pickle_give_the_same_detection(fitted, tmp_path):
     det = fitted[1]
     det.save(tmp_path / "det")
     meta = json.loads((tmp_path / "det" / "detector.json").read_text())
-    assert meta["format"] == "galilai-detector" and meta["n_train"] == len(TRAIN_MASSES)
+    assert meta["format"] == "galilai-detector" and meta["n_copies"] == len(TRAIN_MASSES) and meta["copies_stored"]
     with np.load(tmp_path / "det" / "arrays.npz", allow_pickle=False) as z:
         assert z["trajectories"].shape[0] == len(TRAIN_MASSES)
     loaded = GalilAIDetector.load(tmp_path / "det")
@@ -110,14 +111,14 @@ def test_save_and_load_without_pickle_give_the_same_detection(fitted, tmp_path):
 def test_belief_rules(fitted):
     det = fitted[0]
     for rule, extra in (("cluster", {}), ("knn", {"k": 5}), ("epsilon", {"epsilon": 1e9})):
-        other = GalilAIDetector(search=SMALL, progress=False, belief=rule, **extra)
-        other._fitted = det._fitted
+        state = det.get_state()
+        other = GalilAIDetector.from_state(replace(state, params={**state.params, "belief": rule, **extra}))
         d = other.detect(hopper(gravity_x=10.0))
         assert len(d.info["belief_set"]) >= 2
         if rule == "epsilon":
             assert len(d.info["belief_set"]) == len(TRAIN_MASSES)
-    tight = GalilAIDetector(search=SMALL, progress=False, belief="epsilon", epsilon=1e-9)
-    tight._fitted = det._fitted
+    state = det.get_state()
+    tight = GalilAIDetector.from_state(replace(state, params={**state.params, "belief": "epsilon", "epsilon": 1e-9}))
     with pytest.raises(ValueError, match="empty belief set"):
         tight.detect(hopper(gravity_x=10.0))
 
@@ -173,6 +174,6 @@ def test_works_with_the_manipulation_envs():
     pytest.importorskip("gymnasium_robotics")
     train = [gym.make("GalilAI/FetchPush-v0", do={"block_mass": m}) for m in (1.0, 2.0, 3.0)]
     det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1, hold=2), k=2, progress=False).fit(train, seed=0)
-    assert det._fitted.backend_cls.name == "step_loop"  # Fetch acts through mocap, not actuator controls
+    assert det.fitted.backend.name == "step_loop"  # Fetch acts through mocap, not actuator controls
     d = det.detect(gym.make("GalilAI/FetchPush-v0", do={"gravity": -19.6}))
     assert isinstance(d.is_ootd, bool) and np.isfinite(d.score) and len(d.info["labels"]) == 3

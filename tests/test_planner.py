@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from galilai_detect.planner import CEMConfig, cem_search, expand_plan
+from galilai_detect.galilai.planner import CEMConfig, cem_search, expand_plan
 
 LOW, HIGH = -np.ones(2), np.ones(2)
 TARGET = np.array([[0.5, -0.3]] * 3)

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 import galilai_envs  # noqa: F401
-from galilai_detect import CEMConfig, Detector, GalilAIDetector, make_detector
-from galilai_detect.pnn.detector import PNNDetector
+from galilai_detect import CEMConfig, Detector, GalilAIDetector, PNNDetector, make_detector
+from galilai_detect.persistence import load_detector
 
 SMALL = {"search": CEMConfig(n_plans=20, n_iterations=2), "ensemble_size": 5, "hidden_sizes": (64, 64),
          "epochs": 30, "calibration_seeds": 1, "calibration_envs": 2, "progress": False}
@@ -45,8 +47,8 @@ def test_threshold_is_the_mean_calibration_score(fitted):
     assert det.threshold == pytest.approx(np.mean(det.calibration_scores))
     d = det.detect(hopper(gravity=-19.6))
     assert d.is_ootd == (d.score > det.threshold) and d.info["threshold"] == det.threshold
-    custom = det.calibrate([hopper(mass=1.1), hopper(mass=0.7)], seeds=1)
-    assert custom == det.threshold and len(det.calibration_scores) == 2
+    assert det.calibrate([hopper(mass=1.1), hopper(mass=0.7)], seeds=1) is det
+    assert len(det.calibration_scores) == 2 and det.threshold == pytest.approx(np.mean(det.calibration_scores))
 
 
 def test_same_seed_same_score(fitted):
@@ -55,14 +57,19 @@ def test_same_seed_same_score(fitted):
     assert a.score == b.score and a.is_ootd == b.is_ootd
 
 
-def test_save_and_load_with_weights_only(fitted, tmp_path):
+def test_saves_and_loads_like_galilai_without_pickle(fitted, tmp_path):
     det = fitted[2]
     det.save(tmp_path / "pnn")
-    payload = torch.load(tmp_path / "pnn" / "model.pt", weights_only=True)
-    assert payload["format"]
-    loaded = PNNDetector.load(tmp_path / "pnn")
+    meta = json.loads((tmp_path / "pnn" / "detector.json").read_text())
+    assert meta["format"] == "galilai-detector" and meta["detector"] == "pnn"
+    with np.load(tmp_path / "pnn" / "arrays.npz", allow_pickle=False) as z:  # the ensemble's tensors included
+        assert any(k.startswith("model.") for k in z.files)
     env = hopper(gravity=-2.0)
-    assert loaded.detect(env).score == det.detect(env).score and loaded.threshold == det.threshold
+    for loaded in (PNNDetector.load(tmp_path / "pnn"), load_detector(tmp_path / "pnn")):
+        assert isinstance(loaded, PNNDetector)
+        assert loaded.detect(env).score == det.detect(env).score and loaded.threshold == det.threshold
+    with pytest.raises(ValueError, match="not a GalilAIDetector"):
+        GalilAIDetector.load(tmp_path / "pnn")
 
 
 def test_both_detectors_share_the_interface_and_are_nameable():

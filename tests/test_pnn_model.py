@@ -18,7 +18,7 @@ from galilai_detect.pnn import (
     moment_match,
     transitions_from_rollouts,
 )
-from galilai_detect.pnn.reference import MemberwiseEnsemble
+from memberwise_ensemble import MemberwiseEnsemble
 
 SMALL = {"ensemble_size": 4, "hidden_sizes": (32, 32)}
 

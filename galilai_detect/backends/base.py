@@ -5,6 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -36,21 +37,33 @@ class ExperimentBackend(ABC):
     A backend is built from *copies* (made by :meth:`copy_env`), so a detector can combine the
     copies of training envs it kept with a copy of a new test env. A copy is taken of the
     simulator only: no backend reads an env's causal factors.
+
+    Args:
+        copies: the envs to run, as :meth:`copy_env` made them.
+        n_workers: how many run at once: threads of ``mujoco.rollout`` for the MuJoCo backend,
+            worker processes for the process pool, ignored by the step loop (default: every core).
+            Results never depend on it.
     """
 
     #: Short name used in saved detectors and messages.
     name: ClassVar[str]
 
-    def __init__(self, copies: Sequence[Any], n_threads: int | None = None) -> None:
+    def __init__(self, copies: Sequence[Any], n_workers: int | None = None) -> None:
         if len(copies) == 0:
             raise ValueError("an experiment needs at least one environment")
         self.copies = list(copies)
-        self.n_threads = n_threads
+        self.n_workers = n_workers
 
     @classmethod
     @abstractmethod
     def supports(cls, env: gym.Env) -> bool:
         """Whether this backend can run ``env``."""
+
+    @classmethod
+    def prefers(cls, env: gym.Env) -> bool:
+        """Whether :func:`~galilai_detect.backends.backend_for` should pick this backend for ``env``
+        unasked (default: whenever it :meth:`supports` it)."""
+        return cls.supports(env)
 
     @classmethod
     @abstractmethod
@@ -70,6 +83,20 @@ class ExperimentBackend(ABC):
     @abstractmethod
     def rollout(self, actions: np.ndarray) -> Trajectories:
         """Apply each of ``actions`` ``(plans, steps, action_dim)`` to every copy."""
+
+    @classmethod
+    def save_copies(cls, copies: Sequence[Any], directory: Path) -> bool:
+        """Write ``copies`` into ``directory`` for :meth:`load_copies`; False if this backend cannot.
+
+        Backends whose copies are live simulators (a pybullet client, a Python env object) cannot
+        store them without pickle: a saved detector then needs the training envs again.
+        """
+        return False
+
+    @classmethod
+    def load_copies(cls, directory: Path, n: int) -> list[Any]:
+        """The ``n`` copies :meth:`save_copies` wrote into ``directory``."""
+        raise NotImplementedError(f"the {cls.name!r} backend does not store env copies")
 
     @property
     def n_envs(self) -> int:

@@ -6,6 +6,7 @@ import copy
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -42,8 +43,8 @@ class MujocoBackend(ExperimentBackend):
 
     name = "mujoco"
 
-    def __init__(self, copies: Sequence[MujocoCopy], n_threads: int | None = None) -> None:
-        super().__init__(copies, n_threads)
+    def __init__(self, copies: Sequence[MujocoCopy], n_workers: int | None = None) -> None:
+        super().__init__(copies, n_workers)
         check_compatible(type(self), self.copies)
         first = self.copies[0]
         self._frame_skip = first.frame_skip
@@ -52,7 +53,7 @@ class MujocoBackend(ExperimentBackend):
         self._time = slice(0, time_size)
         self._qpos_qvel = slice(time_size, time_size + m.nq + m.nv)
         self._timestep = np.array([c.model.opt.timestep for c in self.copies])
-        self._nthread = max(1, n_threads or os.cpu_count() or 1)
+        self._nthread = max(1, n_workers or os.cpu_count() or 1)
         self._datas = [mujoco.MjData(m) for _ in range(self._nthread)]
         self._pool: mj_rollout.Rollout | None = None
 
@@ -73,6 +74,24 @@ class MujocoBackend(ExperimentBackend):
         box = base.action_space
         return MujocoCopy(model, state, int(base.frame_skip), np.asarray(box.low, np.float64).copy(),
                           np.asarray(box.high, np.float64).copy())
+
+    @classmethod
+    def save_copies(cls, copies: Sequence[MujocoCopy], directory: Path) -> bool:
+        """Each copy as ``train_<i>.mjb`` (MuJoCo's binary model) and ``train_<i>.npz`` (state, timing)."""
+        for i, c in enumerate(copies):
+            mujoco.mj_saveModel(c.model, str(directory / f"train_{i}.mjb"))
+            np.savez(directory / f"train_{i}.npz", initial_state=c.initial_state, frame_skip=c.frame_skip,
+                     action_low=c.action_low, action_high=c.action_high)
+        return True
+
+    @classmethod
+    def load_copies(cls, directory: Path, n: int) -> list[MujocoCopy]:
+        copies = []
+        for i in range(n):
+            with np.load(directory / f"train_{i}.npz", allow_pickle=False) as z:
+                model = mujoco.MjModel.from_binary_path(str(directory / f"train_{i}.mjb"))
+                copies.append(MujocoCopy(model, z["initial_state"], int(z["frame_skip"]), z["action_low"], z["action_high"]))
+        return copies
 
     @staticmethod
     def signature(copy_: MujocoCopy) -> tuple:

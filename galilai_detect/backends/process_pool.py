@@ -24,7 +24,7 @@ from gymnasium import spaces
 from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
 from galilai_detect.backends.step_loop import StepLoopBackend
 
-__all__ = ["PickledCopy", "ProcessPoolBackend", "PybulletBackend"]
+__all__ = ["PickledCopy", "ProcessPoolBackend"]
 
 
 @dataclass(frozen=True)
@@ -51,27 +51,38 @@ def _run(actions: np.ndarray) -> Trajectories:
 
 
 def _context() -> multiprocessing.context.BaseContext:
-    """'fork' where there is one: it needs no ``if __name__ == "__main__"`` guard in the user's
-    script and starts in milliseconds; the workers only step their own copies, touching none of the
-    parent's threads (MuJoCo's, torch's). 'spawn' elsewhere."""
+    """'fork' where there is one: it starts in milliseconds and needs no ``if __name__ ==
+    "__main__"`` guard in the user's script. It is safe here because the workers only step
+    pybullet (or other pure-Python) envs: a forked child inherits none of the parent's threads,
+    and measured on Linux, a child that runs torch after its parent has used torch's thread pool
+    hangs, while MuJoCo's ``mujoco.rollout`` threads start afresh in the child and work."""
     return multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
 
 
 class ProcessPoolBackend(ExperimentBackend):
-    """Step loops over env copies in a pool of worker processes (``n_threads`` = workers)."""
+    """Step loops over env copies in a pool of ``n_workers`` worker processes.
+
+    Picked unasked for pybullet envs (those exposing a pybullet ``client_id``): pybullet holds
+    the GIL while it steps, so threads would not help. Any other env with a Box action space
+    can ask for it with ``backend="process"``.
+    """
 
     name = "process"
 
-    def __init__(self, copies: Sequence[PickledCopy], n_threads: int | None = None) -> None:
-        super().__init__(copies, n_threads)
+    def __init__(self, copies: Sequence[PickledCopy], n_workers: int | None = None) -> None:
+        super().__init__(copies, n_workers)
         check_compatible(type(self), self.copies)
-        self._workers = max(1, n_threads or os.cpu_count() or 1)
+        self._workers = max(1, n_workers or os.cpu_count() or 1)
         self._pool: ProcessPoolExecutor | None = None
         self._local: StepLoopBackend | None = None  # one worker: the step loop runs in this process
 
     @classmethod
     def supports(cls, env: gym.Env) -> bool:
         return isinstance(env.action_space, spaces.Box)
+
+    @classmethod
+    def prefers(cls, env: gym.Env) -> bool:
+        return "pybullet" in sys.modules and hasattr(env.unwrapped, "client_id") and cls.supports(env)
 
     @classmethod
     def copy_env(cls, env: gym.Env) -> PickledCopy:
@@ -111,13 +122,3 @@ class ProcessPoolBackend(ExperimentBackend):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-
-
-class PybulletBackend(ProcessPoolBackend):
-    """The process pool for pybullet envs (those exposing a pybullet ``client_id``)."""
-
-    name = "pybullet"
-
-    @classmethod
-    def supports(cls, env: gym.Env) -> bool:
-        return "pybullet" in sys.modules and hasattr(env.unwrapped, "client_id") and super().supports(env)

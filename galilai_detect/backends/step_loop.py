@@ -27,8 +27,8 @@ class StepLoopBackend(ExperimentBackend):
 
     name = "step_loop"
 
-    def __init__(self, copies: Sequence[gym.Env], n_threads: int | None = None) -> None:
-        super().__init__(copies, n_threads)
+    def __init__(self, copies: Sequence[gym.Env], n_workers: int | None = None) -> None:
+        super().__init__(copies, n_workers)
         check_compatible(type(self), self.copies)
 
     @classmethod

@@ -1,14 +1,15 @@
 """The probabilistic-ensemble (PNN) baseline: an ensemble of probabilistic dynamics networks per
 environment set, compared by the KL divergence of their predictions.
 
-- :class:`PNNDetector` (in ``galilai_detect.pnn.detector``): the detector, ``make_detector("pnn")``.
+- :class:`PNNDetector` (in ``galilai_detect.pnn.detector``, also ``from galilai_detect import PNNDetector``):
+  the detector, ``make_detector("pnn")``.
 - :class:`ProbabilisticEnsemble`: M Gaussian dynamics models trained as one batched module.
 - :func:`moment_match`: a uniform mixture of Gaussians as one Gaussian (the paper's combination).
 - :func:`gaussian_kl`, :func:`ensemble_kl`, :func:`kl_score`: ``KL(f_test || f_train)``.
 - :func:`transitions_from_rollouts`: rollouts to transition rows.
 
-``galilai_detect.pnn.reference.MemberwiseEnsemble`` is the same model as separate networks,
-for tests and benchmarks only.
+:mod:`galilai_detect.pnn.training` holds the pieces of training (checks, normalisation, loss);
+the tests check the batched ensemble against the same model written member by member.
 """
 
 from .data import transitions_from_rollouts

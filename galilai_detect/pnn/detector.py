@@ -15,25 +15,29 @@ in-distribution envs to :meth:`PNNDetector.calibrate` for an unbiased one.
 
 from __future__ import annotations
 
-import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
-from galilai_detect.backends import ExperimentBackend, Trajectories
+from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
 from galilai_detect.detection import Detection
-from galilai_detect.planner import CEMConfig, expand_plan
+from galilai_detect.galilai.detector import GalilAIDetector
+from galilai_detect.galilai.planner import CEMConfig, expand_plan
+from galilai_detect.persistence import DetectorState, load_detector, save_detector
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
+from galilai_detect.seeding import Stream, derive_seed, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["PNNDetector"]
 
-_FORMAT_VERSION = 1
+_MODEL = "model."  # prefix of the ensemble's tensors among the state's arrays
 
 
 class PNNDetector:
@@ -55,7 +59,7 @@ class PNNDetector:
         progress: as for :class:`~galilai_detect.GalilAIDetector`.
     """
 
-    def __init__(self, search: CEMConfig | dict | None = None, ensemble_size: int = 10,
+    def __init__(self, search: CEMConfig | Mapping[str, Any] | None = None, ensemble_size: int = 10,
                  hidden_sizes: Sequence[int] = (200, 200), epochs: int = 40, batch_size: int = 256,
                  lr: float = 1e-3, calibration_seeds: int = 5, calibration_envs: int = 3,
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
@@ -64,7 +68,7 @@ class PNNDetector:
             raise ValueError("calibration_seeds must be at least 1 unless a threshold is given")
         if calibration_envs < 1:
             raise ValueError("calibration_envs must be at least 1")
-        self.search = CEMConfig(**search) if isinstance(search, dict) else (search or CEMConfig())
+        self.search = CEMConfig(**search) if isinstance(search, Mapping) else (search or CEMConfig())
         self.model_params = {"ensemble_size": int(ensemble_size), "hidden_sizes": [int(h) for h in hidden_sizes]}
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
         self.calibration_seeds = int(calibration_seeds)
@@ -129,53 +133,51 @@ class PNNDetector:
     # -- public API ------------------------------------------------------------------------------
     def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None) -> "PNNDetector":
         """Run the first-round experiments, fit the training model, calibrate the threshold."""
-        from galilai_detect.galilai import GalilAIDetector
-
         if isinstance(train_envs, TaskDistribution):
             train_envs = train_envs.grid_envs()
         train_envs = list(train_envs)
-        seed = int(np.random.SeedSequence(seed).entropy % 2**32) if seed is None else int(seed)
+        seed = resolve_seed(seed)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
-        first_round = GalilAIDetector(search=self.search, backend=self.backend, n_threads=self.n_threads,
-                                      progress=self.progress)._fit(train_envs, seed, record=rollouts)
-        fitted = first_round._require_fitted()
+        # GalilAI's first search with the same seed: both detectors see the same experiments.
+        fitted = GalilAIDetector(search=self.search, backend=self.backend, n_threads=self.n_threads,
+                                 progress=self.progress).fit(train_envs, seed, on_rollout=rollouts.append).fitted
         search = fitted.experiment.search
         assert search.plans is not None
         self._seed = seed
-        self._backend_cls = fitted.backend_cls
-        self._signature = fitted.backend_cls.signature(fitted.copies[0])
+        self._backend_cls = fitted.backend
+        self._signature = fitted.signature()
         self.plans = search.plans.reshape(-1, *search.plans.shape[2:])
         self.hold = fitted.experiment.hold
-        self.model = self._fit_model(self._to_transitions(rollouts, single_env=False), seed=seed * 1000 + 1)
+        self.model = self._fit_model(self._to_transitions(rollouts, single_env=False), derive_seed(seed, Stream.FIT))
         if self.threshold is None or self.calibration_scores:
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
             self._calibrate_copies([fitted.copies[i] for i in probes])
         return self
 
-    def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> float:
-        """Set the threshold to the mean score of in-distribution ``envs`` over held-out seeds."""
+    def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> "PNNDetector":
+        """Set :attr:`threshold` to the mean score of in-distribution ``envs`` over held-out seeds."""
         self._require_fitted()
         assert self._backend_cls is not None
-        return self._calibrate_copies([self._backend_cls.copy_env(e) for e in envs], seeds)
+        self._calibrate_copies([self._backend_cls.copy_env(e) for e in envs], seeds)
+        return self
 
-    def _calibrate_copies(self, copies: list[Any], seeds: int | None = None) -> float:
+    def _calibrate_copies(self, copies: list[Any], seeds: int | None = None) -> None:
         n = self.calibration_seeds if seeds is None else int(seeds)
         if n < 1 or not copies:
             raise ValueError("calibration needs at least one env and one seed")
         data = [self._rollout_transitions([c]) for c in copies]
-        # Seeds 100.. of this fit: never the evaluation's seed (see detect).
-        scores = [self._score(d, seed=self._seed * 1000 + 100 + k) for k in range(n) for d in data]
+        # The calibration stream: never a detection's seed (see detect).
+        scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, k, j))
+                  for k in range(n) for j, d in enumerate(data)]
         self.calibration_scores = scores
         self.threshold = float(np.mean(scores))
-        return self.threshold
 
     def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
         """Model the test env from the same experiments; flag it if its KL exceeds the threshold."""
         self._require_fitted()
         assert self.threshold is not None
         data = self._transitions(test_env)
-        model_seed = self._seed * 1000 + 2 if seed is None else int(seed) * 1000 + 2
-        score = self._score(data, seed=model_seed)
+        score = self._score(data, derive_seed(self._seed if seed is None else seed, Stream.DETECT))
         return Detection(bool(score > self.threshold), score,
                          {"threshold": self.threshold, "n_transitions": int(len(data[0])),
                           "calibration_scores": list(self.calibration_scores)})
@@ -184,48 +186,51 @@ class PNNDetector:
         if self.model is None:
             raise RuntimeError("call fit(train_envs) before detect, calibrate or save: the PNN detector is not fitted")
 
-    # -- persistence: JSON, .npz and a weights_only torch file -----------------------------------
+    # -- state and persistence (no pickle: JSON and .npz, as for GalilAI) -------------------------
     def get_params(self) -> dict[str, Any]:
-        from dataclasses import asdict
+        """The constructor arguments, JSON-ready."""
         return {"search": asdict(self.search), **self.model_params, **self.train_params,
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
                 "progress": self.progress}
 
-    def save(self, path: str | Path) -> Path:
-        """Write the fitted detector to directory ``path``: ``detector.json``, ``plans.npz``, ``model.pt``."""
+    def get_state(self) -> DetectorState:
+        """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
         self._require_fitted()
         assert self.model is not None and self.plans is not None and self._backend_cls is not None
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        self.model.save(path / "model.pt")
-        np.savez(path / "plans.npz", plans=self.plans)
-        meta = {"format": "galilai-pnn-detector", "version": _FORMAT_VERSION, "params": self.get_params(),
-                "seed": self._seed, "hold": self.hold, "backend": self._backend_cls.name,
-                "signature": list(self._signature or ()), "calibration_scores": self.calibration_scores}
-        (path / "detector.json").write_text(json.dumps(meta, indent=2))
-        return path
+        model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
+        meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
+                "calibration_scores": self.calibration_scores,
+                "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
+        return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
+
+    @classmethod
+    def from_state(cls, state: DetectorState) -> "PNNDetector":
+        """A fitted detector from :meth:`get_state`'s output."""
+        m = state.meta
+        det = cls(**state.params)
+        det.model = ProbabilisticEnsemble(**m["model"]["hyperparameters"])
+        det.model.load_state_dict({k[len(_MODEL):]: torch.from_numpy(np.array(v)) for k, v in state.arrays.items()
+                                   if k.startswith(_MODEL)})
+        det.model.fit_info = dict(m["model"]["fit_info"])
+        det.plans = state.arrays["plans"]
+        det.hold, det._seed = int(m["hold"]), int(m["seed"])
+        det._backend_cls = BACKENDS[state.backend]
+        det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in m["signature"])
+        det.calibration_scores = list(m["calibration_scores"])
+        return det
+
+    def save(self, path: str | Path) -> Path:
+        """Write the fitted detector to directory ``path`` (see :mod:`galilai_detect.persistence`)."""
+        return save_detector(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> "PNNDetector":
-        """Read a detector written by :meth:`save` (no pickle: JSON, ``.npz``, ``weights_only`` torch)."""
-        from galilai_detect.backends import BACKENDS
-
-        path = Path(path)
-        meta = json.loads((path / "detector.json").read_text())
-        if meta.get("format") != "galilai-pnn-detector" or meta.get("version") != _FORMAT_VERSION:
-            raise ValueError(f"{path} is not a saved PNN detector of format version {_FORMAT_VERSION}")
-        params = dict(meta["params"])
-        params["search"] = CEMConfig(**params["search"])
-        det = cls(**params)
-        det.model = ProbabilisticEnsemble.load(path / "model.pt")
-        with np.load(path / "plans.npz", allow_pickle=False) as z:
-            det.plans = z["plans"]
-        det.hold, det._seed = int(meta["hold"]), int(meta["seed"])
-        det._backend_cls = BACKENDS[meta["backend"]]
-        det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in meta["signature"])
-        det.calibration_scores = list(meta["calibration_scores"])
-        return det
+        """Read a detector written by :meth:`save` (no pickle: JSON and ``.npz``)."""
+        detector = load_detector(path)
+        if not isinstance(detector, cls):
+            raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
+        return detector
 
     def __repr__(self) -> str:
         return f"PNNDetector(M={self.model_params['ensemble_size']}, threshold={self.threshold}, fitted={self.is_fitted})"

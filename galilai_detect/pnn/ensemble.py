@@ -24,7 +24,7 @@ from typing import Any, BinaryIO
 import torch
 from torch import Tensor
 
-from ._common import (
+from galilai_detect.pnn.training import (
     ACTIVATIONS,
     check_fit_arguments,
     check_hyperparameters,

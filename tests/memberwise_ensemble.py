@@ -7,7 +7,7 @@ training) and to measure what batching saves (``benchmarks/bench_pnn.py``). Use 
 ensemble for real work.
 
 With one seed both trainers draw the same initial weights, bootstrap resamples and minibatch
-orders (from ``_common``), and the loss of member m depends only on member m's parameters, so
+orders (from :mod:`galilai_detect.pnn.training`), and the loss of member m depends only on member m's parameters, so
 each member follows the same optimisation path in both, up to floating-point roundoff.
 """
 
@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ._common import (
+from galilai_detect.pnn.training import (
     ACTIVATIONS,
     check_fit_arguments,
     check_hyperparameters,
@@ -33,7 +33,7 @@ from ._common import (
     resolve_seed,
     soft_bound_logvar,
 )
-from .ensemble import ProbabilisticEnsemble, moment_match
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
 
 __all__ = ["MemberwiseEnsemble"]
 

@@ -1,6 +1,9 @@
-"""Pieces shared by the batched ensemble and its member-by-member reference.
+"""The pieces of training a probabilistic ensemble, apart from the network itself.
 
-Both trainers draw their initial weights, bootstrap resamples and minibatch orders from the same
+Argument checks, input normalisation, weight initialisation, minibatch orders, the Gaussian loss,
+the soft log-variance bounds and the optimiser. Any trainer built from them (the batched
+:class:`~galilai_detect.pnn.ProbabilisticEnsemble`, or the member-by-member reference the tests
+compare it with) draws their initial weights, bootstrap resamples and minibatch orders from the same
 functions in the same order, so with one seed they start from the same weights and see the same
 minibatches: any difference in their results comes from the forward pass alone.
 """

@@ -1,0 +1,18 @@
+"""GalilAI, the paper's method: causal curiosity learns an experiment, belief verification detects.
+
+One module per stage of the data flow:
+
+| module | stage |
+|---|---|
+| `planner` | the cross-entropy method over piecewise-constant action sequences |
+| `distances` | pairwise distances between the envs' observation trajectories |
+| `curiosity` | the curiosity reward of the best bipartition of those trajectories |
+| `belief` | the belief set: the training envs near the test env under the experiment |
+| `verdict` | is the test env alone in its own cluster? |
+| `detector` | `GalilAIDetector`, a thin composition of the above |
+"""
+
+from galilai_detect.galilai.detector import Experiment, FittedGalilAI, GalilAIDetector
+from galilai_detect.galilai.planner import CEMConfig, CEMResult
+
+__all__ = ["GalilAIDetector", "Experiment", "FittedGalilAI", "CEMConfig", "CEMResult"]

@@ -1,0 +1,121 @@
+"""The cross-entropy method over piecewise-constant open-loop action sequences.
+
+Defaults are the paper's protocol: 20 plans per iteration, 20 iterations, the top 10% as elites,
+6 actions each held for ``hold`` frames, a uniform initial distribution over the action bounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm.auto import tqdm
+
+__all__ = ["CEMConfig", "CEMResult", "cem_search", "expand_plan"]
+
+
+@dataclass(frozen=True)
+class CEMConfig:
+    """Parameters of the search.
+
+    Attributes:
+        n_plans: Plans sampled per iteration.
+        n_iterations: Iterations (the paper: 20, a budget of 400 plans).
+        elite_fraction: Share of plans that refit the sampling distribution (at least one).
+        n_actions: Piecewise-constant actions per plan.
+        hold: Frames each action is held (None: the env's default, 10 for MuJoCo envs).
+        widen: How far the uniform box refitted to the elites is widened on each side, as a
+            fraction of the action range (keeps the search from collapsing on two elites).
+    """
+
+    n_plans: int = 20
+    n_iterations: int = 20
+    elite_fraction: float = 0.1
+    n_actions: int = 6
+    hold: int | None = None
+    widen: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("n_plans", "n_iterations", "n_actions"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1")
+        if self.hold is not None and self.hold < 1:
+            raise ValueError("hold must be at least 1 frame")
+        if not 0.0 < self.elite_fraction <= 1.0:
+            raise ValueError("elite_fraction must be in (0, 1]")
+        if self.widen < 0:
+            raise ValueError("widen must be non-negative")
+
+    @property
+    def n_elites(self) -> int:
+        return max(1, int(round(self.elite_fraction * self.n_plans)))
+
+
+@dataclass
+class CEMResult:
+    """Outcome of a search.
+
+    Attributes:
+        best_plan: ``(n_actions, action_dim)``, the best plan evaluated in any iteration.
+        best_reward: Its reward.
+        best_rewards: Best reward of each iteration.
+        mean_rewards: Mean finite reward of each iteration.
+        plans: Every plan evaluated, ``(iterations, n_plans, n_actions, action_dim)``.
+        rewards: Their rewards, ``(iterations, n_plans)``.
+    """
+
+    best_plan: np.ndarray
+    best_reward: float
+    best_rewards: list[float] = field(default_factory=list)
+    mean_rewards: list[float] = field(default_factory=list)
+    plans: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+
+
+def expand_plan(plans: np.ndarray, hold: int) -> np.ndarray:
+    """``(..., n_actions, action_dim)`` piecewise-constant plans to per-frame actions."""
+    return np.repeat(plans, hold, axis=-2)
+
+
+def cem_search(
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    low: np.ndarray,
+    high: np.ndarray,
+    config: CEMConfig,
+    rng: np.random.Generator,
+    progress: bool | str = False,
+) -> CEMResult:
+    """Maximise ``evaluate`` over plans ``(n_plans, n_actions, action_dim) -> (n_plans,)`` rewards.
+
+    The sampling distribution is a uniform box per (action, dimension), refitted after each
+    iteration to the range of the elites, widened by ``config.widen`` of the action range on both
+    sides and clipped to the bounds.
+    """
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    shape = (config.n_actions, low.shape[0])
+    box_low, box_high = np.broadcast_to(low, shape).copy(), np.broadcast_to(high, shape).copy()
+    margin = config.widen * (high - low)
+    all_plans, all_rewards, best_rewards, mean_rewards = [], [], [], []
+    desc = progress if isinstance(progress, str) else "CEM"
+    bar = tqdm(range(config.n_iterations), desc=desc, disable=not progress, leave=False)
+    for _ in bar:
+        plans = rng.uniform(box_low, box_high, size=(config.n_plans, *shape))
+        rewards = np.asarray(evaluate(plans), dtype=np.float64)
+        if rewards.shape != (config.n_plans,):
+            raise ValueError(f"evaluate must return ({config.n_plans},) rewards, got {rewards.shape}")
+        rewards = np.where(np.isnan(rewards), -np.inf, rewards)
+        all_plans.append(plans)
+        all_rewards.append(rewards)
+        finite = rewards[np.isfinite(rewards)]
+        best_rewards.append(float(rewards.max()))
+        mean_rewards.append(float(finite.mean()) if finite.size else float("-inf"))
+        elites = plans[np.argsort(-rewards, kind="stable")[: config.n_elites]]
+        box_low = np.clip(elites.min(axis=0) - margin, low, high)
+        box_high = np.clip(elites.max(axis=0) + margin, low, high)
+        bar.set_postfix(best=f"{max(best_rewards):.3f}")
+    plans_arr, rewards_arr = np.stack(all_plans), np.stack(all_rewards)
+    flat = int(np.argmax(rewards_arr))  # first maximum: deterministic tie-breaking
+    it, p = divmod(flat, config.n_plans)
+    return CEMResult(plans_arr[it, p].copy(), float(rewards_arr[it, p]), best_rewards, mean_rewards,
+                     plans_arr, rewards_arr)
