@@ -1,17 +1,24 @@
 """Detectors by name, so tools (the benchmark, the CLI) can load any detector without code changes.
 
 Names: ``"galilai"``, ``"pnn"``, or ``"package.module:ClassName"`` for a user's own detector (any
-class with ``fit(train_envs, seed=...)`` and ``detect(test_env) -> Detection``).
+class with ``fit(train_envs, seed=None)`` and ``detect(test_env, seed=None) -> Detection``).
+
+Execution settings are constructor arguments that change how a detector runs but not what it
+computes (``n_threads``, ``progress``): :func:`make_detector` passes those a constructor accepts
+and leaves the others out, so a caller such as the benchmark harness can ask every detector for
+one thread and no progress bars without knowing its constructor.
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from galilai_detect.detection import Detector
 
-__all__ = ["DETECTORS", "make_detector", "resolve_detector_class"]
+__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "accepted_settings", "detector_params"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
 DETECTORS: dict[str, str] = {
@@ -20,8 +27,25 @@ DETECTORS: dict[str, str] = {
 }
 
 
+def _accepts(function: Callable[..., Any], name: str) -> bool:
+    """Whether ``function`` takes a keyword argument ``name`` (explicitly or by ``**kwargs``)."""
+    try:
+        parameters = inspect.signature(function).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): assume it does
+        return True
+    return name in parameters or any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+
+
 def resolve_detector_class(name: str) -> type:
-    """The detector class called ``name`` (a built-in name or ``"module:Class"``)."""
+    """The detector class called ``name``.
+
+    Args:
+        name: A built-in name (:data:`DETECTORS`) or ``"package.module:ClassName"``.
+
+    Raises:
+        ValueError: The name is malformed or unknown, its module does not import, or the class
+            lacks ``fit`` or a ``detect`` that takes ``seed``.
+    """
     if not isinstance(name, str) or not name:
         raise ValueError(f"a detector name must be a non-empty string, got {name!r}")
     target = DETECTORS.get(name, name)
@@ -36,10 +60,56 @@ def resolve_detector_class(name: str) -> type:
     if cls is None:
         raise ValueError(f"module {module_name!r} has no attribute {attr!r}")
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "detect", None))):
-        raise ValueError(f"{target} is not a detector: it needs fit(train_envs, seed=...) and detect(test_env)")
+        raise ValueError(f"{target} is not a detector: it needs fit(train_envs, seed=None) and "
+                         "detect(test_env, seed=None)")
+    if not _accepts(cls.detect, "seed"):
+        raise ValueError(f"{target}.detect must take a seed: detect(test_env, seed=None)")
     return cls
 
 
-def make_detector(name: str, **kwargs: Any) -> Detector:
-    """Instantiate the detector called ``name`` with ``kwargs``."""
-    return resolve_detector_class(name)(**kwargs)
+def accepted_settings(cls: type, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``settings`` that ``cls``'s constructor names as parameters.
+
+    A constructor that takes only ``**kwargs`` names none: it is not sent settings it may not know.
+    """
+    try:
+        parameters = inspect.signature(cls).parameters
+    except (TypeError, ValueError):
+        return {}
+    named = {p.name for p in parameters.values() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return {k: v for k, v in settings.items() if k in named}
+
+
+def make_detector(name: str | type, params: Mapping[str, Any] | None = None, /, *,
+                  execution: Mapping[str, Any] | None = None, **kwargs: Any) -> Detector:
+    """Instantiate a detector.
+
+    Args:
+        name: A built-in name, ``"package.module:ClassName"`` (:func:`resolve_detector_class`),
+            or a detector class already resolved.
+        params: Constructor arguments as a mapping (a sweep's plain data).
+        execution: Execution settings (``{"n_threads": 1, "progress": False}``, say), passed
+            only where the constructor names them and ``params``/``kwargs`` leave them out.
+        **kwargs: More constructor arguments (they win over ``params``).
+
+    Example::
+
+        make_detector("galilai", k=4, progress=False)
+        make_detector("pnn", {"search": {"n_plans": 6}}, execution={"n_threads": 1})
+    """
+    cls = resolve_detector_class(name) if isinstance(name, str) else name
+    arguments = {**(params or {}), **kwargs}
+    defaults = accepted_settings(cls, execution or {})
+    return cls(**{**defaults, **arguments})
+
+
+def detector_params(detector: Any, fallback: Mapping[str, Any]) -> Any:
+    """What a detector records as its parameters: its ``get_params()`` if it has one that works,
+    else ``fallback`` (the arguments it was built with)."""
+    get_params = getattr(detector, "get_params", None)
+    if callable(get_params):
+        try:
+            return get_params()
+        except Exception:  # a broken get_params must not cost the row
+            pass
+    return dict(fallback)

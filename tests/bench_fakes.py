@@ -49,10 +49,10 @@ class FakeDetector:
         return {"flag_factor": self.flag_factor, "nominal": self.nominal, "sleep": self.sleep}
 
 
-class NoSeedDetector(FakeDetector):
-    """``detect`` without a seed argument: uses the global numpy generator the harness seeds."""
+class GlobalRNGDetector(FakeDetector):
+    """Ignores ``detect``'s seed and draws from the global numpy generator the harness seeds."""
 
-    def detect(self, test_env):
+    def detect(self, test_env, seed=None):
         off = abs(test_env.unwrapped.causal_factors[self.flag_factor] - self.nominal)
         return Detection(bool(off > 1e-9), float(off + np.random.uniform()))
 

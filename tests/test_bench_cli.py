@@ -92,7 +92,7 @@ def test_run_finds_a_detector_module_in_the_working_directory(tmp_path):
         "from galilai_detect import Detection\n\n"
         "class Always:\n"
         "    def fit(self, train_envs, seed=None):\n        return self\n"
-        "    def detect(self, test_env):\n        return Detection(True, 1.0, {})\n")
+        "    def detect(self, test_env, seed=None):\n        return Detection(True, 1.0, {})\n")
     path = tiny_sweep(name="cwd", seeds=1, detectors=[DetectorSpec("my_detectors:Always")]).save(tmp_path / "cwd.toml")
     script = Path(sys.executable).parent / "galilai"
     done = subprocess.run([str(script), "bench", "run", "cwd.toml", "--out", "out", "--workers", "1", "--no-progress"],

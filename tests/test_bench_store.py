@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sqlite3
 
+import numpy as np
 import pytest
 
 from bench_fakes import FAKE, keyed, tiny_sweep
-from galilai_detect.bench import DetectorSpec, ResultStore, run_sweep
+from galilai_detect.bench import DetectorSpec, ResultRow, ResultStore, RowStatus, run_sweep
 from galilai_detect.bench.runner import DB_NAME
+from galilai_detect.bench.store import RESULT_COLUMNS, SCHEMA_VERSION
+from galilai_detect.jsonable import to_jsonable
 
 
 def _rows(out, sweep):
@@ -92,12 +96,16 @@ def test_store_keeps_ok_rows_and_infinite_scores(tmp_path):
             assert store.write(dict(row, detector=f"x{score}", score=score))
         got = {r["detector"]: r["score"] for r in store.rows()}
         assert got["xinf"] == math.inf and got["x-inf"] == -math.inf and got["xnan"] is None
-        with pytest.raises(sqlite3.IntegrityError):  # an ok row needs a verdict
+        with pytest.raises(ValueError, match="needs a verdict"):
             store.write(dict(row, detector="y", is_ootd=None))
+        with pytest.raises(ValueError, match="no fields"):
+            store.write(dict(row, detector="y", colour="red"))
+        with pytest.raises(sqlite3.IntegrityError):  # the table checks too, whoever writes to it
+            store._conn.execute("UPDATE results SET is_ootd = NULL WHERE detector = 'xinf'")
 
 
 def test_results_do_not_depend_on_the_split(tmp_path):
-    dets = [DetectorSpec(FAKE), DetectorSpec("bench_fakes:NoSeedDetector", label="noseed")]
+    dets = [DetectorSpec(FAKE), DetectorSpec("bench_fakes:GlobalRNGDetector", label="global-rng")]
     sweep = tiny_sweep(detectors=dets, unseen=(0.0, 2.0, 5.0))
     whole = run_sweep(sweep, tmp_path / "a", executor="inline", progress=False)
     single = run_sweep(sweep, tmp_path / "b", executor="inline", cells_per_unit=1, progress=False)
@@ -117,3 +125,64 @@ def test_crashing_worker_costs_one_cell_per_crash(tmp_path):
     assert {r["seen_value"] for r in crashed} == {0.4}
     assert all("exited with code 3" in r["traceback"] for r in crashed)
     assert {r["seen_value"] for r in rows if r["status"] == "ok"} == {1.4}
+
+
+def _ok_row(**change):
+    fields = dict(task_id="t", sweep_id="s", detector="d", detector_config="c", detector_name="n", seed=0,
+                  unseen_value=5.0, seen_value=1.0, in_distribution=False, cell_seed=7, status="ok", is_ootd=True,
+                  score=1.5, wall_time=0.1, params={}, versions={}, started_at="a", finished_at="b")
+    return ResultRow(**{**fields, **change})
+
+
+def test_result_row_is_the_schema(tmp_path):
+    row = _ok_row(info={"belief": np.arange(3), "labels": ("a", "b")})
+    assert row.status is RowStatus.OK and row.status == "ok" and row.key == ("t", "d", "c", 0, 5.0, 1.0)
+    assert RESULT_COLUMNS == tuple(f.name for f in dataclasses.fields(ResultRow))
+    with pytest.raises(ValueError, match="'ok' or 'error'"):
+        _ok_row(status="done")
+    with pytest.raises(ValueError, match="needs a traceback"):
+        _ok_row(status=RowStatus.ERROR)
+    with pytest.raises(ValueError, match="lacks"):
+        ResultRow.from_dict({"task_id": "t"})
+    with ResultStore(tmp_path / DB_NAME) as store:
+        assert store.write(row) and not store.write(row)
+        (back,) = store.rows(status="ok")
+    assert back["info"] == {"belief": [0, 1, 2], "labels": ["a", "b"]}  # JSON: arrays and tuples as lists
+    assert ResultRow.from_dict(back) == dataclasses.replace(row, info=back["info"])
+
+
+def test_older_stores_read_but_not_extended_newer_refused(tmp_path):
+    sweep = tiny_sweep(seeds=1)
+    run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    db = tmp_path / DB_NAME
+    conn = sqlite3.connect(db)
+    with conn:
+        conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION - 1),))
+    conn.close()
+    with ResultStore(db) as store:
+        assert len(store.rows(sweep)) == 4  # report still reads it
+        with pytest.raises(ValueError, match="cannot be resumed or extended"):
+            store.write(_ok_row())
+    with pytest.raises(ValueError, match="cannot be resumed"):
+        run_sweep(sweep.select(n_seeds=2), tmp_path, executor="inline", progress=False)
+    conn = sqlite3.connect(db)
+    with conn:
+        conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION + 1),))
+    conn.close()
+    with pytest.raises(ValueError, match="reads up to"):
+        ResultStore(db)
+
+
+def test_to_jsonable_makes_plain_data():
+    @dataclasses.dataclass
+    class Config:
+        sizes: tuple = (1, 2)
+
+    value = {1: RowStatus.OK, "x": np.float64(0.5), "a": np.arange(2), "c": Config(), "s": {"b", "a"},
+             "inf": math.inf}
+    plain = to_jsonable(value)
+    assert plain == {"1": "ok", "x": 0.5, "a": [0, 1], "c": {"sizes": [1, 2]}, "s": ["a", "b"], "inf": math.inf}
+    assert type(plain["1"]) is str and type(plain["x"]) is float
+    with pytest.raises(ValueError, match="plain data"):
+        to_jsonable({"f": object()})
+    assert to_jsonable({"f": len}, default=repr) == {"f": "<built-in function len>"}

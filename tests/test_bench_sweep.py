@@ -12,8 +12,12 @@ from bench_fakes import tiny_sweep
 from galilai_detect.bench.sweep import (
     DetectorSpec, Sweep, canonical_json, check_against_env, env_factor_specs, load_sweep, resolve_sweep, shipped_sweeps,
 )
-from galilai_detect.bench.work import cell_seed, detector_kwargs
-from galilai_detect.planner import CEMConfig
+from galilai_detect.bench.work import EXECUTION_DEFAULTS, cell_seed, globals_seed, train_env_seed
+from galilai_detect.registry import make_detector
+from galilai_detect.seeding import Stream, derive_seed, float_key
+
+#: cell_seed(0, 0.0, 0.4), train_env_seed(0, 0), globals_seed(0).
+PINNED_SEEDS = (1266533925, 2377455350, 2078861726)
 
 
 def _sweep(**kw):
@@ -134,17 +138,29 @@ def test_shipped_sweeps_load_and_validate():
     assert checked >= 18
 
 
-def test_quick_galilai_params_build_a_cem_config():
-    from galilai_detect.galilai import GalilAIDetector
+def test_toml_is_plain_and_refuses_null(tmp_path):
+    sweep = _sweep(seeds=[2, 5])
+    text = sweep.to_toml()
+    assert "seeds = [\n    2,\n    5,\n]" in text and "[env_kwargs]" in text
+    assert "[env_kwargs]" not in _sweep(env_kwargs={}).to_toml()  # the default is left out
+    with pytest.raises(ValueError, match="TOML has no null"):
+        _sweep(detectors=[DetectorSpec("galilai", {"epsilon": None})]).to_toml()
 
+
+def test_quick_galilai_params_are_plain_data_with_execution_defaults():
     spec = shipped_sweeps()["hopper-gravity_x-mass-quick"].detector("galilai")
-    kwargs = detector_kwargs(GalilAIDetector, spec.params)
-    assert kwargs["search"] == CEMConfig(n_plans=8, n_iterations=3)
-    assert kwargs["n_threads"] == 1 and kwargs["progress"] is False  # execution defaults filled in
-    assert detector_kwargs(GalilAIDetector, {"n_threads": 2})["n_threads"] == 2  # never overridden
+    assert spec.params["search"] == {"n_plans": 8, "n_iterations": 3}
+    detector = make_detector("pnn", spec.params, execution=EXECUTION_DEFAULTS)
+    assert detector.n_threads == 1 and detector.progress is False  # execution defaults filled in
+    assert make_detector("pnn", {"n_threads": 2}, execution=EXECUTION_DEFAULTS).n_threads == 2  # never overridden
 
 
-def test_cell_seeds_depend_on_seed_and_cell_only():
-    assert cell_seed(0, 0.0, 0.4) == cell_seed(0, 0.0, 0.4)
+def test_seeds_follow_the_seeding_scheme():
+    assert cell_seed(0, 0.0, 0.4) == cell_seed(0, -0.0, 0.4) == derive_seed(0, Stream.CELL, *float_key(0.0),
+                                                                          *float_key(0.4))
     assert len({cell_seed(s, u, v) for s in range(3) for u in (0.0, 5.0) for v in (0.4, 1.4)}) == 12
     assert 0 <= cell_seed(9, -19.6, 2.0) < 2**32
+    assert train_env_seed(3, 1) == derive_seed(3, Stream.TRAIN_ENV, 1)
+    assert globals_seed(3) == derive_seed(3, Stream.GLOBALS)
+    # pinned: a change would silently make every stored row irreproducible
+    assert (cell_seed(0, 0.0, 0.4), train_env_seed(0, 0), globals_seed(0)) == PINNED_SEEDS

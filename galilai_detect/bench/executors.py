@@ -25,10 +25,12 @@ import multiprocessing.connection
 import os
 import signal
 import traceback
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
+from galilai_detect.bench.row import ResultRow
 from galilai_detect.bench.work import WorkUnit, run_unit
 
 __all__ = ["Executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor",
@@ -41,19 +43,25 @@ _THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
                "NUMEXPR_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class CellResult:
+    """A cell of unit ``unit_id`` is finished: its row."""
+
     unit_id: int
-    row: dict[str, Any]
+    row: ResultRow
 
 
-@dataclass
+@dataclass(frozen=True)
 class UnitDone:
+    """Unit ``unit_id`` finished all its cells."""
+
     unit_id: int
 
 
-@dataclass
+@dataclass(frozen=True)
 class UnitFailed:
+    """Unit ``unit_id`` ended before its last cell: its process died, or it failed outside a cell."""
+
     unit_id: int
     reason: str
 
@@ -61,20 +69,24 @@ class UnitFailed:
 Event = CellResult | UnitDone | UnitFailed
 
 
-class Executor:
-    """The executor interface."""
+class Executor(ABC):
+    """Where work units run. A context manager: leaving it closes the executor, cancelling work
+    in flight when an exception is leaving."""
 
-    name = "executor"
-    workers = 1
+    #: Short name (``"local"``, ``"ray"``, ``"inline"``).
+    name: ClassVar[str]
+    #: How many units run at once.
+    workers: int = 1
 
+    @abstractmethod
     def submit(self, unit: WorkUnit) -> None:
-        raise NotImplementedError
+        """Queue ``unit``; it runs when a worker is free."""
 
+    @abstractmethod
     def poll(self, timeout: float) -> list[Event]:
         """Events that happened, waiting up to ``timeout`` seconds for the first."""
-        raise NotImplementedError
 
-    def close(self, cancel: bool = False) -> None:
+    def close(self, cancel: bool = False) -> None:  # noqa: B027  (a no-op for executors that hold nothing)
         """Stop; ``cancel`` abandons work in flight instead of letting workers finish cleanly."""
 
     def __enter__(self) -> "Executor":
@@ -92,7 +104,7 @@ class InlineExecutor(Executor):
 
     def __init__(self) -> None:
         self._backlog: collections.deque[WorkUnit] = collections.deque()
-        self._current: tuple[int, Iterator[dict[str, Any]]] | None = None
+        self._current: tuple[int, Iterator[ResultRow]] | None = None
 
     def submit(self, unit: WorkUnit) -> None:
         self._backlog.append(unit)
@@ -112,6 +124,13 @@ class InlineExecutor(Executor):
         except Exception:
             self._current = None
             return [UnitFailed(unit_id, traceback.format_exc())]
+
+    def close(self, cancel: bool = False) -> None:
+        """Drop the queued units; close the one in progress (its training envs with it)."""
+        self._backlog.clear()
+        if self._current is not None:
+            self._current[1].close()
+            self._current = None
 
 
 # -- local process pool ----------------------------------------------------------------------------
@@ -222,10 +241,6 @@ class LocalExecutor(Executor):
         child.close()  # only the worker holds its end: its death is then an EOF here
         return _Worker(process, parent)
 
-    @property
-    def pids(self) -> list[int]:
-        return [w.process.pid for w in self._pool]
-
     def submit(self, unit: WorkUnit) -> None:
         self._backlog.append(unit)
         self._dispatch()
@@ -314,7 +329,7 @@ class LocalExecutor(Executor):
 
 
 # -- Ray -------------------------------------------------------------------------------------------
-def _ray_unit(unit: WorkUnit) -> Iterator[dict[str, Any]]:
+def _ray_unit(unit: WorkUnit) -> Iterator[ResultRow]:
     yield from run_unit(unit)
 
 

@@ -13,6 +13,7 @@ and the unit's remaining cells are resubmitted as a new unit.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -20,14 +21,15 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from tqdm.auto import tqdm
 
 from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, make_executor
-from galilai_detect.bench.store import ResultStore, utc_now
-from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env, is_nominal
-from galilai_detect.bench.work import EXECUTION_DEFAULTS, WorkUnit, cell_seed, package_versions
+from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
+from galilai_detect.bench.store import ResultStore
+from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
+from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
+from galilai_detect.registry import resolve_detector_class
 
 __all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME"]
 
@@ -64,8 +66,6 @@ def gym_error() -> type[Exception]:
 
 
 def _available(sweep: Sweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
-    from galilai_detect.registry import resolve_detector_class
-
     specs = list(sweep.select(chosen).detectors) if chosen else list(sweep.detectors)
     usable, skipped = [], {}
     for spec in specs:
@@ -111,18 +111,11 @@ def plan_units(sweep: Sweep, store: ResultStore, detectors: Sequence[DetectorSpe
     return units
 
 
-def _lost_cell_row(unit: WorkUnit, cell: tuple[float, float], reason: str, elapsed: float,
-                   started: str) -> dict[str, Any]:
-    unseen, seen = cell
-    return {
-        "task_id": unit.task_id, "sweep_id": unit.sweep_id, "detector": unit.detector.key,
-        "detector_config": unit.detector.config_id(), "detector_name": unit.detector.name, "seed": unit.seed,
-        "unseen_value": unseen, "seen_value": seen, "in_distribution": is_nominal(unseen, unit.nominal),
-        "cell_seed": cell_seed(unit.seed, unseen, seen), "status": "error", "is_ootd": None, "score": None,
-        "fit_time": None, "detect_time": None, "wall_time": elapsed, "params": dict(unit.detector.params),
-        "versions": package_versions(), "info": None, "error": reason.strip().splitlines()[-1],
-        "traceback": reason, "worker": None, "started_at": started, "finished_at": utc_now(),
-    }
+def _lost_cell_row(unit: WorkUnit, cell: Cell, reason: str, elapsed: float, started: str) -> ResultRow:
+    """The row of a cell whose worker died while computing it (or whose unit failed outside a cell)."""
+    return unit.cell_row(cell, status=RowStatus.ERROR, wall_time=elapsed, params=dict(unit.detector.params),
+                         versions=package_versions(), error=reason.strip().splitlines()[-1], traceback=reason,
+                         started_at=started, finished_at=utc_now())
 
 
 def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None = None,
@@ -155,38 +148,28 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
         warnings.warn(f"skipping detector {label!r}: {why}", stacklevel=2)
     if not specs:
         raise ValueError(f"none of the sweep's detectors can be imported: {skipped}")
-    ray_pool = None
-    if executor == "ray" and workers is None:
-        # the cluster's CPUs, not this driver's, decide how finely the work is split
-        executor = ray_pool = make_executor("ray", None, address)
-    try:
-        if isinstance(executor, Executor):
-            n_workers = executor.workers
+    with contextlib.ExitStack() as owned:  # the executors made here, closed (cancelled on error) on leaving
+        pool = executor if isinstance(executor, Executor) else None
+        if executor == "ray" and workers is None:
+            # the cluster's CPUs, not this driver's, decide how finely the work is split
+            pool = owned.enter_context(make_executor("ray", None, address))
+        if pool is not None:
+            n_workers = pool.workers
         else:
             n_workers = 1 if executor == "inline" else max(1, workers or os.cpu_count() or 1)
-        with ResultStore(out / DB_NAME) as store:
-            sweep_id = store.register_sweep(sweep)
-            summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
-            units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
-            summary.planned = sum(len(u.cells) for u in units)
-            summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
-            summary.units = len(units)
-            if units:
-                own = isinstance(executor, str) or executor is ray_pool  # cancelled here on error
+        store = owned.enter_context(ResultStore(out / DB_NAME))
+        sweep_id = store.register_sweep(sweep)
+        summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
+        units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
+        summary.planned = sum(len(u.cells) for u in units)
+        summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
+        summary.units = len(units)
+        if units:
+            if pool is None:
                 # no more local workers than units (each would only pay its start-up)
                 n = min(n_workers, len(units)) if executor == "local" else workers
-                pool = make_executor(executor, n, address) if isinstance(executor, str) else executor
-                try:
-                    _drive(pool, units, store, summary, progress)
-                except BaseException:
-                    if own:
-                        pool.close(cancel=True)
-                    raise
-                if own:
-                    pool.close()
-    finally:
-        if ray_pool is not None:
-            ray_pool.close()
+                pool = owned.enter_context(make_executor(executor, n, address))
+            _drive(pool, units, store, summary, progress)
     summary.seconds = time.perf_counter() - t0
     return summary
 
@@ -207,12 +190,12 @@ def _drive(pool: Executor, units: list[WorkUnit], store: ResultStore, summary: R
                 uid = event.unit_id
                 if isinstance(event, CellResult):
                     row = event.row
-                    cell = (row["unseen_value"], row["seen_value"])
+                    cell = (row.unseen_value, row.seen_value)
                     if uid in remaining and cell in remaining[uid]:
                         remaining[uid].remove(cell)
                         store.write(row)
-                        summary.ok += row["status"] == "ok"
-                        summary.errors += row["status"] == "error"
+                        summary.ok += row.status is RowStatus.OK
+                        summary.errors += row.status is RowStatus.ERROR
                         bar.update(1)
                         bar.set_postfix(errors=summary.errors, refresh=False)
                     last[uid] = (time.perf_counter(), utc_now())

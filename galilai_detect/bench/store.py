@@ -12,34 +12,110 @@ detectors or more seeds. Resume semantics: a rerun skips rows whose status is ``
 status is ``error`` are computed again (and replaced, ``attempts`` counting the tries) unless
 the run is asked to keep them.
 
-Columns of ``results``: ``task_id``, ``sweep_id`` (the full identity of the sweep whose run wrote
-the row), ``detector`` (label), ``detector_config``, ``detector_name``, ``seed``, ``unseen_value``,
-``seen_value``, ``in_distribution``, ``cell_seed``, ``status`` (``ok``/``error``), ``is_ootd``,
-``score`` (``inf`` allowed; a NaN score is stored as NULL), ``fit_time`` (the fit this cell's
-detector came from, shared by the cells of a work unit), ``detect_time``, ``wall_time`` (the cell:
-env construction and detection), ``params`` (JSON: the detector's ``get_params()`` or its
-arguments), ``versions`` (JSON: package versions in the worker), ``info`` (JSON: the detection's
-diagnostics), ``error``, ``traceback``, ``worker`` (host:pid), ``attempts``, ``started_at``,
-``finished_at`` (UTC, ISO 8601).
+The ``results`` table is derived from :class:`~galilai_detect.bench.row.ResultRow`: one column
+per field, in field order (plus the row number ``id``). Text, integer and float fields are
+columns of those types, booleans 0/1 integers, the other fields (``params``, ``versions``,
+``info``) JSON text. A field that may be ``None`` is a nullable column; a NaN in a nullable
+float column (a score) is stored as NULL.
+
+Versions: a store records its :data:`SCHEMA_VERSION`. Version 2 rows were computed under the
+``SeedSequence`` seeding (:mod:`galilai_detect.seeding`); a version 1 store, whose rows came from
+the earlier SHA-256 seeds, can be read (``galilai bench report``) but not resumed or extended.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import math
 import sqlite3
-from collections.abc import Iterable, Mapping
-from datetime import datetime, timezone
+import typing
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from galilai_detect.bench.row import KEY_FIELDS, ResultRow, RowStatus, utc_now
 from galilai_detect.bench.sweep import Sweep, canonical_json
+from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "utc_now"]
 
-SCHEMA_VERSION = 1
+#: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning).
+SCHEMA_VERSION = 2
 
-_SCHEMA = """
+#: The columns a result row carries, in table order (``id`` excluded): the ResultRow fields.
+RESULT_COLUMNS = tuple(f.name for f in dataclasses.fields(ResultRow))
+
+
+#: Column types by a field's type; ``object`` stands for every other type, stored as JSON text.
+_SQL_TYPES: dict[type, str] = {str: "TEXT", int: "INTEGER", float: "REAL", bool: "INTEGER", RowStatus: "TEXT",
+                               object: "TEXT"}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Column:
+    """How one ResultRow field is stored."""
+
+    name: str
+    kind: type  # a key of _SQL_TYPES
+    nullable: bool
+    default: Any
+
+    def ddl(self) -> str:
+        parts = [self.name, _SQL_TYPES[self.kind]]
+        if not self.nullable:
+            parts.append("NOT NULL")
+        if self.default is not dataclasses.MISSING and self.default is not None:
+            parts.append(f"DEFAULT {self.default!r}")
+        if self.kind is bool:
+            parts.append(f"CHECK ({self.name} IN (0, 1))")
+        if self.kind is RowStatus:
+            parts.append(f"CHECK ({self.name} IN ({', '.join(repr(s.value) for s in RowStatus)}))")
+        return " ".join(parts)
+
+    def to_sql(self, value: Any) -> Any:
+        if value is None:
+            return None
+        if self.kind is RowStatus:
+            return RowStatus(value).value
+        if self.kind is bool:
+            return int(bool(value))
+        if self.kind in (int, str):
+            return self.kind(value)
+        if self.kind is float:
+            value = float(value)
+            return None if self.nullable and math.isnan(value) else value
+        if self.kind is object:
+            return json.dumps(to_jsonable(value, default=repr), sort_keys=True)
+        return value
+
+    def from_sql(self, value: Any) -> Any:
+        if value is None:
+            return None
+        if self.kind is bool:
+            return bool(value)
+        if self.kind is object:
+            return json.loads(value)
+        return value
+
+
+def _columns() -> tuple[_Column, ...]:
+    hints = typing.get_type_hints(ResultRow)
+    out = []
+    for f in dataclasses.fields(ResultRow):
+        args = typing.get_args(hints[f.name])
+        nullable = type(None) in args
+        base = next((a for a in args if a is not type(None)), hints[f.name]) if nullable else hints[f.name]
+        kind = base if base in _SQL_TYPES else object
+        out.append(_Column(f.name, kind, nullable, f.default))
+    return tuple(out)
+
+
+_COLUMNS = _columns()
+_COLUMNS_DDL = ",\n    ".join(c.ddl() for c in _COLUMNS)
+
+_SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (
     key TEXT PRIMARY KEY,
     value TEXT NOT NULL
@@ -53,50 +129,21 @@ CREATE TABLE IF NOT EXISTS sweeps (
 );
 CREATE TABLE IF NOT EXISTS results (
     id INTEGER PRIMARY KEY,
-    task_id TEXT NOT NULL,
-    sweep_id TEXT NOT NULL,
-    detector TEXT NOT NULL,
-    detector_config TEXT NOT NULL,
-    detector_name TEXT NOT NULL,
-    seed INTEGER NOT NULL,
-    unseen_value REAL NOT NULL,
-    seen_value REAL NOT NULL,
-    in_distribution INTEGER NOT NULL,
-    cell_seed INTEGER NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('ok', 'error')),
-    is_ootd INTEGER CHECK (is_ootd IN (0, 1)),
-    score REAL,
-    fit_time REAL,
-    detect_time REAL,
-    wall_time REAL NOT NULL,
-    params TEXT NOT NULL,
-    versions TEXT NOT NULL,
-    info TEXT,
-    error TEXT,
-    traceback TEXT,
-    worker TEXT,
-    attempts INTEGER NOT NULL DEFAULT 1,
-    started_at TEXT NOT NULL,
-    finished_at TEXT NOT NULL,
-    CHECK (status = 'error' OR is_ootd IS NOT NULL),
-    CHECK (status = 'ok' OR traceback IS NOT NULL),
-    UNIQUE (task_id, detector, detector_config, seed, unseen_value, seen_value)
+    {_COLUMNS_DDL},
+    CHECK (status = '{RowStatus.ERROR.value}' OR is_ootd IS NOT NULL),
+    CHECK (status = '{RowStatus.OK.value}' OR traceback IS NOT NULL),
+    UNIQUE ({', '.join(KEY_FIELDS)})
 );
+INSERT OR IGNORE INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');
 """
 
-#: The columns a result row carries, in table order (``id`` excluded).
-RESULT_COLUMNS = (
-    "task_id", "sweep_id", "detector", "detector_config", "detector_name", "seed", "unseen_value",
-    "seen_value", "in_distribution", "cell_seed", "status", "is_ootd", "score", "fit_time", "detect_time",
-    "wall_time", "params", "versions", "info", "error", "traceback", "worker", "attempts", "started_at",
-    "finished_at",
+# A new row is inserted; an error row with the same key is replaced and its attempts counted.
+_UPSERT = (
+    f"INSERT INTO results ({', '.join(RESULT_COLUMNS)}) VALUES ({', '.join('?' for _ in RESULT_COLUMNS)}) "
+    f"ON CONFLICT ({', '.join(KEY_FIELDS)}) DO UPDATE SET "
+    + ", ".join(f"{c} = excluded.{c}" for c in RESULT_COLUMNS if c not in KEY_FIELDS and c != "attempts")
+    + f", attempts = results.attempts + 1 WHERE results.status = '{RowStatus.ERROR.value}'"
 )
-_KEY = ("task_id", "detector", "detector_config", "seed", "unseen_value", "seen_value")
-_JSON_COLUMNS = ("params", "versions", "info")
-
-
-def utc_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
 class ResultStore:
@@ -104,6 +151,9 @@ class ResultStore:
 
     Args:
         path: The SQLite file.
+
+    Raises:
+        ValueError: The file was written by a newer galilai (a higher schema version).
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -116,12 +166,15 @@ class ResultStore:
         if mode.lower() != "wal":
             raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
         self._conn.execute("PRAGMA synchronous=FULL")
-        self._conn.executescript(_SCHEMA)
+        # One transaction: a new file gets its tables and its version together (an old one neither)
+        self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
         row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
-        if row is None:
-            self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-        elif int(row[0]) > SCHEMA_VERSION:
-            raise RuntimeError(f"{self.path} has schema version {row[0]}; this galilai reads up to {SCHEMA_VERSION}")
+        #: The schema version of the file (lower than :data:`SCHEMA_VERSION`: read-only).
+        self.schema_version = int(row[0])
+        if self.schema_version > SCHEMA_VERSION:
+            self._conn.close()
+            raise ValueError(f"{self.path} has schema version {self.schema_version}; "
+                             f"this galilai reads up to {SCHEMA_VERSION}")
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:
@@ -136,6 +189,7 @@ class ResultStore:
     # -- sweeps ----------------------------------------------------------------------------------
     def register_sweep(self, sweep: Sweep) -> str:
         """Remember ``sweep`` (idempotent); return its identity."""
+        self._check_writable()
         sweep_id = sweep.identity()
         with self._transaction():
             self._conn.execute(
@@ -150,110 +204,78 @@ class ResultStore:
         return [Sweep.from_dict(json.loads(r["spec"])) for r in rows]
 
     # -- rows ------------------------------------------------------------------------------------
-    def write(self, row: Mapping[str, Any]) -> bool:
+    def write(self, row: ResultRow | Mapping[str, Any]) -> bool:
         """Commit one finished row in its own transaction.
 
         A new row is inserted; an ``error`` row with the same key is replaced (``attempts``
         incremented); an ``ok`` row is never overwritten. Returns whether the row was written.
+
+        Args:
+            row: The row, or a dict of its fields (:meth:`ResultRow.from_dict`).
+
+        Raises:
+            ValueError: A dict that is not a valid row, or a store of an older schema version.
         """
-        values = dict(row)
-        missing = set(RESULT_COLUMNS) - set(values) - {"attempts"}
-        if missing:
-            raise ValueError(f"result row lacks {sorted(missing)}")
-        values.setdefault("attempts", 1)
-        for col in _JSON_COLUMNS:
-            if values[col] is not None and not isinstance(values[col], str):
-                values[col] = to_json(values[col])
-        if values["score"] is not None and math.isnan(values["score"]):
-            values["score"] = None
-        if values["is_ootd"] is not None:
-            values["is_ootd"] = int(bool(values["is_ootd"]))
-        values["in_distribution"] = int(bool(values["in_distribution"]))
-        cols = ", ".join(RESULT_COLUMNS)
-        marks = ", ".join("?" for _ in RESULT_COLUMNS)
-        updates = ", ".join(f"{c} = excluded.{c}" for c in RESULT_COLUMNS if c not in _KEY and c != "attempts")
-        sql = (f"INSERT INTO results ({cols}) VALUES ({marks}) ON CONFLICT ({', '.join(_KEY)}) DO UPDATE SET "
-               f"{updates}, attempts = results.attempts + 1 WHERE results.status = 'error'")
+        self._check_writable()
+        if not isinstance(row, ResultRow):
+            row = ResultRow.from_dict(row)
+        values = [c.to_sql(getattr(row, c.name)) for c in _COLUMNS]
         with self._transaction():
-            cur = self._conn.execute(sql, [values[c] for c in RESULT_COLUMNS])
+            cur = self._conn.execute(_UPSERT, values)
         return cur.rowcount > 0
 
     def done_keys(self, sweep: Sweep, include_errors: bool = False) -> set[tuple[str, int, float, float]]:
         """``(detector label, seed, unseen value, seen value)`` of the sweep's rows that a run skips:
         those with status ``ok`` (and ``error`` ones too if ``include_errors``)."""
-        statuses = ("ok", "error") if include_errors else ("ok",)
-        out = set()
-        for row in self._rows_of(sweep, statuses):
-            out.add((row["detector"], row["seed"], row["unseen_value"], row["seen_value"]))
-        return out
+        statuses = (RowStatus.OK, RowStatus.ERROR) if include_errors else (RowStatus.OK,)
+        return {(r["detector"], r["seed"], r["unseen_value"], r["seen_value"]) for r in self._rows_of(sweep, statuses)}
 
-    def rows(self, sweep: Sweep | None = None, status: str | None = None) -> list[dict[str, Any]]:
-        """Rows as dicts with the JSON columns decoded; those of ``sweep`` (its task, its
-        detectors' labels and configurations, its seeds) if given."""
+    def rows(self, sweep: Sweep | None = None, status: RowStatus | str | None = None) -> list[dict[str, Any]]:
+        """Rows as dicts: ``id`` and every :class:`ResultRow` field, JSON decoded, ``status`` a
+        string; those of ``sweep`` (its task, its detectors' labels and configurations, its
+        seeds) if given, and of one ``status`` if given."""
+        statuses = (RowStatus(status),) if status else tuple(RowStatus)
         if sweep is None:
-            query, args = "SELECT * FROM results", []
-            if status:
-                query, args = query + " WHERE status = ?", [status]
-            raw = self._conn.execute(query + " ORDER BY id", args).fetchall()
+            marks = ", ".join("?" for _ in statuses)
+            raw = self._conn.execute(f"SELECT * FROM results WHERE status IN ({marks}) ORDER BY id",
+                                     [s.value for s in statuses]).fetchall()
         else:
-            raw = self._rows_of(sweep, (status,) if status else ("ok", "error"))
+            raw = self._rows_of(sweep, statuses)
         return [_decode(r) for r in raw]
 
     def count(self) -> int:
+        """How many rows the store holds."""
         return int(self._conn.execute("SELECT COUNT(*) FROM results").fetchone()[0])
 
-    def _rows_of(self, sweep: Sweep, statuses: Iterable[str]) -> list[sqlite3.Row]:
+    def _rows_of(self, sweep: Sweep, statuses: Iterable[RowStatus]) -> list[sqlite3.Row]:
         statuses = tuple(statuses)
         pairs = [(d.key, d.config_id()) for d in sweep.detectors]
         raw = self._conn.execute(
             f"SELECT * FROM results WHERE task_id = ? AND status IN ({', '.join('?' for _ in statuses)}) ORDER BY id",
-            (sweep.task_identity(), *statuses),
+            (sweep.task_identity(), *(s.value for s in statuses)),
         ).fetchall()
         seeds = set(sweep.seeds)
         return [r for r in raw if (r["detector"], r["detector_config"]) in pairs and r["seed"] in seeds]
 
-    def _transaction(self) -> "_Transaction":
-        return _Transaction(self._conn)
+    def _check_writable(self) -> None:
+        if self.schema_version < SCHEMA_VERSION:
+            raise ValueError(
+                f"{self.path} is a version {self.schema_version} results store, written by an earlier galilai "
+                f"whose seeds differ from this version's: its rows cannot be resumed or extended. Run into a new "
+                "directory (`galilai bench report` still reads this one)")
 
-
-class _Transaction:
-    def __init__(self, conn: sqlite3.Connection) -> None:
-        self.conn = conn
-
-    def __enter__(self) -> None:
-        self.conn.execute("BEGIN IMMEDIATE")
-
-    def __exit__(self, exc_type: object, *_: object) -> None:
-        self.conn.execute("ROLLBACK" if exc_type else "COMMIT")
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[None]:
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+        self._conn.execute("COMMIT")
 
 
 def _decode(row: sqlite3.Row) -> dict[str, Any]:
-    out = dict(row)
-    for col in _JSON_COLUMNS:
-        if out.get(col) is not None:
-            out[col] = json.loads(out[col])
-    if out.get("is_ootd") is not None:
-        out["is_ootd"] = bool(out["is_ootd"])
-    out["in_distribution"] = bool(out["in_distribution"])
+    out = {"id": row["id"]}
+    out.update((c.name, c.from_sql(row[c.name])) for c in _COLUMNS)
     return out
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, set)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist") and callable(value.tolist):  # numpy arrays and scalars
-        return _jsonable(value.tolist())
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    import dataclasses
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return _jsonable(dataclasses.asdict(value))
-    return repr(value)
-
-
-def to_json(value: Any) -> str:
-    """JSON text of ``value``; numpy data become lists, anything else unknown its ``repr``.
-    Infinite and NaN floats are written as ``Infinity``/``NaN`` (Python's JSON reads them back)."""
-    return json.dumps(_jsonable(value), sort_keys=True)

@@ -42,11 +42,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 try:
     import tomllib
 except ImportError:  # Python 3.10: the same parser, from PyPI
     import tomli as tomllib
 
+from galilai_detect.jsonable import to_jsonable
 from galilai_envs.factors import env_factor_specs
 
 __all__ = ["DetectorSpec", "Sweep", "load_sweep", "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal",
@@ -55,22 +58,13 @@ __all__ = ["DetectorSpec", "Sweep", "load_sweep", "shipped_sweeps", "resolve_swe
 _SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors"}
 
 
-def _plain(value: Any) -> Any:
-    """``value`` as plain JSON-able data (dataclasses become dicts, tuples lists)."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return value.item()
-    return value
-
-
 def canonical_json(value: Any) -> str:
-    """Sorted, compact JSON: the same content always gives the same text."""
-    return json.dumps(_plain(value), sort_keys=True, separators=(",", ":"), allow_nan=True)
+    """Sorted, compact JSON: the same content always gives the same text.
+
+    Raises:
+        ValueError: ``value`` holds something without a plain form (:func:`~galilai_detect.jsonable.to_jsonable`).
+    """
+    return json.dumps(to_jsonable(value), sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
 def is_nominal(value: float, nominal: float) -> bool:
@@ -99,8 +93,9 @@ class DetectorSpec:
 
     Attributes:
         name: Registry name (``"galilai"``, ``"pnn"``) or ``"package.module:Class"``.
-        params: Constructor keyword arguments. A dict given for an argument annotated with a
-            dataclass (``GalilAIDetector(search=CEMConfig(...))``) is turned into that dataclass.
+        params: Constructor keyword arguments, plain data (numbers, strings, lists, tables; a
+            dataclass given here is stored as the table of its fields). The built-in detectors
+            take their search settings as tables: ``{"search": {"n_plans": 8}}``.
         label: How results and plots name it (default: ``name``); unique within a sweep.
     """
 
@@ -113,7 +108,10 @@ class DetectorSpec:
             raise ValueError(f"a detector needs a non-empty name, got {self.name!r}")
         if not isinstance(self.params, Mapping):
             raise ValueError(f"detector {self.name!r}: params must be a table/dict, got {self.params!r}")
-        object.__setattr__(self, "params", _plain(self.params))
+        try:
+            object.__setattr__(self, "params", to_jsonable(self.params))
+        except ValueError as e:
+            raise ValueError(f"detector {self.name!r}: params must be plain data: {e}") from None
         if self.label is not None and (not isinstance(self.label, str) or not self.label):
             raise ValueError(f"detector {self.name!r}: label must be a non-empty string")
 
@@ -127,7 +125,7 @@ class DetectorSpec:
         return hashlib.sha256(canonical_json({"name": self.name, "params": self.params}).encode()).hexdigest()
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"name": self.name, "params": _plain(self.params)}
+        out: dict[str, Any] = {"name": self.name, "params": to_jsonable(self.params)}
         if self.label is not None:
             out["label"] = self.label
         return out
@@ -209,7 +207,7 @@ class Sweep:
         set_("seeds", seeds)
         if not isinstance(self.env_kwargs, Mapping):
             raise ValueError(f"sweep {self.name!r}: env_kwargs must be a table/dict")
-        set_("env_kwargs", _plain(self.env_kwargs))
+        set_("env_kwargs", to_jsonable(self.env_kwargs))
         if any(k in self.env_kwargs for k in ("do", "randomize")):
             raise ValueError(f"sweep {self.name!r}: env_kwargs may not set 'do' or 'randomize'; the sweep sets the factors")
 
@@ -307,23 +305,21 @@ class Sweep:
             raise ValueError(f"sweep {data.get('name', '?')!r}: missing key {e.args[0]!r}") from None
 
     def to_toml(self) -> str:
-        """TOML text that :func:`load_sweep` reads back to an equal sweep."""
+        """TOML text that :func:`load_sweep` reads back to an equal sweep.
+
+        Raises:
+            ValueError: A value TOML cannot hold (``None``: leave the parameter out instead).
+        """
         d = self.to_dict()
-        lines = [f"name = {_toml_value(d['name'])}"]
-        if "description" in d:
-            lines.append(f"description = {_toml_value(d['description'])}")
-        seeds = len(self.seeds) if self.seeds == tuple(range(len(self.seeds))) else d["seeds"]
-        lines += [f"env = {_toml_value(d['env'])}", f"seeds = {_toml_value(seeds)}",
-                  f"env_kwargs = {_toml_value(d['env_kwargs'])}", ""]
-        for table in ("seen", "unseen"):
-            lines.append(f"[{table}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in d[table].items()]
-            lines.append("")
-        for det in d["detectors"]:
-            lines.append("[[detectors]]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in det.items()]
-            lines.append("")
-        return "\n".join(lines)
+        if self.seeds == tuple(range(len(self.seeds))):
+            d["seeds"] = len(self.seeds)  # the short form of seeds 0 ... N-1
+        if not d["env_kwargs"]:
+            del d["env_kwargs"]  # an empty table: the default
+        try:
+            return tomli_w.dumps(d)
+        except TypeError as e:
+            raise ValueError(f"sweep {self.name!r} cannot be written as TOML ({e}); TOML has no null: leave a "
+                             "parameter out to get its default, or save as YAML") from None
 
     def save(self, path: str | Path) -> Path:
         """Write the sweep as TOML (``.toml``) or YAML (``.yaml``/``.yml``, needs PyYAML)."""
@@ -334,32 +330,6 @@ class Sweep:
         else:
             path.write_text(self.to_toml())
         return path
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    if v is None:
-        raise ValueError("TOML has no null: leave the parameter out to get its default, or save as YAML")
-    raise ValueError(f"cannot write {type(v).__name__} {v!r} to TOML")
-
-
-def _toml_key(k: str) -> str:
-    return k if k and all(c.isalnum() or c in "_-" for c in k) else json.dumps(k)
 
 
 def _yaml() -> Any:

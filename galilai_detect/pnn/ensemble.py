@@ -24,6 +24,8 @@ from typing import Any, BinaryIO
 import torch
 from torch import Tensor
 
+from galilai_detect.jsonable import to_jsonable
+
 from ._common import (
     ACTIVATIONS,
     check_fit_arguments,
@@ -358,7 +360,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
             "version": _FORMAT_VERSION,
             "hyperparameters": self.hyperparameters(),
             "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
-            "fit_info": _plain(self.fit_info),
+            "fit_info": to_jsonable(self.fit_info),  # plain data: what weights_only loading accepts
         }
         torch.save(payload, path)
 
@@ -378,13 +380,3 @@ class ProbabilisticEnsemble(torch.nn.Module):
         if map_location is not None:
             model.to(map_location)
         return model
-
-
-def _plain(value: Any) -> Any:
-    """A copy of ``value`` with tuples as lists (what ``weights_only`` loading accepts)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-

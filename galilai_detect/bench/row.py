@@ -1,0 +1,139 @@
+"""The result row: what one detector, fitted with one seed, said about one cell.
+
+:class:`ResultRow` is the one definition of a row. Workers build them
+(:mod:`~galilai_detect.bench.work`), the driver builds the rows of cells a dead worker lost
+(:mod:`~galilai_detect.bench.runner`), and the store derives its ``results`` table from the
+fields (:mod:`~galilai_detect.bench.store`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Any
+
+__all__ = ["RowStatus", "ResultRow", "KEY_FIELDS", "utc_now"]
+
+#: The fields that identify a row: a store holds at most one row per key.
+KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "unseen_value", "seen_value")
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the millisecond (how rows stamp their times)."""
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+class RowStatus(str, enum.Enum):
+    """How a cell ended. A ``str`` enum: ``RowStatus.OK == "ok"``."""
+
+    OK = "ok"
+    """The detector gave a verdict."""
+    ERROR = "error"
+    """The fit, the detection or the worker failed; the row holds the traceback."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ResultRow:
+    """One row of the results store (fields in the table's column order).
+
+    Raises:
+        ValueError: ``status`` is not a :class:`RowStatus` value, an ``ok`` row has no verdict,
+            or an ``error`` row no traceback.
+    """
+
+    task_id: str
+    """The sweep's task identity (env, factors and values: :meth:`Sweep.task_identity`)."""
+    sweep_id: str
+    """The full identity of the sweep whose run wrote the row (:meth:`Sweep.identity`)."""
+    detector: str
+    """The detector's label (:attr:`DetectorSpec.key`)."""
+    detector_config: str
+    """The hash of the detector's name and params (:meth:`DetectorSpec.config_id`)."""
+    detector_name: str
+    """The detector's registry name or ``"module:Class"``."""
+    seed: int
+    """The run seed the detector was fitted with."""
+    unseen_value: float
+    """The cell's unseen-factor value (the heatmap's column)."""
+    seen_value: float
+    """The cell's seen-factor test value (the heatmap's row)."""
+    in_distribution: bool
+    """Whether ``unseen_value`` is the nominal one (the row's label is then negative)."""
+    cell_seed: int
+    """The seed the cell was detected with (:func:`~galilai_detect.bench.work.cell_seed`)."""
+    status: RowStatus
+    """``ok`` or ``error``."""
+    is_ootd: bool | None = None
+    """The verdict (``ok`` rows)."""
+    score: float | None = None
+    """The verdict's score, higher = more OOTD; ``inf`` allowed, NaN stored as NULL."""
+    fit_time: float | None = None
+    """Seconds of the fit the row's detector came from (shared by the cells of a work unit)."""
+    detect_time: float | None = None
+    """Seconds of the ``detect`` call."""
+    wall_time: float
+    """Seconds of the whole cell: env construction and detection."""
+    params: dict[str, Any]
+    """The detector's parameters (its ``get_params()``, else the sweep's params), JSON."""
+    versions: dict[str, str]
+    """Versions of Python and of the packages results may depend on, in the worker."""
+    info: dict[str, Any] | None = None
+    """The detection's diagnostics (:attr:`Detection.info`), JSON."""
+    error: str | None = None
+    """One line saying what failed (``error`` rows)."""
+    traceback: str | None = None
+    """The full traceback (``error`` rows)."""
+    worker: str | None = None
+    """Who computed the row, ``host:pid`` (``None`` for a cell its worker lost)."""
+    attempts: int = 1
+    """How many times the cell was computed; the store counts the retries of ``error`` rows."""
+    started_at: str
+    """When the cell (or, for a failed fit, the fit) started: UTC, ISO 8601."""
+    finished_at: str
+    """When the row was finished: UTC, ISO 8601."""
+
+    def __post_init__(self) -> None:
+        try:
+            status = RowStatus(self.status)
+        except ValueError:
+            raise ValueError(f"a row's status is 'ok' or 'error', got {self.status!r}") from None
+        object.__setattr__(self, "status", status)
+        object.__setattr__(self, "in_distribution", bool(self.in_distribution))
+        if self.is_ootd is not None:
+            object.__setattr__(self, "is_ootd", bool(self.is_ootd))
+        if status is RowStatus.OK and self.is_ootd is None:
+            raise ValueError("an ok row needs a verdict (is_ootd)")
+        if status is RowStatus.ERROR and self.traceback is None:
+            raise ValueError("an error row needs a traceback")
+
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """The row's :data:`KEY_FIELDS` values."""
+        return tuple(getattr(self, name) for name in KEY_FIELDS)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a dict, ``status`` as its string."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["status"] = self.status.value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "ResultRow":
+        """A row from a dict of its fields (an ``id`` key, the store's row number, is ignored).
+
+        Raises:
+            ValueError: A field is missing (one without a default) or a key is not a field.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names - {"id"}
+        if unknown:
+            raise ValueError(f"a result row has no fields {sorted(unknown)}")
+        required = {f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+        missing = required - set(data)
+        if missing:
+            raise ValueError(f"result row lacks {sorted(missing)}")
+        return cls(**{k: v for k, v in data.items() if k in names})
