@@ -7,8 +7,10 @@ at a time, so the driver commits each row as soon as it exists. Executors never 
 store: the driver does.
 
 * ``inline``: in the driver process, one cell per ``poll`` (debugging, tests).
-* ``local`` (default): worker processes started with the ``spawn`` start method (MuJoCo's and
-  torch's threads do not survive ``fork``), each with one BLAS/OpenMP thread; one pipe per
+* ``local`` (default): worker processes started with the ``spawn`` start method (they run whole
+  detectors, and a forked child that runs torch after its parent used torch's thread pool hangs;
+  see :mod:`galilai_detect.backends.process_pool`, whose workers never run torch and may fork),
+  each with one BLAS/OpenMP thread; one pipe per
   worker, so a worker killed mid-message cannot corrupt another's channel. A worker that dies
   is replaced. Workers exit when the driver goes away.
 * ``ray``: a streaming generator task per unit (``num_cpus=1``) on an existing cluster
@@ -25,10 +27,12 @@ import multiprocessing.connection
 import os
 import signal
 import traceback
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
+from galilai_detect.bench.row import ResultRow
 from galilai_detect.bench.work import WorkUnit, run_unit
 
 __all__ = ["Executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor",
@@ -41,19 +45,25 @@ _THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
                "NUMEXPR_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class CellResult:
+    """A cell of unit ``unit_id`` is finished: its row."""
+
     unit_id: int
-    row: dict[str, Any]
+    row: ResultRow
 
 
-@dataclass
+@dataclass(frozen=True)
 class UnitDone:
+    """Unit ``unit_id`` finished all its cells."""
+
     unit_id: int
 
 
-@dataclass
+@dataclass(frozen=True)
 class UnitFailed:
+    """Unit ``unit_id`` ended before its last cell: its process died, or it failed outside a cell."""
+
     unit_id: int
     reason: str
 
@@ -61,20 +71,24 @@ class UnitFailed:
 Event = CellResult | UnitDone | UnitFailed
 
 
-class Executor:
-    """The executor interface."""
+class Executor(ABC):
+    """Where work units run. A context manager: leaving it closes the executor, cancelling work
+    in flight when an exception is leaving."""
 
-    name = "executor"
-    workers = 1
+    #: Short name (``"local"``, ``"ray"``, ``"inline"``).
+    name: ClassVar[str]
+    #: How many units run at once.
+    workers: int = 1
 
+    @abstractmethod
     def submit(self, unit: WorkUnit) -> None:
-        raise NotImplementedError
+        """Queue ``unit``; it runs when a worker is free."""
 
+    @abstractmethod
     def poll(self, timeout: float) -> list[Event]:
         """Events that happened, waiting up to ``timeout`` seconds for the first."""
-        raise NotImplementedError
 
-    def close(self, cancel: bool = False) -> None:
+    def close(self, cancel: bool = False) -> None:  # noqa: B027  (a no-op for executors that hold nothing)
         """Stop; ``cancel`` abandons work in flight instead of letting workers finish cleanly."""
 
     def __enter__(self) -> "Executor":
@@ -92,7 +106,7 @@ class InlineExecutor(Executor):
 
     def __init__(self) -> None:
         self._backlog: collections.deque[WorkUnit] = collections.deque()
-        self._current: tuple[int, Iterator[dict[str, Any]]] | None = None
+        self._current: tuple[int, Iterator[ResultRow]] | None = None
 
     def submit(self, unit: WorkUnit) -> None:
         self._backlog.append(unit)
@@ -112,6 +126,13 @@ class InlineExecutor(Executor):
         except Exception:
             self._current = None
             return [UnitFailed(unit_id, traceback.format_exc())]
+
+    def close(self, cancel: bool = False) -> None:
+        """Drop the queued units; close the one in progress (its training envs with it)."""
+        self._backlog.clear()
+        if self._current is not None:
+            self._current[1].close()
+            self._current = None
 
 
 # -- local process pool ----------------------------------------------------------------------------
@@ -201,8 +222,8 @@ class LocalExecutor(Executor):
 
     def __init__(self, workers: int | None = None, context: str = "spawn") -> None:
         if context not in ("spawn", "forkserver"):
-            raise ValueError("the local executor starts workers with 'spawn' or 'forkserver' (fork breaks "
-                             "MuJoCo's and torch's threads)")
+            raise ValueError("the local executor starts workers with 'spawn' or 'forkserver' (a forked "
+                             "worker that runs torch after the driver did can hang)")
         self.workers = max(1, int(workers or os.cpu_count() or 1))
         self._ctx = multiprocessing.get_context(context)
         self._backlog: collections.deque[WorkUnit] = collections.deque()
@@ -221,10 +242,6 @@ class LocalExecutor(Executor):
             process.start()
         child.close()  # only the worker holds its end: its death is then an EOF here
         return _Worker(process, parent)
-
-    @property
-    def pids(self) -> list[int]:
-        return [w.process.pid for w in self._pool]
 
     def submit(self, unit: WorkUnit) -> None:
         self._backlog.append(unit)
@@ -314,7 +331,7 @@ class LocalExecutor(Executor):
 
 
 # -- Ray -------------------------------------------------------------------------------------------
-def _ray_unit(unit: WorkUnit) -> Iterator[dict[str, Any]]:
+def _ray_unit(unit: WorkUnit) -> Iterator[ResultRow]:
     yield from run_unit(unit)
 
 
