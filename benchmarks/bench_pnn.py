@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from galilai_detect.pnn import ProbabilisticEnsemble
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the member-by-member reference lives with the tests
 from memberwise_ensemble import MemberwiseEnsemble  # noqa: E402
 

@@ -7,7 +7,7 @@ from one (``from_state(state)``); this module writes that state to a directory a
 |---|---|
 | `detector.json` | format version, the detector's registry name, its constructor parameters, fitted scalars and lists, the backend's name |
 | `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
-| the backend's files | copies of the training envs, where the detector keeps them and the backend can store them (MuJoCo: `train_<i>.mjb` and `train_<i>.npz`) |
+| the backend's files | the training envs' copies, where kept and storable (MuJoCo: `train_<i>.mjb`, `train_<i>.npz`) |
 
 A detector whose backend cannot store its copies (the step loop, the process pool) needs the
 training envs again at load time, in the same order.

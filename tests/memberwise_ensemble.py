@@ -13,16 +13,15 @@ each member follows the same optimisation path in both, up to floating-point rou
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
 from galilai_detect.pnn.training import (
     ACTIVATIONS,
     check_fit_arguments,
-    check_hyperparameters,
     check_inputs,
     check_transitions,
     epoch_orders,
@@ -33,7 +32,6 @@ from galilai_detect.pnn.training import (
     resolve_seed,
     soft_bound_logvar,
 )
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
 
 __all__ = ["MemberwiseEnsemble"]
 
@@ -41,31 +39,13 @@ __all__ = ["MemberwiseEnsemble"]
 class MemberwiseEnsemble(torch.nn.Module):
     """M independent ``nn.Sequential`` members; same arguments as ``ProbabilisticEnsemble``."""
 
-    def __init__(
-        self,
-        state_dim: int,
-        action_dim: int,
-        *,
-        ensemble_size: int = 10,
-        hidden_sizes: Sequence[int] = (200, 200, 200, 200),
-        activation: str = "silu",
-        bootstrap: bool = True,
-        init_max_logvar: float = 0.5,
-        init_min_logvar: float = -10.0,
-        logvar_bound_penalty: float = 0.01,
-    ) -> None:
+    def __init__(self, state_dim: int, action_dim: int, **hyperparameters: Any) -> None:
         super().__init__()
-        hidden = check_hyperparameters(state_dim, action_dim, ensemble_size, hidden_sizes,
-                                       activation, init_max_logvar, init_min_logvar,
-                                       logvar_bound_penalty)
-        self.state_dim, self.action_dim = int(state_dim), int(action_dim)
-        self.ensemble_size = int(ensemble_size)
-        self.hidden_sizes = hidden
-        self.activation = activation
-        self.bootstrap = bool(bootstrap)
-        self.init_max_logvar = float(init_max_logvar)
-        self.init_min_logvar = float(init_min_logvar)
-        self.logvar_bound_penalty = float(logvar_bound_penalty)
+        # The batched ensemble validates the arguments and fills in the defaults: one source of both.
+        spec = ProbabilisticEnsemble(state_dim, action_dim, **hyperparameters).hyperparameters()
+        for name, value in spec.items():
+            setattr(self, name, value)
+        hidden, activation = self.hidden_sizes, self.activation
 
         sizes = [self.state_dim + self.action_dim, *hidden, 2 * self.state_dim]
         act_cls = ACTIVATIONS[activation][1]

@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import galilai_envs  # noqa: F401
 import galilai_detect
+import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
 
 MOVED = ("planner", "distances", "curiosity", "belief", "verdict")

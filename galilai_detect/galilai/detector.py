@@ -19,9 +19,9 @@ import gymnasium as gym
 import numpy as np
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
+from galilai_detect.detection import Detection
 from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
 from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
-from galilai_detect.detection import Detection
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
 from galilai_detect.galilai.verdict import is_alone, isolation_mask
