@@ -16,6 +16,7 @@ same bits on every platform, process and thread count.
 | `TRAIN_ENV` | the harness: reset seed of training env *i* | *i* |
 | `CELL` | the harness: a cell's seed, from its two factor values | the values' float bits |
 | `GLOBALS` | the harness: Python's, NumPy's and torch's global generators before a fit | none |
+| `PROBES` | the harness: the calibration probe envs of a seed (their values; reset seed of probe *j*) | none; *j* |
 
 APIs that take an integer (``env.reset(seed=...)``, ``torch.Generator.manual_seed``, a
 detector's ``fit(seed=...)``) get :func:`derive_seed`, 32 bits drawn from the sequence; NumPy
@@ -41,6 +42,7 @@ class Stream(enum.IntEnum):
     TRAIN_ENV = 3
     CELL = 4
     GLOBALS = 5
+    PROBES = 6
 
 
 def _check_seed(seed: object) -> int:

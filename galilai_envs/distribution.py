@@ -79,11 +79,41 @@ class TaskDistribution:
         axes = {k: np.linspace(lo, hi, n).round(10).tolist() for k, (lo, hi) in self.seen.items()}
         return [dict(zip(axes, values)) for values in itertools.product(*axes.values())]
 
-    def grid_envs(self, n: int = 9, **make_kwargs: Any) -> list[gym.Env]:
-        """One env per grid point, the factors fixed there: the detector's training envs."""
+    def envs_at(self, points: list[dict[str, float]], **make_kwargs: Any) -> list[gym.Env]:
+        """One env per point, its seen factors fixed there (the held ones as in training)."""
         base_do = dict(self.env_kwargs.get("do") or {})
         kwargs = {k: v for k, v in self.env_kwargs.items() if k != "do"}
-        return [gym.make(self.env_id, do={**base_do, **point}, **kwargs, **make_kwargs) for point in self.grid(n)]
+        return [gym.make(self.env_id, do={**base_do, **point}, **kwargs, **make_kwargs) for point in points]
+
+    def grid_envs(self, n: int = 9, **make_kwargs: Any) -> list[gym.Env]:
+        """One env per grid point, the factors fixed there: the detector's training envs."""
+        return self.envs_at(self.grid(n), **make_kwargs)
+
+    def probe_points(self, n: int, seed: int, grid: int = 9) -> list[dict[str, float]]:
+        """``n`` points drawn uniformly from the seen ranges, none on the training grid.
+
+        In-distribution envs as a real test env would be: between the grid values. A draw
+        within a thousandth of a range of a grid value (of any seen factor) is drawn again.
+        """
+        if n < 1:
+            raise ValueError(f"n must be at least 1, got {n}")
+        rng = np.random.default_rng(seed)
+        points = []
+        while len(points) < n:
+            point = {}
+            for name, (lo, hi) in self.seen.items():
+                axis = np.linspace(lo, hi, grid)
+                while True:
+                    v = float(rng.uniform(lo, hi))
+                    if hi == lo or np.abs(axis - v).min() > 1e-3 * (hi - lo):
+                        break
+                point[name] = v
+            points.append(point)
+        return points
+
+    def probe_envs(self, n: int, seed: int, grid: int = 9, **make_kwargs: Any) -> list[gym.Env]:
+        """One env per :meth:`probe_points` point: in-distribution probes for calibration."""
+        return self.envs_at(self.probe_points(n, seed, grid), **make_kwargs)
 
     def contains(self, factors: Mapping[str, float]) -> bool:
         """Whether factor values lie in the distribution (seen in range, held ones as in training)."""

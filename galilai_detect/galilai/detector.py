@@ -17,6 +17,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from tqdm.auto import tqdm
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
 from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
@@ -24,15 +25,21 @@ from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipa
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
-from galilai_detect.galilai.verdict import is_alone, isolation_mask
+from galilai_detect.conformal import Calibration, check_alpha, min_probes
+from galilai_detect.galilai.statistics import STATISTICS, Examination, resolve_statistic
+from galilai_detect.galilai.verdict import is_alone, isolation_masks
 from galilai_detect.persistence import DetectorState, load_detector, save_detector
-from galilai_detect.seeding import Stream, make_rng, resolve_seed
+from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["GalilAIDetector", "Experiment", "FittedGalilAI"]
 
 #: Frames an action is held unless the env says otherwise (the paper's MuJoCo protocol).
 DEFAULT_HOLD = 10
+#: ``verdict=`` values: the paper's rule, or a conformal test at a false-positive rate ``alpha``.
+VERDICTS = ("calibrated", "paper")
+#: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
+DEFAULT_STATISTIC = "isolation_margin"
 
 
 @dataclass
@@ -46,7 +53,9 @@ class Experiment:
         labels: ``(envs,)`` its best bipartition.
         trajectories: ``(envs, frames, obs_dim)`` observations under it.
         search: the CEM record.
-        isolation: per evaluated plan, the reward of isolating the last env (detection only).
+        isolation: ``(plans, envs)`` for every evaluated plan, the reward of isolating each env
+            (detection only).
+        plan_labels: ``(plans, envs)`` every evaluated plan's best bipartition (detection only).
     """
 
     plan: np.ndarray
@@ -56,6 +65,7 @@ class Experiment:
     trajectories: np.ndarray
     search: CEMResult
     isolation: np.ndarray | None = None
+    plan_labels: np.ndarray | None = None
 
     @property
     def actions(self) -> np.ndarray:
@@ -105,14 +115,36 @@ class GalilAIDetector:
         k: belief-set size for ``"knn"`` (at most the number of training envs).
         epsilon: radius for ``"epsilon"``.
         backend: force an experiment backend by name (default: the fastest that runs the env).
-        n_threads: threads for the MuJoCo backend (default: every core). Results do not depend on it.
+        n_threads: workers of the experiment backend: threads of the MuJoCo backend, processes of
+            the process pool (default: every core). Results do not depend on it.
         progress: show progress bars.
+        verdict: ``"calibrated"`` (default): flag the test env when the conformal p-value of its
+            ``statistic`` among in-distribution probe envs is at most ``alpha``, which holds the
+            false-positive rate at ``alpha``; ``"paper"``: the paper's rule, flag it when the
+            second search leaves it alone in its cluster (no calibration, no stated rate).
+        alpha: the calibrated verdict's false-positive rate, in (0, 1).
+        statistic: the calibrated verdict's test statistic, a name from
+            :data:`~galilai_detect.galilai.statistics.STATISTICS`.
+        n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
+            (default: the fewest ``alpha`` allows, 19 for 0.05).
+
+    Where the calibration's probes come from (see :meth:`fit` and :meth:`calibrate`):
+
+    | source | how | what it guarantees | what it costs |
+    |---|---|---|---|
+    | a `TaskDistribution` | `fit(dist)` draws `n_probes` envs off the training grid | FPR <= alpha for test envs drawn from the distribution | one detection per probe, once per fit |
+    | your envs | `calibrate(envs)` or `fit(..., probe_envs=envs)` | FPR <= alpha for test envs exchangeable with them | one detection per probe |
+    | the training envs | `fit(list)` with at least `min_probes(alpha)` envs: each held out in turn | approximately (a training env sits on the grid) | one detection per training env |
+
+    With fewer training envs than that and no probes, ``fit`` learns the experiment and
+    :meth:`detect` asks for :meth:`calibrate` first.
 
     Example::
 
-        detector = GalilAIDetector().fit(train_envs, seed=0)
+        dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
+        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 19 probes
         detection = detector.detect(test_env)
-        detection.is_ootd, detection.score
+        detection.is_ootd, detection.score, detection.info["p_value"]
     """
 
     def __init__(
@@ -126,7 +158,17 @@ class GalilAIDetector:
         backend: str | None = None,
         n_threads: int | None = None,
         progress: bool = True,
+        verdict: str = "calibrated",
+        alpha: float = 0.05,
+        statistic: str = DEFAULT_STATISTIC,
+        n_probes: int | None = None,
     ) -> None:
+        if verdict not in VERDICTS:
+            raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
+        alpha = check_alpha(alpha)
+        resolve_statistic(statistic)
+        if n_probes is not None and n_probes < min_probes(alpha):
+            raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} probes, n_probes={n_probes}")
         if belief not in BELIEF_RULES:
             raise ValueError(f"unknown belief rule {belief!r}; known: {list(BELIEF_RULES)}")
         if belief == "epsilon" and (epsilon is None or not epsilon > 0):
@@ -143,7 +185,12 @@ class GalilAIDetector:
         self.backend = backend
         self.n_threads = n_threads
         self.progress = progress
+        self.verdict = verdict
+        self.alpha = alpha
+        self.statistic = statistic
+        self.n_probes = n_probes
         self._fitted: FittedGalilAI | None = None
+        self._calibration: Calibration | None = None
 
     # -- public API ------------------------------------------------------------------------------
     @property
@@ -162,22 +209,34 @@ class GalilAIDetector:
         """The experiment learned by :meth:`fit` (the belief function)."""
         return self.fitted.experiment
 
+    @property
+    def calibration(self) -> Calibration | None:
+        """The probe statistics of the calibrated verdict (``None`` until calibrated)."""
+        return self._calibration
+
     def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
-            on_rollout: RolloutCallback | None = None) -> "GalilAIDetector":
-        """Learn the experiment that best clusters ``train_envs`` and their outcomes under it.
+            on_rollout: RolloutCallback | None = None,
+            probe_envs: Sequence[gym.Env] | None = None) -> "GalilAIDetector":
+        """Learn the experiment that best clusters ``train_envs``, then calibrate the verdict.
 
         Args:
             train_envs: the training envs, or a :class:`~galilai_envs.TaskDistribution` (the
                 detector is then fitted on its grid of 9 values per seen factor, the paper's 9
-                training envs).
-            seed: the seed of the search (``None``: fresh entropy, recorded in :attr:`fitted`).
+                training envs, and calibrated on ``n_probes`` fresh envs drawn off that grid).
+            seed: the seed of the search and of the probes (``None``: fresh entropy, recorded in
+                :attr:`fitted`).
             on_rollout: called with the :class:`~galilai_detect.backends.Trajectories` of every
                 batch of plans the search evaluates, in order; the plans are
                 ``fitted.experiment.search.plans``. The PNN baseline trains on them.
+            probe_envs: in-distribution envs to calibrate on (see :meth:`calibrate`).
+
+        Raises:
+            ValueError: fewer than two training envs, envs of different kinds, or probes too
+                few for ``alpha`` or of another kind; all before any rollout.
         """
-        if isinstance(train_envs, TaskDistribution):
-            train_envs = train_envs.grid_envs()
-        train_envs = list(train_envs)
+        seed = resolve_seed(seed)
+        dist = train_envs if isinstance(train_envs, TaskDistribution) else None
+        train_envs = list(dist.grid_envs() if dist is not None else train_envs)
         if len(train_envs) < 2:
             raise ValueError(f"fit needs at least two training envs, got {len(train_envs)}")
         backend_cls = backend_for(train_envs[0], self.backend)
@@ -185,21 +244,83 @@ class GalilAIDetector:
             if not backend_cls.supports(env):
                 raise ValueError(f"training env #{i} ({type(env.unwrapped).__name__}) differs in kind from #0")
         copies = [backend_cls.copy_env(env) for env in train_envs]
-        seed = resolve_seed(seed)
+        probes, source = None, None
+        if self.verdict == "calibrated":
+            if probe_envs is not None:
+                probes, source = self._probe_copies(backend_cls, copies[0], probe_envs), "user"
+            elif dist is not None:
+                n = self.n_probes or min_probes(self.alpha)
+                drawn = dist.probe_envs(n, seed=derive_seed(seed, Stream.CALIBRATE))
+                probes, source = self._probe_copies(backend_cls, copies[0], drawn), "distribution"
+            elif len(copies) >= min_probes(self.alpha):
+                source = "leave-one-out"
         hold = self.search.hold or int(getattr(train_envs[0].unwrapped, "experiment_hold", DEFAULT_HOLD))
         rng = make_rng(seed, Stream.FIT)
         experiment = self._search(backend_cls, copies, hold, self.search, rng, "GalilAI fit", on_rollout=on_rollout)
         self._fitted = FittedGalilAI(backend_cls, tuple(copies), experiment, seed)
+        self._calibration = None
+        if source == "leave-one-out":
+            self._calibration = self._calibrate([None] * len(copies), source, held_out=range(len(copies)))
+        elif probes is not None and source is not None:
+            self._calibration = self._calibrate(probes, source)
         return self
 
-    def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
-        """Apply the experiment to ``test_env``, verify the belief set, return the verdict.
+    def calibrate(self, envs: Sequence[gym.Env]) -> "GalilAIDetector":
+        """Calibrate the fitted detector's verdict on in-distribution probe ``envs``; return ``self``.
 
-        ``seed`` overrides the second search's seed (default: derived from the fit seed, so the
-        same fitted detector gives the same verdict on the same env every time).
+        Each probe is examined like a test env (with its own seed from the fit's calibration
+        stream) and its statistic kept; a test env is then flagged when its p-value among them
+        is at most ``alpha``. The false-positive rate is held at ``alpha`` for test envs that are
+        exchangeable with the probes: draw them as your test envs would be drawn.
+
+        Raises:
+            ValueError: fewer probes than ``alpha`` needs (``min_probes(alpha)``: 19 for 0.05),
+                or probes the fitted backend cannot run; before any rollout.
         """
         fitted = self.fitted
-        cls, exp = fitted.backend, fitted.experiment
+        self._calibration = self._calibrate(self._probe_copies(fitted.backend, fitted.copies[0], envs), "user")
+        return self
+
+    def _probe_copies(self, backend_cls: type[ExperimentBackend], reference: Any, envs: Sequence[gym.Env]) -> list[Any]:
+        envs = list(envs)
+        need = min_probes(self.alpha)
+        if len(envs) < need:
+            raise ValueError(f"alpha={self.alpha} needs at least {need} in-distribution probe envs "
+                             f"(the smallest p-value with n probes is 1/(n+1)), got {len(envs)}")
+        copies = []
+        for i, env in enumerate(envs):
+            if not backend_cls.supports(env):
+                raise ValueError(f"probe env #{i} ({type(env.unwrapped).__name__}) cannot run on the "
+                                 f"{backend_cls.name!r} backend of the training envs")
+            c = backend_cls.copy_env(env)
+            if backend_cls.signature(c) != backend_cls.signature(reference):
+                raise ValueError(f"probe env #{i} differs from the training envs in its spaces: "
+                                 f"{backend_cls.signature(c)} vs {backend_cls.signature(reference)}")
+            copies.append(c)
+        return copies
+
+    def _calibrate(self, copies: list[Any], source: str, held_out: Sequence[int] | None = None) -> Calibration:
+        """The statistic on every probe copy (or on every held-out training env)."""
+        fn = resolve_statistic(self.statistic)
+        fitted = self.fitted
+        values = []
+        held = list(held_out) if held_out is not None else [None] * len(copies)
+        for j, (copy, i) in enumerate(tqdm(list(zip(copies, held)), desc="GalilAI calibrate", leave=False,
+                                           disable=not self.progress)):
+            probe = fitted.copies[i] if i is not None else copy
+            ex = self._examine_copy(probe, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i)
+            values.append(float("inf") if ex is None else fn(ex))
+        return Calibration(self.statistic, self.alpha, tuple(values), source)
+
+    def examine(self, test_env: gym.Env, seed: int | None = None) -> Examination | None:
+        """Everything a detection computes before its verdict (``None``: the experiment made the
+        test env's simulation diverge, which it did in no training env).
+
+        ``seed`` overrides the second search's seed (default: derived from the fit seed, so the
+        same fitted detector examines the same env the same way every time).
+        """
+        fitted = self.fitted
+        cls = fitted.backend
         if not cls.supports(test_env):
             raise ValueError(f"the test env ({type(test_env.unwrapped).__name__}) cannot run on the "
                              f"{cls.name!r} backend the detector was fitted with")
@@ -207,34 +328,87 @@ class GalilAIDetector:
         if cls.signature(test_copy) != fitted.signature():
             raise ValueError("the test env's spaces differ from the training envs': "
                              f"{cls.signature(test_copy)} vs {fitted.signature()}")
+        return self._examine_copy(test_copy, fitted.seed if seed is None else seed)
+
+    def _examine_copy(self, test_copy: Any, seed: int, exclude: int | None = None) -> Examination | None:
+        """:meth:`examine` of a backend copy, the second search seeded from ``seed``'s detection
+        stream; ``exclude``: leave that training env out (leave-one-out calibration)."""
+        fitted = self.fitted
+        cls, exp = fitted.backend, fitted.experiment
+        keep = np.array([i for i in range(len(fitted.copies)) if i != exclude])
         with cls([test_copy], self.n_threads) as backend:
             outcome = backend.rollout(exp.actions[None])
         if not outcome.valid.all():
-            return Detection(True, float("inf"), {"unstable": True, "reason": "the experiment made the "
-                             "test env's simulation diverge, which it did in no training env"})
-        together = np.concatenate([exp.trajectories, outcome.obs[0]])[None]
-        to_test = self._distance_fn(together)[0, -1, :-1]
+            return None
+        train = exp.trajectories[keep]
+        distances = self._distance_fn(np.concatenate([train, outcome.obs[0]])[None])[0]
+        to_test = distances[-1, :-1]
         # k is an upper bound: with k or fewer training envs the belief set holds them all
-        belief = belief_set(to_test, exp.labels, self.belief, min(self.k, len(to_test)), self.epsilon)
-        rng = make_rng(fitted.seed if seed is None else seed, Stream.DETECT)
-        copies = [fitted.copies[i] for i in belief] + [test_copy]
-        second = self._search(cls, copies, exp.hold, self.detect_search, rng, "GalilAI detect", isolate=True)
-        is_ootd = is_alone(second.labels, len(copies) - 1)
-        assert second.isolation is not None
-        score = float(np.max(second.isolation))
+        belief = belief_set(to_test, exp.labels[keep], self.belief, min(self.k, len(to_test)), self.epsilon)
+        copies = [fitted.copies[i] for i in keep[belief]] + [test_copy]
+        second = self._search(cls, copies, exp.hold, self.detect_search, make_rng(seed, Stream.DETECT),
+                              "GalilAI detect", isolate=True)
+        assert second.isolation is not None and second.plan_labels is not None
+        assert second.search.rewards is not None and second.search.plans is not None
+        return Examination(train, outcome.obs[0, 0], distances, keep[belief], second.isolation,
+                           second.plan_labels, second.search.rewards.ravel(),
+                           second.search.plans.reshape(-1, *second.search.plans.shape[2:]))
+
+    def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
+        """Apply the experiment to ``test_env``, verify the belief set, return the verdict.
+
+        ``seed`` overrides the second search's seed (default: derived from the fit seed, so the
+        same fitted detector gives the same verdict on the same env every time).
+
+        The :class:`~galilai_detect.Detection`'s ``score`` is the verdict's statistic (the
+        calibrated ``statistic``, or the isolation reward for ``verdict="paper"``); its ``info``
+        holds ``p_value`` (when calibrated), ``statistic``, ``paper_verdict``, every candidate
+        statistic under ``statistics``, the belief set and the second search's experiment.
+
+        Raises:
+            RuntimeError: before :meth:`fit`, or with ``verdict="calibrated"`` before any
+                calibration (see the class docstring for the probe sources).
+        """
+        calibration = self._calibration
+        if self.verdict == "calibrated" and calibration is None:
+            self.fitted  # noqa: B018  (the error for an unfitted detector comes first)
+            raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
+                               f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
+        # The calibration's own statistic: the probes were scored with it.
+        name = calibration.statistic if self.verdict == "calibrated" and calibration is not None else "isolation"
+        ex = self.examine(test_env, seed)
+        if ex is None:
+            p = calibration.p_value(float("inf")) if calibration is not None else None
+            return Detection(True, float("inf"), {"unstable": True, "p_value": p, "statistic": name,
+                             "reason": "the experiment made the test env's simulation diverge, which it did "
+                                       "in no training env"})
+        best = ex.best
+        labels = ex.labels[best]
+        paper = is_alone(labels, len(labels) - 1)
+        statistics = {key: fn(ex) for key, fn in STATISTICS.items()}
+        score = statistics[name]
+        p = calibration.p_value(statistics[calibration.statistic]) if calibration is not None else None
+        is_ootd = paper if self.verdict == "paper" else p is not None and p <= self.alpha
+        to_test = ex.distances[-1, :-1]
         info = {
-            "belief_set": belief.tolist(),
-            "belief_distances": to_test[belief].tolist(),
+            "verdict": self.verdict,
+            "p_value": p,
+            "alpha": self.alpha if calibration is not None else None,
+            "statistic": name,
+            "paper_verdict": paper,
+            "statistics": statistics,
+            "belief_set": ex.belief.tolist(),
+            "belief_distances": to_test[ex.belief].tolist(),
             "distances_to_train": to_test.tolist(),
-            "labels": second.labels.tolist(),
-            "reward": second.reward,
-            "rewards_per_iteration": second.search.best_rewards,
-            "fit_rewards_per_iteration": exp.search.best_rewards,
-            "experiment": second.plan.tolist(),
-            "hold": second.hold,
+            "labels": labels.tolist(),
+            "reward": float(ex.rewards[best]),
+            "rewards_per_iteration": ex.rewards.reshape(self.detect_search.n_iterations, -1).max(axis=1).tolist(),
+            "fit_rewards_per_iteration": self.experiment.search.best_rewards,
+            "experiment": ex.plans[best].tolist(),
+            "hold": self.experiment.hold,
             "unstable": False,
         }
-        return Detection(is_ootd, score, info)
+        return Detection(bool(is_ootd), float(score), info)
 
     # -- the search ------------------------------------------------------------------------------
     def _search(self, backend_cls: type[ExperimentBackend], copies: list[Any], hold: int, config: CEMConfig,
@@ -242,7 +416,8 @@ class GalilAIDetector:
                 on_rollout: RolloutCallback | None = None) -> Experiment:
         n = len(copies)
         isolation: list[np.ndarray] = []
-        iso_mask = isolation_mask(n, n - 1)
+        plan_labels: list[np.ndarray] = []
+        iso_masks = isolation_masks(n)
         with backend_cls(copies, self.n_threads) as backend:
             low, high = backend.action_bounds
 
@@ -256,14 +431,16 @@ class GalilAIDetector:
                 if on_rollout is not None:
                     on_rollout(traj)
                 if isolate:
-                    iso = bipartition_rewards(dist, iso_mask)[:, 0]
-                    isolation.append(np.where(traj.valid.all(axis=1), iso, -np.inf))
+                    iso = bipartition_rewards(dist, iso_masks)
+                    isolation.append(np.where(traj.valid.all(axis=1)[:, None], iso, -np.inf))
+                    plan_labels.append(clustering.labels)
                 return clustering.reward
 
             result = cem_search(evaluate, low, high, config, rng, progress=desc if self.progress else False)
             clustering, _, traj = cluster(result.best_plan[None])
         return Experiment(result.best_plan, hold, float(clustering.reward[0]), clustering.labels[0].copy(),
-                          traj.obs[0].copy(), result, np.concatenate(isolation) if isolate else None)
+                          traj.obs[0].copy(), result, np.concatenate(isolation) if isolate else None,
+                          np.concatenate(plan_labels) if isolate else None)
 
     # -- state and persistence (no pickle: JSON, .npz and the backend's own model files) ---------
     def get_state(self) -> DetectorState:
@@ -273,6 +450,7 @@ class GalilAIDetector:
             raise ValueError("a detector with a custom distance callable has no plain state; use a named distance")
         exp = fitted.experiment
         meta = {"seed": fitted.seed, "hold": exp.hold, "reward": exp.reward, "labels": exp.labels.tolist(),
+                "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "search": {"best_reward": exp.search.best_reward, "best_rewards": exp.search.best_rewards,
                            "mean_rewards": exp.search.mean_rewards}}
         return DetectorState("galilai", self.get_params(), meta, {"plan": exp.plan, "trajectories": exp.trajectories},
@@ -291,6 +469,8 @@ class GalilAIDetector:
         exp = Experiment(plan, int(m["hold"]), float(m["reward"]), np.asarray(m["labels"], dtype=np.int8),
                          state.arrays["trajectories"], CEMResult(plan, s["best_reward"], s["best_rewards"], s["mean_rewards"]))
         detector._fitted = FittedGalilAI(BACKENDS[state.backend], tuple(state.copies), exp, int(m["seed"]))
+        if m.get("calibration") is not None:
+            detector._calibration = Calibration.from_dict(m["calibration"])
         return detector
 
     def save(self, path: str | Path) -> Path:
@@ -311,9 +491,11 @@ class GalilAIDetector:
             "search": asdict(self.search), "detect_search": asdict(self.detect_search),
             "distance": self.distance if isinstance(self.distance, str) else getattr(self.distance, "__name__", "custom"),
             "belief": self.belief, "k": self.k, "epsilon": self.epsilon, "backend": self.backend,
-            "n_threads": self.n_threads, "progress": self.progress,
+            "n_threads": self.n_threads, "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha,
+            "statistic": self.statistic, "n_probes": self.n_probes,
         }
 
     def __repr__(self) -> str:
         state = "fitted" if self.is_fitted else "unfitted"
-        return f"GalilAIDetector(belief={self.belief!r}, k={self.k}, distance={self.distance!r}, {state})"
+        verdict = self.verdict if self.verdict == "paper" else f"calibrated, alpha={self.alpha}, {self.statistic}"
+        return f"GalilAIDetector(belief={self.belief!r}, k={self.k}, verdict={verdict}, {state})"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["is_alone", "isolation_mask"]
+__all__ = ["is_alone", "isolation_mask", "isolation_masks"]
 
 
 def is_alone(labels: np.ndarray, index: int) -> bool:
@@ -21,3 +21,10 @@ def isolation_mask(n: int, index: int) -> np.ndarray:
     if mask[0, 0]:
         mask = ~mask
     return mask
+
+
+def isolation_masks(n: int) -> np.ndarray:
+    """``(n, n)``: row ``i`` is the bipartition ``{i}`` vs the rest, in canonical form."""
+    masks = np.eye(n, dtype=bool)
+    masks[0] = ~masks[0]
+    return masks

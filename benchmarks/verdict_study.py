@@ -1,0 +1,167 @@
+"""Which test statistic separates in-distribution from shifted envs, and at what search budget?
+
+For each robot and seed: fit GalilAI on the 9-point grid of a seen factor, then examine fresh
+in-distribution envs (the seen factor drawn uniformly in its range, off the grid) and envs
+shifted in an unseen factor by 25% and 50% of its nominal magnitude, each at a random seen
+value. Every examination records every candidate statistic, for prefixes of the second search
+(the first 50, 100, 200, 400 plans: a 20-plan CEM's first iterations are exactly a shorter
+search), and the paper's verdict. One JSON line per examination; ``--analyse`` prints AUROC per
+statistic and the detection and false-positive rates of the conformal verdict at alpha = 0.05
+with 19 probes (averaged over random splits of the in-distribution envs into probes and tests).
+
+    python benchmarks/verdict_study.py --out runs/verdict-study.jsonl --robots hopper --seeds 0 1
+    python benchmarks/verdict_study.py --out runs/verdict-study.jsonl --analyse
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import galilai_envs  # noqa: F401
+from galilai_detect import CEMConfig, GalilAIDetector
+from galilai_detect.galilai.statistics import STATISTICS
+from galilai_detect.galilai.verdict import is_alone
+
+ROBOTS = {"hopper": "GalilAI/Hopper-v0", "walker2d": "GalilAI/Walker2d-v0", "halfcheetah": "GalilAI/HalfCheetah-v0"}
+G = 9.81
+#: pane -> (seen factor, its range, {unseen factor: (nominal, shift of 1.0 in its units)})
+PANES = {
+    "gravity": ("mass", (0.2, 2.0), {"gravity": (-G, G), "gravity_x": (0.0, G)}),
+    "friction": ("friction", (0.2, 2.0), {"mass": (1.0, 1.0)}),
+}
+SHIFTS = (-0.5, -0.25, 0.25, 0.5)
+PREFIXES = (50, 100, 200, 400)
+
+
+def off_grid(rng: np.random.Generator, low: float, high: float, grid: np.ndarray) -> float:
+    while True:
+        v = float(rng.uniform(low, high))
+        if np.abs(grid - v).min() > 1e-3 * (high - low):
+            return round(v, 4)
+
+
+def run(args: argparse.Namespace) -> None:
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    search = CEMConfig(n_plans=20, n_iterations=args.iterations)
+    for robot in args.robots:
+        for seed in args.seeds:
+            for pane, (seen, (lo, hi), unseen) in PANES.items():
+                grid = np.linspace(lo, hi, 9)
+                rng = np.random.default_rng([seed, 7, len(pane)])
+                train = [gym.make(ROBOTS[robot], do={seen: float(v)}) for v in grid]
+                t0 = time.perf_counter()
+                det = GalilAIDetector(search=search, progress=False).fit(train, seed=seed)
+                fit_time = time.perf_counter() - t0
+                cases = [("id", None, 0.0) for _ in range(args.n_id)]
+                cases += [("shift", f, s) for f in unseen for s in SHIFTS for _ in range(args.repeats)]
+                for kind, factor, rel in cases:
+                    v = off_grid(rng, lo, hi, grid)
+                    do = {seen: v}
+                    if factor is not None:
+                        nominal, unit = unseen[factor]
+                        do[factor] = round(nominal + rel * unit if factor != "mass" else nominal * (1 + rel), 4)
+                    t = time.perf_counter()
+                    ex = det.examine(gym.make(ROBOTS[robot], do=do))
+                    row = {"robot": robot, "seed": seed, "pane": pane, "kind": kind, "factor": factor, "rel": rel,
+                           "do": do, "fit_time": fit_time, "time": time.perf_counter() - t}
+                    if ex is None:
+                        row["unstable"] = True
+                    else:
+                        row["prefix"] = {}
+                        for n in PREFIXES:
+                            if n > len(ex.rewards):
+                                continue
+                            e = ex.truncated(n)
+                            labels = e.labels[e.best]
+                            row["prefix"][n] = {"paper": bool(is_alone(labels, len(labels) - 1)),
+                                                **{k: fn(e) for k, fn in STATISTICS.items()}}
+                    with out.open("a") as f:
+                        f.write(json.dumps(row) + "\n")
+                print(f"{robot} seed {seed} {pane}: fit {fit_time:.1f}s, {len(cases)} examinations", flush=True)
+
+
+def auroc(neg: np.ndarray, pos: np.ndarray) -> float:
+    if not len(neg) or not len(pos):
+        return float("nan")
+    greater = (pos[:, None] > neg[None]).mean()
+    ties = (pos[:, None] == neg[None]).mean()
+    return float(greater + 0.5 * ties)
+
+
+def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 200) -> None:
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    rng = np.random.default_rng(0)
+    stats = [*STATISTICS, "paper"]
+    for prefix in map(str, PREFIXES):
+        print(f"\n== second search: first {prefix} plans ==")
+        for robot in dict.fromkeys(r["robot"] for r in rows):
+            groups: dict = {}
+            for r in rows:
+                if r["robot"] == robot and "prefix" in r and prefix in r["prefix"]:
+                    groups.setdefault((r["seed"], r["pane"]), []).append(r)
+            line = {s: {"auroc": [], "fpr": [], "det25": [], "det50": []} for s in stats}
+            for (_, _), rs in groups.items():
+                ids = [r for r in rs if r["kind"] == "id"]
+                shifted = [r for r in rs if r["kind"] == "shift"]
+                if len(ids) <= n_probes or not shifted:
+                    continue  # a fit still running
+                for s in stats:
+                    v_id = np.array([float(r["prefix"][prefix][s]) for r in ids])
+                    v_sh = np.array([float(r["prefix"][prefix][s]) for r in shifted])
+                    big = np.array([abs(r["rel"]) == 0.5 for r in shifted], dtype=bool)
+                    line[s]["auroc"].append(auroc(v_id, v_sh))
+                    if s == "paper":
+                        line[s]["fpr"].append(v_id.mean())
+                        line[s]["det25"].append(v_sh[~big].mean())
+                        line[s]["det50"].append(v_sh[big].mean())
+                        continue
+                    fp, d25, d50 = [], [], []
+                    for _ in range(splits):
+                        perm = rng.permutation(len(v_id))
+                        probes, held = v_id[perm[:n_probes]], v_id[perm[n_probes:]]
+
+                        def p(x: np.ndarray) -> np.ndarray:
+                            return (1 + (probes[None] >= x[:, None]).sum(axis=1)) / (len(probes) + 1)
+
+                        fp.append((p(held) <= alpha).mean())
+                        d25.append((p(v_sh[~big]) <= alpha).mean())
+                        d50.append((p(v_sh[big]) <= alpha).mean())
+                    line[s]["fpr"].append(np.mean(fp))
+                    line[s]["det25"].append(np.mean(d25))
+                    line[s]["det50"].append(np.mean(d50))
+            n = sum(1 for r in rows if r["robot"] == robot and "prefix" in r and prefix in r["prefix"])
+            print(f"{robot} ({n} examinations, {len(groups)} fits)")
+            for s in stats:
+                m = {k: np.nanmean(v) for k, v in line[s].items()}
+                print(f"  {s:18s} AUROC {m['auroc']:.3f}  FPR {m['fpr']:.3f}  det@25% {m['det25']:.3f}  "
+                      f"det@50% {m['det50']:.3f}")
+    per_factor: dict = {}
+    for r in rows:
+        if r["kind"] == "shift" and "prefix" in r:
+            per_factor.setdefault((r["robot"], r["factor"], r["rel"]), []).append(r["prefix"]["400"]["paper"])
+    print("\npaper verdict by factor and shift (400 plans):")
+    for k, v in sorted(per_factor.items()):
+        print(f"  {k}: {np.mean(v):.2f} of {len(v)}")
+    times = [r["time"] for r in rows if "time" in r]
+    print(f"\nexamination wall time: median {np.median(times):.1f}s; load average {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/verdict-study.jsonl")
+    parser.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--n-id", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--iterations", type=int, default=20, help="CEM iterations of 20 plans (both searches)")
+    parser.add_argument("--analyse", action="store_true")
+    a = parser.parse_args()
+    analyse(Path(a.out)) if a.analyse else run(a)

@@ -1,0 +1,101 @@
+"""Conformal calibration: a verdict whose false-positive rate is held at a chosen ``alpha``.
+
+A detector computes a test statistic for the test env (higher = more OOTD) and compares it
+with the same statistic on ``n`` in-distribution *probe* envs. The conformal p-value
+
+    p = (1 + #{probes whose statistic >= the test env's}) / (n + 1)
+
+is at most ``alpha`` with probability at most ``alpha`` when the test env is in distribution and
+exchangeable with the probes (drawn the same way, examined the same way). Flagging ``p <= alpha``
+therefore gives a false-positive rate of at most ``alpha``, whatever the statistic's scale. The
+smallest attainable p-value is ``1 / (n + 1)``: ``alpha = 0.05`` needs at least 19 probes, 0.01
+needs 99 (:func:`min_probes`).
+
+What the guarantee rests on is the probes. Fresh envs drawn from the training distribution (off
+the training grid, as a real test env would be) are exchangeable with an in-distribution test
+env drawn the same way. Envs a user picks are as good as their likeness to real test envs. A
+leave-one-out scheme over the training envs themselves is only approximately exchangeable (a
+training env sits on the grid, and the learned experiment has seen it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "min_probes", "p_value"]
+
+#: Where probes come from: drawn from a TaskDistribution, given by the user, or the training envs
+#: held out one at a time.
+PROBE_SOURCES = ("distribution", "user", "leave-one-out")
+
+
+def check_alpha(alpha: object) -> float:
+    """``alpha`` as a float in (0, 1); ``ValueError`` otherwise."""
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"alpha must be a number in (0, 1), got {alpha!r}")
+    return float(alpha)
+
+
+def min_probes(alpha: float) -> int:
+    """The fewest probes with which a p-value can reach ``alpha``: ``1 / (n + 1) <= alpha``."""
+    return max(1, math.ceil(1.0 / check_alpha(alpha) - 1e-9) - 1)
+
+
+def p_value(statistic: float, probe_statistics: Sequence[float] | np.ndarray) -> float:
+    """The conformal p-value of ``statistic`` among ``probe_statistics`` (ties count against it)."""
+    probes = np.asarray(probe_statistics, dtype=np.float64)
+    if probes.ndim != 1 or probes.size == 0:
+        raise ValueError("a p-value needs at least one probe statistic")
+    if math.isnan(statistic):
+        return 1.0  # no evidence
+    return float((1 + np.count_nonzero(probes >= statistic)) / (probes.size + 1))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The probe statistics a calibrated verdict compares a test env's statistic with.
+
+    Attributes:
+        statistic: name of the test statistic.
+        alpha: the false-positive rate the verdict holds.
+        probe_statistics: the statistic on each in-distribution probe env.
+        source: where the probes came from, one of :data:`PROBE_SOURCES`.
+    """
+
+    statistic: str
+    alpha: float
+    probe_statistics: tuple[float, ...]
+    source: str
+
+    def __post_init__(self) -> None:
+        check_alpha(self.alpha)
+        if self.source not in PROBE_SOURCES:
+            raise ValueError(f"unknown probe source {self.source!r}; known: {PROBE_SOURCES}")
+        if len(self.probe_statistics) < min_probes(self.alpha):
+            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} probes, "
+                             f"got {len(self.probe_statistics)}")
+        if any(math.isnan(s) for s in self.probe_statistics):
+            raise ValueError("a probe statistic is NaN")
+
+    def p_value(self, statistic: float) -> float:
+        """The test env's conformal p-value."""
+        return p_value(statistic, self.probe_statistics)
+
+    def is_ootd(self, statistic: float) -> bool:
+        """The verdict: ``p <= alpha``."""
+        return self.p_value(statistic) <= self.alpha
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (infinite probe statistics as strings, which JSON lacks)."""
+        return {"statistic": self.statistic, "alpha": self.alpha, "source": self.source,
+                "probe_statistics": [s if math.isfinite(s) else repr(s) for s in self.probe_statistics]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Calibration":
+        return cls(str(data["statistic"]), float(data["alpha"]),
+                   tuple(float(s) for s in data["probe_statistics"]), str(data["source"]))

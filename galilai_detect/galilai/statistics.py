@@ -1,0 +1,136 @@
+"""Test statistics of a detection: how strongly the evidence says the test env is OOTD.
+
+Each statistic is a pure function of what a detection computed (:class:`Examination`), higher
+meaning more OOTD. The paper's verdict looks only at the second search's best bipartition; a
+calibrated verdict compares one of these statistics with its values on in-distribution probe envs
+(:mod:`galilai_detect.conformal`), so it only needs them to rank OOTD envs above in-distribution
+ones, not to be on any particular scale.
+
+| statistic | from | what it measures |
+|---|---|---|
+| `isolation` | second search | the best reward, over all plans, of the bipartition {test env} vs the belief set (0.1's score) |
+| `isolation_margin` | second search | the same, minus the best reward of isolating any belief-set training env under the same plan |
+| `nearest_ratio` | learned experiment | distance to the nearest training env, over that env's distance to its own nearest neighbour |
+| `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Examination", "STATISTICS", "StatisticFn", "isolation", "isolation_margin", "nearest_ratio",
+           "interpolation", "resolve_statistic"]
+
+_TINY = 1e-12
+
+
+@dataclass(frozen=True)
+class Examination:
+    """What one detection computed, before any verdict.
+
+    Attributes:
+        train_trajectories: ``(n_train, frames, obs_dim)`` the training envs under the learned experiment.
+        test_trajectory: ``(frames, obs_dim)`` the test env under it.
+        distances: ``(n_train + 1, n_train + 1)`` pairwise distances under it, the test env last.
+        belief: indices of the belief-set training envs, nearest first.
+        isolation: ``(plans, len(belief) + 1)`` for every plan of the second search, the reward of
+            isolating each env of (belief set, test env); ``-inf`` for unstable plans.
+        labels: ``(plans, len(belief) + 1)`` every plan's best bipartition.
+        rewards: ``(plans,)`` every plan's curiosity reward, in evaluation order.
+        plans: ``(plans, n_actions, action_dim)`` the second search's plans, in evaluation order.
+    """
+
+    train_trajectories: np.ndarray
+    test_trajectory: np.ndarray
+    distances: np.ndarray
+    belief: np.ndarray
+    isolation: np.ndarray
+    labels: np.ndarray
+    rewards: np.ndarray
+    plans: np.ndarray
+
+    def truncated(self, n_plans: int) -> "Examination":
+        """The examination a second search of only its first ``n_plans`` plans would have given."""
+        return Examination(self.train_trajectories, self.test_trajectory, self.distances, self.belief,
+                           self.isolation[:n_plans], self.labels[:n_plans], self.rewards[:n_plans], self.plans[:n_plans])
+
+    @property
+    def best(self) -> int:
+        """Index of the second search's best plan (the first maximum, as the search picks it)."""
+        return int(np.argmax(self.rewards))
+
+
+StatisticFn = Callable[[Examination], float]
+
+
+def isolation(ex: Examination) -> float:
+    """The best reward of isolating the test env from the belief set, over the second search."""
+    return float(np.max(ex.isolation[:, -1]))
+
+
+def isolation_margin(ex: Examination) -> float:
+    """Isolating the test env against isolating a belief-set training env, under the same plans.
+
+    An in-distribution test env lies among its belief set, so some training env there is as easy
+    to single out as it is; an OOTD one stands apart. The null comes from the same rollouts.
+    """
+    iso = ex.isolation
+    margin = iso[:, -1] - iso[:, :-1].max(axis=1)
+    margin = margin[np.isfinite(iso).all(axis=1)]
+    return float(margin.max()) if margin.size else float("inf")
+
+
+def _nearest_spacing(train: np.ndarray) -> np.ndarray:
+    """Each training env's distance to its nearest other training env."""
+    d = train.copy()
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def nearest_ratio(ex: Examination) -> float:
+    """Distance to the nearest training env relative to the training envs' local spacing there."""
+    to_test, train = ex.distances[-1, :-1], ex.distances[:-1, :-1]
+    nearest = int(np.argmin(to_test))
+    return float(to_test[nearest] / max(_nearest_spacing(train)[nearest], _TINY))
+
+
+def interpolation(ex: Examination) -> float:
+    """How far the test trajectory lies from the segment joining its two nearest training ones.
+
+    Trajectories are standardised per observation dimension over the training envs, so every
+    dimension counts alike; the residual is divided by the segment's length, so dense and
+    sparse regions of the seen range compare alike. Between two neighbouring training values an
+    in-distribution env's trajectory lies near that segment; a shift in another factor moves it off.
+    """
+    train, test = ex.train_trajectories, ex.test_trajectory
+    mean = train.mean(axis=(0, 1))
+    std = train.std(axis=(0, 1))
+    keep = std > 1e-8
+    z = (train[..., keep] - mean[keep]) / std[keep]
+    t = (test[..., keep] - mean[keep]) / std[keep]
+    a, b = (z[i].ravel() for i in np.argsort(ex.distances[-1, :-1], kind="stable")[:2])
+    t = t.ravel()
+    ab = b - a
+    length2 = float(ab @ ab)
+    lam = float(np.clip((t - a) @ ab / max(length2, _TINY), 0.0, 1.0))
+    residual = np.linalg.norm(t - (a + lam * ab))
+    return float(residual / max(np.sqrt(length2), _TINY))
+
+
+#: By name: what ``GalilAIDetector(statistic=...)`` accepts.
+STATISTICS: dict[str, StatisticFn] = {
+    "isolation": isolation,
+    "isolation_margin": isolation_margin,
+    "nearest_ratio": nearest_ratio,
+    "interpolation": interpolation,
+}
+
+
+def resolve_statistic(name: str) -> StatisticFn:
+    """The statistic called ``name``; ``ValueError`` naming the known ones otherwise."""
+    if name not in STATISTICS:
+        raise ValueError(f"unknown statistic {name!r}; known: {sorted(STATISTICS)}")
+    return STATISTICS[name]
