@@ -80,7 +80,7 @@ class PhysicsClock:
 
 
 def protocol(backend: str, train: list[gym.Env], test: gym.Env) -> tuple[float, float, float, object]:
-    det = GalilAIDetector(backend=backend, progress=False)
+    det = GalilAIDetector(backend=backend, progress=False, verdict="paper")  # the speed of one fit and detection
     with PhysicsClock() as fit_clock:
         t = time.perf_counter()
         det.fit(train, seed=0)

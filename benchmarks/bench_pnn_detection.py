@@ -29,7 +29,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     train = [gym.make("GalilAI/Hopper-v0", do={"mass": float(m)}) for m in np.linspace(0.2, 2.0, 9)]
-    det = PNNDetector(epochs=1, threshold=0.0, progress=False)
+    det = PNNDetector(epochs=1, threshold=0.0, progress=False, verdict="paper")  # a fixed threshold: no calibration
     t = time.perf_counter()
     det.fit(train, seed=0)
     fit_1_epoch = time.perf_counter() - t

@@ -2,8 +2,10 @@
 
 Part 1 replays the same open-loop actions under gravity and wind interventions: every difference
 in the trajectory is the factor's effect. Part 2 fits a GalilAI detector on Hoppers of varied mass
-(the training distribution of a transfer policy) and asks it about test envs: one of a mass it
-never saw (in distribution) and some with a factor it never saw varied (out of distribution).
+(the training distribution of a transfer policy), calibrates its verdict on 19 fresh Hoppers of
+that distribution (a false-positive rate of at most 5%), and asks it about test envs: some of a
+mass it never saw (in distribution) and some with a factor it never saw varied (out of
+distribution).
 
     python examples/demo.py [--seed 0] [--gif experiment.gif]
 """
@@ -18,6 +20,7 @@ import numpy as np
 
 import galilai_envs  # noqa: F401  (registers the GalilAI/* ids)
 from galilai_detect import GalilAIDetector
+from galilai_envs import TaskDistribution
 
 STEPS = 60
 INTERVENTIONS = {
@@ -27,10 +30,12 @@ INTERVENTIONS = {
     "gravity_x +10 (paper's wind)": {"gravity_x": 10.0},
     "wind +20 m/s (air)": {"wind": 20.0},
 }
-TRAIN_MASSES = np.round(np.linspace(0.2, 2.0, 9), 3)
+DIST = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
+TRAIN_MASSES = np.round(np.linspace(0.2, 2.0, 9), 3)  # DIST's grid
 TEST_ENVS = {
     "mass 1.0 (in distribution)": {"mass": 1.0},
     "mass 1.6 (in distribution)": {"mass": 1.6},
+    "gravity -12.3 (25% stronger)": {"gravity": -12.26},
     "gravity_x +10 (unseen factor)": {"gravity_x": 10.0},
     "gravity -19.6 (unseen factor)": {"gravity": -19.6},
 }
@@ -65,23 +70,28 @@ def interventions(seed: int) -> None:
 
 def detection(seed: int, gif: str | None) -> None:
     print(f"\nPart 2. GalilAI detector trained on Hopper masses {TRAIN_MASSES.tolist()} (x nominal)\n")
-    train = [gym.make("GalilAI/Hopper-v0", do={"mass": float(m)}) for m in TRAIN_MASSES]
     t = time.perf_counter()
-    detector = GalilAIDetector().fit(train, seed=seed)
-    print(f"  fit: {time.perf_counter() - t:.1f} s, experiment reward {detector.experiment.reward:.3f}, "
-          f"training clusters {detector.experiment.labels.tolist()}\n")
-    print(f"  {'test env':32s} {'OOTD?':>6s} {'score':>7s}  {'belief set (masses)':24s} {'time':>6s}")
+    detector = GalilAIDetector(alpha=0.05).fit(DIST, seed=seed)  # the 9-mass grid, then 19 probes off it
+    cal = detector.calibration
+    print(f"  fit and calibration: {time.perf_counter() - t:.1f} s, experiment reward {detector.experiment.reward:.3f}, "
+          f"training clusters {detector.experiment.labels.tolist()}")
+    print(f"  calibrated on {len(cal.probe_statistics)} probe Hoppers: {cal.statistic} from "
+          f"{min(cal.probe_statistics):.3f} to {max(cal.probe_statistics):.3f}\n")
+    print(f"  {'test env':32s} {'OOTD?':>6s} {'score':>7s} {'p-value':>8s} {'paper rule':>10s}  {'belief set (masses)':24s} {'time':>6s}")
     for label, do in TEST_ENVS.items():
         test_env = gym.make("GalilAI/Hopper-v0", do=do)
         t = time.perf_counter()
         d = detector.detect(test_env)
         belief = [float(TRAIN_MASSES[i]) for i in d.info["belief_set"]]
-        print(f"  {label:32s} {'yes' if d.is_ootd else 'no':>6s} {d.score:7.3f}  {str(belief):24s} "
-              f"{time.perf_counter() - t:5.1f}s")
+        paper = "alone" if d.info["paper_verdict"] else "not alone"
+        print(f"  {label:32s} {'yes' if d.is_ootd else 'no':>6s} {d.score:7.3f} {d.info['p_value']:8.3f} {paper:>10s}  "
+              f"{str(belief):24s} {time.perf_counter() - t:5.1f}s")
         if gif and do == {"gravity_x": 10.0}:
             from galilai_detect.render import render_detection
             print(f"    (experiment in the belief set and the test env written to {render_detection(detector, test_env, d, gif)})")
-    print("\n  score: the best curiosity reward for isolating the test env (higher = more OOTD)")
+    print(f"\n  score: the {cal.statistic} statistic (higher = more OOTD); OOTD when its p-value among the probes is "
+          f"at most alpha = {detector.alpha}.\n  paper rule: whether the second search leaves the test env alone in "
+          "its cluster (GalilAIDetector(verdict='paper')).")
 
 
 def main() -> None:

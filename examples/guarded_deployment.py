@@ -68,7 +68,8 @@ def run(env: OOTDProbeWrapper, model, steps: int, seed: int) -> dict:
         total += float(reward)
         if terminated or truncated:
             break
-    return {"return": total, "ootd": info["ootd"], "score": info["ootd_score"], "action": response}
+    return {"return": total, "ootd": info["ootd"], "score": info["ootd_score"], "p": info["ootd_p_value"],
+            "action": response}
 
 
 def main() -> None:
@@ -86,10 +87,11 @@ def main() -> None:
         rows[label] = run(env, model, args.steps, args.seed)
         plain = gym.make(dist.env_id, do=do)  # the same policy, unguarded, for comparison
         rows[label]["unguarded"] = run(OOTDProbeWrapper(plain, detector, when="manual"), model, args.steps, args.seed)["return"]
-    print(f"\n{'test env':28s} {'OOTD?':>6s} {'score':>7s} {'control':>9s} {'return':>8s} {'unguarded':>10s}")
+    print(f"\n{'test env':28s} {'OOTD?':>6s} {'score':>7s} {'p-value':>8s} {'control':>9s} {'return':>8s} {'unguarded':>10s}")
     for label, r in rows.items():
         control = "fallback" if r["action"] == "fallback" else "policy"
-        print(f"{label:28s} {'yes' if r['ootd'] else 'no':>6s} {r['score']:7.2f} {control:>9s} {r['return']:8.1f} {r['unguarded']:10.1f}")
+        print(f"{label:28s} {'yes' if r['ootd'] else 'no':>6s} {r['score']:7.2f} {r['p']:8.3f} {control:>9s} "
+              f"{r['return']:8.1f} {r['unguarded']:10.1f}")
     fig, ax = plt.subplots(figsize=(7, 3.5))
     labels = list(rows)
     colours = ["tab:red" if rows[k]["ootd"] else "tab:green" for k in labels]

@@ -46,6 +46,7 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     |---|---|
     | `info["ootd"]` | `True`/`False`, or `None` before the first probe |
     | `info["ootd_score"]` | the detector's score (higher = more OOTD), or `None` |
+    | `info["ootd_p_value"]` | the calibrated verdict's p-value (flagged when at most its `alpha`), or `None` |
     | `info["ootd_response"]` | `"none"` (the policy has control), `"report"`, `"stop"`, `"fallback"` or `"handler"` |
 
     Responses to an OOTD verdict (``response=``):
@@ -120,6 +121,8 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _report(self, info: dict[str, Any]) -> dict[str, Any]:
         info["ootd"] = None if self.detection is None else bool(self.detection.is_ootd)
         info["ootd_score"] = None if self.detection is None else float(self.detection.score)
+        p = None if self.detection is None else self.detection.info.get("p_value")
+        info["ootd_p_value"] = None if p is None else float(p)
         info["ootd_response"] = self.response if self.flagged else "none"
         return info
 

@@ -11,6 +11,7 @@ import pytest
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
+from galilai_envs import TaskDistribution
 from galilai_envs.locomotion import CausalHopperEnv
 
 TRAIN_MASSES = np.linspace(0.2, 2.0, 9)
@@ -26,10 +27,13 @@ def train_envs() -> list[gym.Env]:
     return [hopper(mass=float(m)) for m in TRAIN_MASSES]
 
 
+HOPPER_MASS = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})  # its grid: TRAIN_MASSES
+
+
 @pytest.fixture(scope="module")
 def fitted() -> dict[int, GalilAIDetector]:
-    envs = train_envs()
-    return {seed: GalilAIDetector(search=SMALL, progress=False).fit(envs, seed=seed) for seed in SEEDS}
+    """The default (calibrated) verdict, on 19 probes drawn from the distribution."""
+    return {seed: GalilAIDetector(search=SMALL, progress=False).fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
 
 
 @pytest.mark.parametrize("do", [{"gravity": -19.6}, {"gravity": -2.0}, {"gravity_x": 10.0}],
@@ -79,11 +83,12 @@ def test_same_seed_same_verdict_and_bit_identical_score_with_any_thread_count():
     test = hopper(gravity=-5.0)
     results = []
     for threads in (1, 2, 2):
-        det = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), n_threads=threads, progress=False)
+        det = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), n_threads=threads, progress=False,
+                              verdict="paper")
         d = det.fit(envs, seed=11).detect(test)
         results.append((d.is_ootd, d.score, d.info["labels"], d.info["experiment"]))
     assert results[0] == results[1] == results[2]
-    other = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), progress=False).fit(envs, seed=12)
+    other = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), progress=False, verdict="paper").fit(envs, seed=12)
     assert other.detect(test).info["experiment"] != results[0][3]
 
 
@@ -105,7 +110,9 @@ def test_save_and_load_without_pickle_give_the_same_detection(fitted, tmp_path):
     loaded = GalilAIDetector.load(tmp_path / "det")
     test = hopper(gravity=-19.6)
     a, b = det.detect(test), loaded.detect(test)
-    assert (a.is_ootd, a.score, a.info["labels"]) == (b.is_ootd, b.score, b.info["labels"])
+    assert (a.is_ootd, a.score, a.info["labels"], a.info["p_value"]) == (b.is_ootd, b.score, b.info["labels"],
+                                                                         b.info["p_value"])
+    assert loaded.calibration == det.calibration and loaded.calibration is not None  # kept, as JSON
 
 
 def test_belief_rules(fitted):
@@ -124,13 +131,13 @@ def test_belief_rules(fitted):
 
 
 def test_knn_with_fewer_training_envs_than_k_uses_them_all():
-    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False)  # k = 3
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False, verdict="paper")  # k = 3
     det.fit([hopper(mass=0.5), hopper(mass=1.5)], seed=0)
     assert sorted(det.detect(hopper(mass=1.0)).info["belief_set"]) == [0, 1]
 
 
 def test_clear_errors():
-    det = GalilAIDetector(search=SMALL, progress=False)
+    det = GalilAIDetector(search=SMALL, progress=False, verdict="paper")
     with pytest.raises(RuntimeError, match="fit"):
         det.detect(hopper())
     with pytest.raises(ValueError, match="at least two"):
@@ -158,7 +165,8 @@ def test_unstable_test_env_is_flagged_not_crashed(fitted, tmp_path, monkeypatch)
 
 def test_generic_step_loop_backend_end_to_end(tmp_path):
     train = [gym.make("Pendulum-v1", g=g) for g in (8.0, 9.0, 10.0, 11.0)]
-    det = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2, hold=5), k=2, progress=False).fit(train, seed=0)
+    det = GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2, hold=5), k=2, progress=False,
+                          verdict="paper").fit(train, seed=0)
     heavy = gym.make("Pendulum-v1", g=9.5)
     heavy.unwrapped.m = 3.0  # an unseen factor: the pendulum's mass
     d = det.detect(heavy)
@@ -173,7 +181,80 @@ def test_generic_step_loop_backend_end_to_end(tmp_path):
 def test_works_with_the_manipulation_envs():
     pytest.importorskip("gymnasium_robotics")
     train = [gym.make("GalilAI/FetchPush-v0", do={"block_mass": m}) for m in (1.0, 2.0, 3.0)]
-    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1, hold=2), k=2, progress=False).fit(train, seed=0)
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1, hold=2), k=2, progress=False,
+                          verdict="paper").fit(train, seed=0)
     assert det.fitted.backend.name == "step_loop"  # Fetch acts through mocap, not actuator controls
     d = det.detect(gym.make("GalilAI/FetchPush-v0", do={"gravity": -19.6}))
     assert isinstance(d.is_ootd, bool) and np.isfinite(d.score) and len(d.info["labels"]) == 3
+
+
+# -- the calibrated verdict ------------------------------------------------------------------------
+def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
+    det = fitted[0]
+    cal = det.calibration
+    assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == 19
+    for do in ({"gravity_x": 10.0}, {"mass": 1.3}):
+        d = det.detect(hopper(**do))
+        p = d.info["p_value"]
+        assert d.info["statistic"] == det.statistic and d.score == d.info["statistics"][det.statistic]
+        assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 20
+        assert d.is_ootd == (p <= det.alpha)
+        assert isinstance(d.info["paper_verdict"], bool)
+
+
+def test_probes_are_drawn_off_the_grid_and_reproducibly():
+    points = HOPPER_MASS.probe_points(50, seed=3)
+    values = np.array([p["mass"] for p in points])
+    assert values.min() >= 0.2 and values.max() <= 2.0
+    assert np.abs(values[:, None] - TRAIN_MASSES[None]).min() > 1e-3
+    assert points == HOPPER_MASS.probe_points(50, seed=3) and points != HOPPER_MASS.probe_points(50, seed=4)
+
+
+def test_user_probes_and_leave_one_out():
+    tiny = CEMConfig(n_plans=4, n_iterations=1)
+    envs = train_envs()
+    det = GalilAIDetector(search=tiny, progress=False, alpha=0.1).fit(envs, seed=0)  # 9 envs: alpha 0.1 by LOO
+    assert det.calibration is not None and det.calibration.source == "leave-one-out"
+    assert len(det.calibration.probe_statistics) == 9
+    assert det.detect(hopper(mass=1.0)).info["p_value"] >= 0.1
+    probes = [hopper(mass=m) for m in np.linspace(0.25, 1.95, 19)]
+    det = GalilAIDetector(search=tiny, progress=False).fit(envs, seed=0)
+    with pytest.raises(RuntimeError, match="calibrate"):
+        det.detect(hopper())  # 9 training envs cannot hold alpha = 0.05 alone
+    assert det.calibrate(probes) is det and det.calibration.source == "user"
+    again = GalilAIDetector(search=tiny, progress=False).fit(envs, seed=0, probe_envs=probes)
+    assert again.calibration == det.calibration
+
+
+def test_bad_calibration_input_raises_before_any_rollout(monkeypatch):
+    with pytest.raises(ValueError, match="alpha"):
+        GalilAIDetector(alpha=0.0)
+    with pytest.raises(ValueError, match="alpha"):
+        GalilAIDetector(alpha=1.5)
+    with pytest.raises(ValueError, match="verdict"):
+        GalilAIDetector(verdict="strict")
+    with pytest.raises(ValueError, match="statistic"):
+        GalilAIDetector(statistic="nope")
+    with pytest.raises(ValueError, match="99"):
+        GalilAIDetector(alpha=0.01, n_probes=50)
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False)
+    from galilai_detect.backends import MujocoBackend
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("a rollout ran before the input was checked")
+
+    monkeypatch.setattr(MujocoBackend, "rollout", no_rollouts)
+    with pytest.raises(ValueError, match="at least 19"):
+        det.fit(train_envs(), seed=0, probe_envs=[hopper()] * 5)
+    with pytest.raises(ValueError, match="probe env #0"):
+        det.fit(train_envs(), seed=0, probe_envs=[gym.make("GalilAI/Walker2d-v0")] * 19)
+
+
+def test_a_first_stage_statistic_needs_no_second_search():
+    probes = [hopper(mass=m) for m in np.linspace(0.25, 1.95, 19)]
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), statistic="nearest_ratio", progress=False)
+    det.fit(train_envs(), seed=0, probe_envs=probes)
+    d = det.detect(hopper(gravity_x=10.0))
+    assert d.info["paper_verdict"] is None and "labels" not in d.info  # no second search ran
+    assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation"} and d.info["p_value"] is not None
+    assert d.score == d.info["statistics"]["nearest_ratio"]

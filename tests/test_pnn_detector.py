@@ -14,7 +14,7 @@ from galilai_detect import CEMConfig, Detector, GalilAIDetector, PNNDetector, ma
 from galilai_detect.persistence import load_detector
 
 SMALL = {"search": CEMConfig(n_plans=20, n_iterations=2), "ensemble_size": 5, "hidden_sizes": (64, 64),
-         "epochs": 30, "calibration_seeds": 1, "calibration_envs": 2, "progress": False}
+         "epochs": 30, "calibration_seeds": 1, "calibration_envs": 2, "progress": False, "verdict": "paper"}
 SEEDS = (0, 1, 2)
 
 
@@ -76,6 +76,23 @@ def test_both_detectors_share_the_interface_and_are_nameable():
     assert isinstance(make_detector("pnn", **SMALL), Detector)
     assert isinstance(GalilAIDetector(), Detector)
     assert isinstance(make_detector("pnn", epochs=3), PNNDetector)
+
+
+def test_calibrated_verdict_on_held_out_probes(tmp_path):
+    quick = {**SMALL, "verdict": "calibrated", "alpha": 0.1, "epochs": 5}
+    train = [hopper(mass=m) for m in (0.4, 0.9, 1.4, 1.9)]
+    probes = [hopper(mass=m) for m in np.linspace(0.45, 1.85, 9)]
+    uncalibrated = PNNDetector(**quick).fit(train, seed=0)
+    with pytest.raises(RuntimeError, match="calibrate"):
+        uncalibrated.detect(hopper())
+    with pytest.raises(ValueError, match="at least 9"):
+        uncalibrated.calibrate(probes[:5])
+    det = PNNDetector(**quick).fit(train, seed=0, probe_envs=probes)
+    assert det.calibration is not None and len(det.calibration.probe_statistics) == 9
+    d = det.detect(hopper(gravity=-19.6))
+    assert d.info["p_value"] == det.calibration.p_value(d.score) and d.is_ootd == (d.info["p_value"] <= 0.1)
+    det.save(tmp_path / "pnn")
+    assert PNNDetector.load(tmp_path / "pnn").detect(hopper(gravity=-19.6)).info["p_value"] == d.info["p_value"]
 
 
 def test_bad_input(fitted, tmp_path, monkeypatch):

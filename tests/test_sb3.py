@@ -116,7 +116,10 @@ def test_vec_env_form_and_eval_callback_report_flags_next_to_returns(policy, det
     venv = make_guarded_vec_env(DIST.env_id, detector, n_envs=1, seed=0, env_kwargs={"do": {"gravity": -19.6}},
                                 response="report")
     returns, flags, scores = evaluate_with_ootd(policy, venv, n_eval_episodes=2)
-    assert len(returns) == 2 and flags == [True, True] and all(s > 0 for s in scores)
+    assert len(returns) == 2 and flags == [True, True] and len(scores) == 2
+    *_, p_values = evaluate_with_ootd(policy, venv, n_eval_episodes=1, with_p_values=True)
+    assert p_values == [detector.detect(gym.make(DIST.env_id, do={"gravity": -19.6})).info["p_value"]]
+    assert p_values[0] <= detector.alpha
     callback = OOTDEvalCallback(venv, eval_freq=64, n_eval_episodes=1, verbose=0)
     policy.learn(total_timesteps=64, callback=callback, reset_num_timesteps=False)
     assert callback.ootd_history and callback.ootd_history[-1][2] == 1.0

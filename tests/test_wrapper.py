@@ -21,7 +21,7 @@ class CountingDetector:
     def fit(self, train_envs, seed=None):
         return self
 
-    def detect(self, test_env: gym.Env) -> Detection:
+    def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
         self.calls += 1
         return Detection(self.verdict, 1.5 if self.verdict else -1.0, {})
 
@@ -29,7 +29,7 @@ class CountingDetector:
 @pytest.fixture(scope="module")
 def detector() -> GalilAIDetector:
     train = [gym.make("GalilAI/Hopper-v0", do={"mass": m}) for m in (0.3, 0.8, 1.3, 1.8)]
-    return GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), progress=False).fit(train, seed=0)
+    return GalilAIDetector(search=CEMConfig(n_plans=6, n_iterations=2), progress=False, verdict="paper").fit(train, seed=0)
 
 
 def test_probe_does_not_consume_the_users_episode(detector):
@@ -54,6 +54,16 @@ def test_info_reports_the_verdict_on_reset_and_step(detector):
     assert info["ootd"] is True and info["ootd_score"] == wrapped.detection.score
     _, _, _, _, info = wrapped.step(wrapped.action_space.sample())
     assert info["ootd"] is True and isinstance(info["ootd_score"], float)
+    assert info["ootd_p_value"] is None  # the paper's verdict states none
+
+
+def test_info_reports_a_calibrated_verdicts_p_value():
+    class Calibrated(CountingDetector):
+        def detect(self, test_env, seed=None):
+            return Detection(True, 2.0, {"p_value": 0.05})
+
+    _, info = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), Calibrated(True)).reset(seed=0)
+    assert info["ootd"] is True and info["ootd_p_value"] == 0.05
 
 
 @pytest.mark.parametrize("when,expected_calls", [("first_reset", 1), ("every_reset", 3), ("manual", 0)])

@@ -26,7 +26,7 @@ from galilai_detect.detection import Detection
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
 from galilai_detect.conformal import Calibration, check_alpha, min_probes
-from galilai_detect.galilai.statistics import STATISTICS, Examination, resolve_statistic
+from galilai_detect.galilai.statistics import FIRST_STAGE, Examination, available, resolve_statistic
 from galilai_detect.galilai.verdict import is_alone, isolation_masks
 from galilai_detect.persistence import DetectorState, load_detector, save_detector
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
@@ -210,6 +210,10 @@ class GalilAIDetector:
         return self.fitted.experiment
 
     @property
+    def _needs_second_search(self) -> bool:
+        return self.statistic not in FIRST_STAGE
+
+    @property
     def calibration(self) -> Calibration | None:
         """The probe statistics of the calibrated verdict (``None`` until calibrated)."""
         return self._calibration
@@ -308,16 +312,18 @@ class GalilAIDetector:
         for j, (copy, i) in enumerate(tqdm(list(zip(copies, held)), desc="GalilAI calibrate", leave=False,
                                            disable=not self.progress)):
             probe = fitted.copies[i] if i is not None else copy
-            ex = self._examine_copy(probe, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i)
+            ex = self._examine_copy(probe, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,
+                                    second_search=self._needs_second_search)
             values.append(float("inf") if ex is None else fn(ex))
         return Calibration(self.statistic, self.alpha, tuple(values), source)
 
-    def examine(self, test_env: gym.Env, seed: int | None = None) -> Examination | None:
+    def examine(self, test_env: gym.Env, seed: int | None = None, second_search: bool = True) -> Examination | None:
         """Everything a detection computes before its verdict (``None``: the experiment made the
         test env's simulation diverge, which it did in no training env).
 
         ``seed`` overrides the second search's seed (default: derived from the fit seed, so the
-        same fitted detector examines the same env the same way every time).
+        same fitted detector examines the same env the same way every time). ``second_search=False``
+        stops after the learned experiment (enough for the first-stage statistics).
         """
         fitted = self.fitted
         cls = fitted.backend
@@ -328,9 +334,10 @@ class GalilAIDetector:
         if cls.signature(test_copy) != fitted.signature():
             raise ValueError("the test env's spaces differ from the training envs': "
                              f"{cls.signature(test_copy)} vs {fitted.signature()}")
-        return self._examine_copy(test_copy, fitted.seed if seed is None else seed)
+        return self._examine_copy(test_copy, fitted.seed if seed is None else seed, second_search=second_search)
 
-    def _examine_copy(self, test_copy: Any, seed: int, exclude: int | None = None) -> Examination | None:
+    def _examine_copy(self, test_copy: Any, seed: int, exclude: int | None = None,
+                      second_search: bool = True) -> Examination | None:
         """:meth:`examine` of a backend copy, the second search seeded from ``seed``'s detection
         stream; ``exclude``: leave that training env out (leave-one-out calibration)."""
         fitted = self.fitted
@@ -345,6 +352,10 @@ class GalilAIDetector:
         to_test = distances[-1, :-1]
         # k is an upper bound: with k or fewer training envs the belief set holds them all
         belief = belief_set(to_test, exp.labels[keep], self.belief, min(self.k, len(to_test)), self.epsilon)
+        if not second_search:
+            n = len(belief) + 1
+            return Examination(train, outcome.obs[0, 0], distances, keep[belief], np.empty((0, n)),
+                               np.empty((0, n), dtype=np.int8), np.empty(0), np.empty((0, *exp.plan.shape)))
         copies = [fitted.copies[i] for i in keep[belief]] + [test_copy]
         second = self._search(cls, copies, exp.hold, self.detect_search, make_rng(seed, Stream.DETECT),
                               "GalilAI detect", isolate=True)
@@ -376,17 +387,27 @@ class GalilAIDetector:
                                f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
         # The calibration's own statistic: the probes were scored with it.
         name = calibration.statistic if self.verdict == "calibrated" and calibration is not None else "isolation"
-        ex = self.examine(test_env, seed)
+        ex = self.examine(test_env, seed, second_search=self.verdict == "paper" or name not in FIRST_STAGE)
         if ex is None:
             p = calibration.p_value(float("inf")) if calibration is not None else None
             return Detection(True, float("inf"), {"unstable": True, "p_value": p, "statistic": name,
                              "reason": "the experiment made the test env's simulation diverge, which it did "
                                        "in no training env"})
-        best = ex.best
-        labels = ex.labels[best]
-        paper = is_alone(labels, len(labels) - 1)
-        statistics = {key: fn(ex) for key, fn in STATISTICS.items()}
+        statistics = available(ex)
         score = statistics[name]
+        search_info: dict[str, Any] = {"paper_verdict": None}
+        if ex.searched:  # the second search ran: the paper's verdict and its experiment
+            best = ex.best
+            labels = ex.labels[best]
+            search_info = {
+                "paper_verdict": is_alone(labels, len(labels) - 1),
+                "labels": labels.tolist(),
+                "reward": float(ex.rewards[best]),
+                "rewards_per_iteration": ex.rewards.reshape(self.detect_search.n_iterations, -1).max(axis=1).tolist(),
+                "experiment": ex.plans[best].tolist(),
+                "hold": self.experiment.hold,
+            }
+        paper = bool(search_info["paper_verdict"])
         p = calibration.p_value(statistics[calibration.statistic]) if calibration is not None else None
         is_ootd = paper if self.verdict == "paper" else p is not None and p <= self.alpha
         to_test = ex.distances[-1, :-1]
@@ -395,17 +416,12 @@ class GalilAIDetector:
             "p_value": p,
             "alpha": self.alpha if calibration is not None else None,
             "statistic": name,
-            "paper_verdict": paper,
             "statistics": statistics,
             "belief_set": ex.belief.tolist(),
             "belief_distances": to_test[ex.belief].tolist(),
             "distances_to_train": to_test.tolist(),
-            "labels": labels.tolist(),
-            "reward": float(ex.rewards[best]),
-            "rewards_per_iteration": ex.rewards.reshape(self.detect_search.n_iterations, -1).max(axis=1).tolist(),
             "fit_rewards_per_iteration": self.experiment.search.best_rewards,
-            "experiment": ex.plans[best].tolist(),
-            "hold": self.experiment.hold,
+            **search_info,
             "unstable": False,
         }
         return Detection(bool(is_ootd), float(score), info)

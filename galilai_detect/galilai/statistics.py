@@ -12,6 +12,7 @@ ones, not to be on any particular scale.
 | `isolation_margin` | second search | the same, minus the best reward of isolating any belief-set training env under the same plan |
 | `nearest_ratio` | learned experiment | distance to the nearest training env, over that env's distance to its own nearest neighbour |
 | `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
+| `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Examination", "STATISTICS", "StatisticFn", "isolation", "isolation_margin", "nearest_ratio",
-           "interpolation", "resolve_statistic"]
+__all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
+           "nearest_ratio", "interpolation", "local_interpolation", "resolve_statistic", "available"]
 
 _TINY = 1e-12
 
@@ -37,7 +38,8 @@ class Examination:
         distances: ``(n_train + 1, n_train + 1)`` pairwise distances under it, the test env last.
         belief: indices of the belief-set training envs, nearest first.
         isolation: ``(plans, len(belief) + 1)`` for every plan of the second search, the reward of
-            isolating each env of (belief set, test env); ``-inf`` for unstable plans.
+            isolating each env of (belief set, test env); ``-inf`` for unstable plans. No rows
+            when the second search was skipped (a first-stage statistic needs none).
         labels: ``(plans, len(belief) + 1)`` every plan's best bipartition.
         rewards: ``(plans,)`` every plan's curiosity reward, in evaluation order.
         plans: ``(plans, n_actions, action_dim)`` the second search's plans, in evaluation order.
@@ -56,6 +58,11 @@ class Examination:
         """The examination a second search of only its first ``n_plans`` plans would have given."""
         return Examination(self.train_trajectories, self.test_trajectory, self.distances, self.belief,
                            self.isolation[:n_plans], self.labels[:n_plans], self.rewards[:n_plans], self.plans[:n_plans])
+
+    @property
+    def searched(self) -> bool:
+        """Whether the second search ran."""
+        return len(self.rewards) > 0
 
     @property
     def best(self) -> int:
@@ -97,6 +104,27 @@ def nearest_ratio(ex: Examination) -> float:
     return float(to_test[nearest] / max(_nearest_spacing(train)[nearest], _TINY))
 
 
+def _standardized(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
+    """Flattened trajectories, each observation dimension standardised over the training envs."""
+    train, test = ex.train_trajectories, ex.test_trajectory
+    mean, std = train.mean(axis=(0, 1)), train.std(axis=(0, 1))
+    keep = std > 1e-8
+    z = (train[..., keep] - mean[keep]) / std[keep]
+    t = (test[..., keep] - mean[keep]) / std[keep]
+    return z.reshape(len(z), -1), t.ravel()
+
+
+def _segment_residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
+    """Distance from ``point`` to the segment joining its two nearest ``candidates``, over the
+    segment's length; and those two."""
+    near = candidates[np.argsort(np.linalg.norm(z[candidates] - point, axis=1), kind="stable")[:2]]
+    a, b = z[near[0]], z[near[1]]
+    ab = b - a
+    length2 = max(float(ab @ ab), _TINY)
+    lam = float(np.clip((point - a) @ ab / length2, 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + lam * ab)) / np.sqrt(length2)), int(near[0]), int(near[1])
+
+
 def interpolation(ex: Examination) -> float:
     """How far the test trajectory lies from the segment joining its two nearest training ones.
 
@@ -105,20 +133,31 @@ def interpolation(ex: Examination) -> float:
     sparse regions of the seen range compare alike. Between two neighbouring training values an
     in-distribution env's trajectory lies near that segment; a shift in another factor moves it off.
     """
-    train, test = ex.train_trajectories, ex.test_trajectory
-    mean = train.mean(axis=(0, 1))
-    std = train.std(axis=(0, 1))
-    keep = std > 1e-8
-    z = (train[..., keep] - mean[keep]) / std[keep]
-    t = (test[..., keep] - mean[keep]) / std[keep]
-    a, b = (z[i].ravel() for i in np.argsort(ex.distances[-1, :-1], kind="stable")[:2])
-    t = t.ravel()
-    ab = b - a
-    length2 = float(ab @ ab)
-    lam = float(np.clip((t - a) @ ab / max(length2, _TINY), 0.0, 1.0))
-    residual = np.linalg.norm(t - (a + lam * ab))
-    return float(residual / max(np.sqrt(length2), _TINY))
+    z, t = _standardized(ex)
+    return _segment_residual(z, t, np.arange(len(z)))[0]
 
+
+def local_interpolation(ex: Examination) -> float:
+    """:func:`interpolation` relative to how well the training envs there interpolate each other.
+
+    Where the seen factor changes the outcome fast (a light robot), even in-distribution
+    trajectories lie far from the segments between training envs. Each of the two training envs
+    nearest the test env is interpolated from its own two nearest others (leave one out); the
+    test env's residual is divided by the larger of theirs, so a global threshold fits the
+    whole seen range.
+    """
+    z, t = _standardized(ex)
+    everyone = np.arange(len(z))
+    if len(z) < 3:
+        return _segment_residual(z, t, everyone)[0]
+    residual, a, b = _segment_residual(z, t, everyone)
+    local = max(_segment_residual(z, z[j], everyone[everyone != j])[0] for j in (a, b))
+    return residual / max(local, _TINY)
+
+
+#: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
+#: of them needs one rollout per env and no second search.
+FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation"})
 
 #: By name: what ``GalilAIDetector(statistic=...)`` accepts.
 STATISTICS: dict[str, StatisticFn] = {
@@ -126,6 +165,7 @@ STATISTICS: dict[str, StatisticFn] = {
     "isolation_margin": isolation_margin,
     "nearest_ratio": nearest_ratio,
     "interpolation": interpolation,
+    "local_interpolation": local_interpolation,
 }
 
 
@@ -134,3 +174,8 @@ def resolve_statistic(name: str) -> StatisticFn:
     if name not in STATISTICS:
         raise ValueError(f"unknown statistic {name!r}; known: {sorted(STATISTICS)}")
     return STATISTICS[name]
+
+
+def available(ex: Examination) -> dict[str, float]:
+    """Every statistic the examination can give (the second search's only if it ran)."""
+    return {name: fn(ex) for name, fn in STATISTICS.items() if ex.searched or name in FIRST_STAGE}

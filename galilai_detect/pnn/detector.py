@@ -3,14 +3,14 @@
 Data: the transitions of the first-round experiments in the training envs (every plan GalilAI's
 first CEM search evaluates); for a test env, the same action sequences rolled out there. One
 ensemble is fitted on the training transitions, one on the test env's; the score is
-``KL(f_test || f_train)`` averaged over the test transitions' inputs, and the env is flagged when
-the score exceeds a threshold: the mean score of in-distribution envs over calibration seeds that
-the evaluation never uses (the paper: 5).
+``KL(f_test || f_train)`` averaged over the test transitions' inputs.
 
-Calibration without user input uses the training envs themselves as the in-distribution probes
-(``calibration_envs`` of them, spread over the list). Their transitions are part of the training
-model's data, which biases that threshold low (more false positives); pass held-out
-in-distribution envs to :meth:`PNNDetector.calibrate` for an unbiased one.
+Two verdicts. ``"calibrated"`` (default), as GalilAI's: the conformal p-value of the score among
+held-out in-distribution probe envs, flagged at most ``alpha``. ``"paper"``: flagged above a
+threshold, the mean score of in-distribution envs over calibration seeds that the evaluation
+never uses (the paper: 5); without envs given, those are training envs themselves, whose
+transitions are part of the training model's data, which biases that threshold low (more false
+positives).
 """
 
 from __future__ import annotations
@@ -23,10 +23,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
+from galilai_detect.conformal import Calibration, check_alpha, min_probes
 from galilai_detect.detection import Detection
-from galilai_detect.galilai.detector import GalilAIDetector
+from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.persistence import DetectorState, load_detector, save_detector
 from galilai_detect.pnn.data import transitions_from_rollouts
@@ -51,19 +53,38 @@ class PNNDetector:
         epochs: training epochs of each ensemble (the paper: 40).
         batch_size: minibatch size (not given in the paper).
         lr: Adam's learning rate (the paper: 1e-3).
-        calibration_seeds: held-out seeds averaged for the threshold (the paper: 5).
-        calibration_envs: how many training envs probe the threshold when no envs are given.
-        threshold: a fixed threshold instead of calibration.
+        calibration_seeds: ``verdict="paper"``: held-out seeds averaged for the threshold (the paper: 5).
+        calibration_envs: ``verdict="paper"``: how many envs (of the training envs, or of those given
+            to :meth:`calibrate`) probe the threshold.
+        threshold: ``verdict="paper"``: a fixed threshold instead of calibration.
         backend: as for :class:`~galilai_detect.GalilAIDetector`.
         n_threads: as for :class:`~galilai_detect.GalilAIDetector`.
         progress: as for :class:`~galilai_detect.GalilAIDetector`.
+        verdict: ``"calibrated"`` (default): flag the test env when the conformal p-value of its KL
+            among in-distribution probe envs (one model each, never the training envs) is at most
+            ``alpha``, as GalilAI's calibrated verdict does; ``"paper"``: flag it above the mean KL
+            of probes over ``calibration_seeds`` seeds (by default the training envs themselves).
+        alpha: the calibrated verdict's false-positive rate, in (0, 1).
+        n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
+            (default: the fewest ``alpha`` allows, 19 for 0.05).
+
+    With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
+    ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
+    probes, :meth:`detect` asks for :meth:`calibrate` first (holding the training envs out one at a
+    time would mean one training model per env).
     """
 
     def __init__(self, search: CEMConfig | Mapping[str, Any] | None = None, ensemble_size: int = 10,
                  hidden_sizes: Sequence[int] = (200, 200), epochs: int = 40, batch_size: int = 256,
                  lr: float = 1e-3, calibration_seeds: int = 5, calibration_envs: int = 3,
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
-                 progress: bool = True) -> None:
+                 progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
+                 n_probes: int | None = None) -> None:
+        if verdict not in VERDICTS:
+            raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
+        alpha = check_alpha(alpha)
+        if n_probes is not None and n_probes < min_probes(alpha):
+            raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} probes, n_probes={n_probes}")
         if calibration_seeds < 1 and threshold is None:
             raise ValueError("calibration_seeds must be at least 1 unless a threshold is given")
         if calibration_envs < 1:
@@ -74,6 +95,10 @@ class PNNDetector:
         self.calibration_seeds = int(calibration_seeds)
         self.calibration_envs = int(calibration_envs)
         self.threshold = threshold
+        self.verdict = verdict
+        self.alpha = alpha
+        self.n_probes = n_probes
+        self.calibration: Calibration | None = None
         self.backend = backend
         self.n_threads = n_threads
         self.progress = progress
@@ -131,16 +156,29 @@ class PNNDetector:
         return kl_score(test_model, self.model, data[0], data[1])
 
     # -- public API ------------------------------------------------------------------------------
-    def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None) -> "PNNDetector":
-        """Run the first-round experiments, fit the training model, calibrate the threshold."""
-        if isinstance(train_envs, TaskDistribution):
-            train_envs = train_envs.grid_envs()
-        train_envs = list(train_envs)
+    def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
+            probe_envs: Sequence[gym.Env] | None = None) -> "PNNDetector":
+        """Run the first-round experiments, fit the training model, calibrate the verdict.
+
+        Args:
+            train_envs: the training envs, or a :class:`~galilai_envs.TaskDistribution` (its grid of
+                9 values per seen factor; with the calibrated verdict, ``n_probes`` probe envs are
+                drawn from it off the grid).
+            seed: the seed of the search, the models and the probes.
+            probe_envs: in-distribution envs to calibrate on (see :meth:`calibrate`).
+        """
         seed = resolve_seed(seed)
+        dist = train_envs if isinstance(train_envs, TaskDistribution) else None
+        train_envs = list(dist.grid_envs() if dist is not None else train_envs)
+        if probe_envs is None and dist is not None and self.verdict == "calibrated":
+            probe_envs = dist.probe_envs(self.n_probes or min_probes(self.alpha), seed=derive_seed(seed, Stream.CALIBRATE))
+        if probe_envs is not None:
+            self._check_probe_count(probe_envs)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
         # GalilAI's first search with the same seed: both detectors see the same experiments.
         fitted = GalilAIDetector(search=self.search, backend=self.backend, n_threads=self.n_threads,
-                                 progress=self.progress).fit(train_envs, seed, on_rollout=rollouts.append).fitted
+                                 progress=self.progress, verdict="paper").fit(train_envs, seed,
+                                                                              on_rollout=rollouts.append).fitted
         search = fitted.experiment.search
         assert search.plans is not None
         self._seed = seed
@@ -149,19 +187,58 @@ class PNNDetector:
         self.plans = search.plans.reshape(-1, *search.plans.shape[2:])
         self.hold = fitted.experiment.hold
         self.model = self._fit_model(self._to_transitions(rollouts, single_env=False), derive_seed(seed, Stream.FIT))
-        if self.threshold is None or self.calibration_scores:
+        self.calibration = None
+        if probe_envs is not None:
+            self.calibrate(probe_envs)
+        elif self.verdict == "paper" and (self.threshold is None or self.calibration_scores):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
-            self._calibrate_copies([fitted.copies[i] for i in probes])
+            self._paper_threshold([fitted.copies[i] for i in probes])
         return self
 
     def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> "PNNDetector":
-        """Set :attr:`threshold` to the mean score of in-distribution ``envs`` over held-out seeds."""
+        """Calibrate the verdict on in-distribution probe ``envs``; return ``self``.
+
+        Calibrated verdict: one test model per probe (at least ``min_probes(alpha)`` of them, 19
+        for 0.05), its KL kept for the p-values. Paper verdict: :attr:`threshold` becomes the mean
+        KL of ``calibration_envs`` of them over ``seeds`` (default ``calibration_seeds``) seeds.
+
+        Raises:
+            ValueError: too few probes for ``alpha``, or probes of another kind (before any rollout).
+        """
         self._require_fitted()
         assert self._backend_cls is not None
-        self._calibrate_copies([self._backend_cls.copy_env(e) for e in envs], seeds)
+        envs = list(envs)
+        if self.verdict == "calibrated":
+            self._check_probe_count(envs)
+        copies = [self._probe_copy(e, i) for i, e in enumerate(envs)]
+        if self.verdict == "paper":
+            spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
+            self._paper_threshold([copies[int(i)] for i in spread], seeds)
+            return self
+        data = [self._rollout_transitions([c]) for c in copies]
+        scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, 0, j))
+                  for j, d in enumerate(tqdm(data, desc="PNN calibrate", leave=False, disable=not self.progress))]
+        self.calibration = Calibration("kl", self.alpha, tuple(scores), "user")
+        self.calibration_scores = scores
         return self
 
-    def _calibrate_copies(self, copies: list[Any], seeds: int | None = None) -> None:
+    def _check_probe_count(self, envs: Sequence[gym.Env]) -> None:
+        if len(envs) < min_probes(self.alpha):
+            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} in-distribution probe envs "
+                             f"(the smallest p-value with n probes is 1/(n+1)), got {len(envs)}")
+
+    def _probe_copy(self, env: gym.Env, index: int) -> Any:
+        assert self._backend_cls is not None
+        if not self._backend_cls.supports(env):
+            raise ValueError(f"probe env #{index} ({type(env.unwrapped).__name__}) cannot run on the "
+                             f"{self._backend_cls.name!r} backend of the training envs")
+        copy = self._backend_cls.copy_env(env)
+        if self._backend_cls.signature(copy) != self._signature:
+            raise ValueError(f"probe env #{index} differs from the training envs in its spaces")
+        return copy
+
+    def _paper_threshold(self, copies: list[Any], seeds: int | None = None) -> None:
+        """The paper's threshold: the mean KL of ``copies`` over held-out seeds."""
         n = self.calibration_seeds if seeds is None else int(seeds)
         if n < 1 or not copies:
             raise ValueError("calibration needs at least one env and one seed")
@@ -173,14 +250,27 @@ class PNNDetector:
         self.threshold = float(np.mean(scores))
 
     def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
-        """Model the test env from the same experiments; flag it if its KL exceeds the threshold."""
+        """Model the test env from the same experiments; flag it by the verdict.
+
+        ``info`` holds ``p_value`` (calibrated verdict), ``threshold`` (paper verdict),
+        ``n_transitions`` and the probes' scores.
+        """
         self._require_fitted()
-        assert self.threshold is not None
+        if self.verdict == "calibrated" and self.calibration is None:
+            raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
+                               f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
         data = self._transitions(test_env)
         score = self._score(data, derive_seed(self._seed if seed is None else seed, Stream.DETECT))
-        return Detection(bool(score > self.threshold), score,
-                         {"threshold": self.threshold, "n_transitions": int(len(data[0])),
-                          "calibration_scores": list(self.calibration_scores)})
+        info: dict[str, Any] = {"verdict": self.verdict, "statistic": "kl", "n_transitions": int(len(data[0])),
+                                "calibration_scores": list(self.calibration_scores)}
+        if self.verdict == "calibrated":
+            assert self.calibration is not None
+            p = self.calibration.p_value(score)
+            info.update(p_value=p, alpha=self.alpha)
+            return Detection(bool(p <= self.alpha), score, info)
+        assert self.threshold is not None
+        info.update(threshold=self.threshold, p_value=None)
+        return Detection(bool(score > self.threshold), score, info)
 
     def _require_fitted(self) -> None:
         if self.model is None:
@@ -192,7 +282,7 @@ class PNNDetector:
         return {"search": asdict(self.search), **self.model_params, **self.train_params,
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
-                "progress": self.progress}
+                "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes}
 
     def get_state(self) -> DetectorState:
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
@@ -200,6 +290,7 @@ class PNNDetector:
         assert self.model is not None and self.plans is not None and self._backend_cls is not None
         model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
+                "calibration": self.calibration.to_dict() if self.calibration is not None else None,
                 "calibration_scores": self.calibration_scores,
                 "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
@@ -218,6 +309,8 @@ class PNNDetector:
         det._backend_cls = BACKENDS[state.backend]
         det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in m["signature"])
         det.calibration_scores = list(m["calibration_scores"])
+        if m.get("calibration") is not None:
+            det.calibration = Calibration.from_dict(m["calibration"])
         return det
 
     def save(self, path: str | Path) -> Path:
@@ -233,4 +326,5 @@ class PNNDetector:
         return detector
 
     def __repr__(self) -> str:
-        return f"PNNDetector(M={self.model_params['ensemble_size']}, threshold={self.threshold}, fitted={self.is_fitted})"
+        verdict = f"threshold={self.threshold}" if self.verdict == "paper" else f"calibrated, alpha={self.alpha}"
+        return f"PNNDetector(M={self.model_params['ensemble_size']}, {verdict}, fitted={self.is_fitted})"
