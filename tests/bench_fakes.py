@@ -57,8 +57,36 @@ class GlobalRNGDetector(FakeDetector):
         return Detection(bool(off > 1e-9), float(off + np.random.uniform()))
 
 
+class CalibratedFakeDetector(FakeDetector):
+    """A FakeDetector with ``calibrate``, which it needs before ``detect`` (as GalilAI's default
+    verdict does). It keeps each probe's causal factors and simulator state, reads them through
+    ``env.unwrapped`` (only a test double may), returns them in ``info`` and subtracts the mean
+    probe mass from its scores, so the probes reach the results. ``fail_calibrate``: raise there.
+    """
+
+    def __init__(self, *args, fail_calibrate: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.fail_calibrate = fail_calibrate
+        self.probes = None
+
+    def calibrate(self, envs):
+        if self.fail_calibrate:
+            raise RuntimeError("fake calibration failure")
+        self.probes = [{"factors": dict(env.unwrapped.causal_factors), "state": env.unwrapped.state_vector().tolist()}
+                       for env in envs]
+        return self
+
+    def detect(self, test_env, seed=None):
+        if self.probes is None:
+            raise RuntimeError("not calibrated")
+        d = super().detect(test_env, seed)
+        shift = float(np.mean([p["factors"]["mass"] for p in self.probes]))
+        return Detection(d.is_ootd, d.score - shift, {**d.info, "probes": self.probes})
+
+
 # -- tiny sweeps -----------------------------------------------------------------------------------
 FAKE = "bench_fakes:FakeDetector"
+CALIBRATED = "bench_fakes:CalibratedFakeDetector"
 
 
 def tiny_sweep(name="tiny", detectors=None, seeds=2, unseen=(0.0, 5.0), seen=(0.4, 1.4), **kw):
@@ -69,6 +97,17 @@ def tiny_sweep(name="tiny", detectors=None, seeds=2, unseen=(0.0, 5.0), seen=(0.
     return Sweep(name=name, env_id="GalilAI/Hopper-v0", seen_factor="mass", train_values=kw.pop("train", (0.5, 1.5)),
                  seen_test_values=seen, unseen_factor="gravity_x", unseen_values=unseen, nominal=0.0,
                  detectors=detectors, seeds=seeds, **kw)
+
+
+def ok_rows(out, sweep, n=None):
+    """The rows of ``sweep`` in run directory ``out``, checked to be all ``ok`` (and ``n``, if given)."""
+    from galilai_detect.bench import ResultStore
+    from galilai_detect.bench.runner import DB_NAME
+
+    with ResultStore(out / DB_NAME) as store:
+        rows = store.rows(sweep)
+    assert rows and n in (None, len(rows)) and all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
+    return rows
 
 
 def keyed(rows):

@@ -4,23 +4,22 @@ from __future__ import annotations
 
 import pytest
 
-from bench_fakes import keyed, tiny_sweep
-from galilai_detect.bench import DetectorSpec, ResultStore, run_sweep
-from galilai_detect.bench.runner import DB_NAME
+from bench_fakes import keyed, ok_rows, tiny_sweep
+from galilai_detect.bench import DetectorSpec, run_sweep
 
-#: A small real run: 3 training Hoppers, a 4-plan x 2-iteration search, 2 x 2 cells, 2 seeds.
-SEARCH = {"search": {"n_plans": 4, "n_iterations": 2}}
+#: A small real run: 3 training Hoppers, a 4-plan x 2-iteration search, 2 x 2 cells, 2 seeds, and
+#: the calibrated verdict at alpha = 0.25 on the sweep's 3 probes (the fewest that alpha allows).
+SEARCH = {"search": {"n_plans": 4, "n_iterations": 2}, "alpha": 0.25}
 
 
 def _galilai_sweep():
     return tiny_sweep(name="galilai-smoke", detectors=[DetectorSpec("galilai", SEARCH)], train=(0.4, 1.2, 2.0),
-                      unseen=(0.0, 10.0), seen=(0.5, 1.5))
+                      unseen=(0.0, 10.0), seen=(0.5, 1.5), probes=3)
 
 
 def _keyed(out, sweep):
-    with ResultStore(out / DB_NAME) as store:
-        rows = store.rows(sweep)
-    assert len(rows) == 8 and all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
+    rows = ok_rows(out, sweep, 8)
+    assert all(r["calibration_time"] > 0 and r["info"]["p_value"] is not None for r in rows)  # calibrated
     return keyed(rows)
 
 
@@ -40,7 +39,7 @@ def test_galilai_smoke_run(inline_rows):
 
 def test_local_pool_matches_inline(inline_rows, tmp_path):
     sweep = _galilai_sweep()
-    run_sweep(sweep, tmp_path, executor="local", workers=2, cells_per_unit=1, progress=False)
+    run_sweep(sweep, tmp_path, executor="local", workers=2, cells_per_unit=2, progress=False)  # inline: 2 units
     assert _keyed(tmp_path, sweep) == inline_rows  # == on floats: bit-identical scores
 
 
@@ -61,16 +60,11 @@ def test_local_workers_may_start_processes(tmp_path):
     pytest.importorskip("pybullet")
     from galilai_detect.bench import Sweep
 
-    spec = DetectorSpec("galilai", {"search": {"n_plans": 2, "n_iterations": 1}, "n_threads": 2})
+    # the paper's verdict: 3 training envs and no probes leave the calibrated one without a threshold
+    spec = DetectorSpec("galilai", {"search": {"n_plans": 2, "n_iterations": 1}, "n_threads": 2, "verdict": "paper"})
     sweep = Sweep(name="trifinger-pool", env_id="GalilAI/TriFingerPush-v0", seen_factor="block_mass",
                   train_values=(0.2, 0.5, 0.8), seen_test_values=(0.4,), unseen_factor="perception_frequency",
                   unseen_values=(1.0, 0.3), nominal=1.0, detectors=[spec], seeds=1)
     run_sweep(sweep, tmp_path / "local", executor="local", workers=1, progress=False)
     run_sweep(sweep, tmp_path / "inline", executor="inline", progress=False)
-    rows = {}
-    for name in ("local", "inline"):
-        with ResultStore(tmp_path / name / DB_NAME) as store:
-            got = store.rows(sweep)
-        assert len(got) == 2 and all(r["status"] == "ok" for r in got), [r["error"] for r in got]
-        rows[name] = keyed(got)
-    assert rows["local"] == rows["inline"]
+    assert keyed(ok_rows(tmp_path / "local", sweep, 2)) == keyed(ok_rows(tmp_path / "inline", sweep, 2))

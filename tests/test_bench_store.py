@@ -156,11 +156,13 @@ def test_older_stores_read_but_not_extended_newer_refused(tmp_path):
     run_sweep(sweep, tmp_path, executor="inline", progress=False)
     db = tmp_path / DB_NAME
     conn = sqlite3.connect(db)
-    with conn:
+    with conn:  # a version 2 store: no calibration_time column
         conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION - 1),))
+        conn.execute("ALTER TABLE results DROP COLUMN calibration_time")
     conn.close()
     with ResultStore(db) as store:
-        assert len(store.rows(sweep)) == 4  # report still reads it
+        rows = store.rows(sweep)  # report still reads it
+        assert len(rows) == 4 and all(r["calibration_time"] is None and r["status"] == "ok" for r in rows)
         with pytest.raises(ValueError, match="cannot be resumed or extended"):
             store.write(_ok_row())
     with pytest.raises(ValueError, match="cannot be resumed"):

@@ -83,6 +83,7 @@ def test_identity_pinned():
     (dict(seeds=-1), "seeds"),
     (dict(unseen=(0.0, float("nan"))), "finite"),
     (dict(env_kwargs={"do": {"mass": 1.0}}), "may not set"),
+    (dict(probes=-1), "calibration probes"),
 ])
 def test_invalid_sweeps(change, message):
     with pytest.raises(ValueError, match=message):
@@ -121,6 +122,7 @@ def test_shipped_sweeps_load_and_validate():
     checked = 0
     for name, sweep in sweeps.items():
         assert sweep.has_in_distribution_column, name
+        assert sweep.probes == 19, f"{name}: alpha = 0.05 needs 19 calibration probes"
         assert resolve_sweep(name) == sweep
         assert not set(sweep.train_values) & set(sweep.seen_test_values), f"{name}: test values must be off training"
         full = not name.endswith("-quick")

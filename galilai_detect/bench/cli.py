@@ -8,6 +8,7 @@ errors (rerun the same command to retry them), 2 for bad arguments, 130 when int
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import warnings
@@ -27,8 +28,9 @@ def _list(args: argparse.Namespace) -> int:
     for name, s in sweeps.items():
         grid = f"{len(s.seen_test_values)} x {len(s.unseen_values)}"
         dets = ",".join(d.key for d in s.detectors)
+        probes = f", {s.probes} probes" if s.probes else ""
         print(f"{name.ljust(width)}  {s.env_id:24s} {s.unseen_factor} unseen, {s.seen_factor} seen; "
-              f"{grid} cells, {len(s.seeds)} seeds; {dets}")
+              f"{grid} cells, {len(s.seeds)} seeds{probes}; {dets}")
         if args.verbose and s.description:
             print(f"{'':{width}}  {s.description}")
     return 0
@@ -46,6 +48,8 @@ def _run(args: argparse.Namespace) -> int:
         sweep = resolve_sweep(args.sweep)
         if args.seeds is not None:
             sweep = sweep.select(n_seeds=args.seeds)
+        if args.probes is not None:
+            sweep = dataclasses.replace(sweep, probes=args.probes)
         with warnings.catch_warnings():
             warnings.simplefilter("always")
             warnings.showwarning = _show_warning  # restored by catch_warnings
@@ -99,6 +103,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", action="append", metavar="NAME",
                    help="run only this detector (label or name; repeatable)")
     p.add_argument("--seeds", type=int, metavar="N", help="use seeds 0..N-1 instead of the sweep's")
+    p.add_argument("--probes", type=int, metavar="N",
+                   help="calibration probe envs per seed instead of the sweep's [calibration] probes (0: none)")
     p.add_argument("--executor", choices=("local", "ray", "inline"), default="local",
                    help="local process pool (default), a Ray cluster, or in this process")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes / Ray tasks in flight (default: CPUs)")

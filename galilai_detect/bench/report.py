@@ -8,7 +8,9 @@ For every sweep registered in ``DIR/results.db``, with the rows of the detectors
 * ``DIR/<sweep>-detection-vs-shift.png``: detection rate against the unseen factor's shift.
 
 ``<sweep>`` is the sweep's name, or name and short identity when several registered sweeps
-share the name (for example the same sweep run with different ``--seeds``).
+share the name (for example the same sweep run with different ``--seeds``). When rows record a
+``calibration_time``, the printed table has a column with each detector's mean seconds per
+calibration.
 """
 
 from __future__ import annotations
@@ -16,15 +18,17 @@ from __future__ import annotations
 import csv
 import math
 from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from galilai_detect.bench.metrics import DEFAULT_BOOTSTRAP, METRICS, DetectorMetrics, detector_metrics, write_metrics_csv
 from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.bench.runner import DB_NAME
 from galilai_detect.bench.store import RESULT_COLUMNS, ResultStore
 
-__all__ = ["Report", "make_report", "format_table"]
+__all__ = ["Report", "make_report", "format_table", "mean_calibration_time"]
 
 _LABELS = {"fpr": "FPR (ID col)", "detection_rate": "detection", "balanced_accuracy": "bal. acc.",
            "auroc": "AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR"}
@@ -32,12 +36,32 @@ _LABELS = {"fpr": "FPR (ID col)", "detection_rate": "detection", "balanced_accur
 
 @dataclass
 class Report:
+    """What :func:`make_report` computed and wrote.
+
+    Attributes:
+        metrics: One entry per (sweep, detector).
+        files: The files written.
+        n_bootstrap: Bootstrap resamples of the intervals.
+        calibration_times: Mean seconds per calibration by ``(sweep, detector)``, for those whose
+            rows record one (:func:`mean_calibration_time`).
+    """
+
     metrics: list[DetectorMetrics] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     n_bootstrap: int = DEFAULT_BOOTSTRAP
+    calibration_times: dict[tuple[str, str], float] = field(default_factory=dict)
 
     def table(self) -> str:
-        return format_table(self.metrics, self.n_bootstrap)
+        return format_table(self.metrics, self.n_bootstrap, self.calibration_times)
+
+
+def mean_calibration_time(rows: Sequence[Mapping[str, Any]]) -> float | None:
+    """Mean seconds per calibration of one detector's rows (``None`` when none records one).
+
+    The rows of a work unit share their fit's calibration time: each calibration counts once.
+    """
+    times = sorted({(r["seed"], r["calibration_time"]) for r in rows if r.get("calibration_time") is not None})
+    return math.fsum(t for _, t in times) / len(times) if times else None
 
 
 def _cell(value: float, ci: tuple[float, float]) -> str:
@@ -47,16 +71,25 @@ def _cell(value: float, ci: tuple[float, float]) -> str:
     return f"{value:.2f} [{lo:.2f}, {hi:.2f}]" if not math.isnan(lo) else f"{value:.2f}"
 
 
-def format_table(metrics: list[DetectorMetrics], n_bootstrap: int = DEFAULT_BOOTSTRAP) -> str:
-    """A plain-text table, one line per (sweep, detector), intervals in brackets."""
+def format_table(metrics: list[DetectorMetrics], n_bootstrap: int = DEFAULT_BOOTSTRAP,
+                 calibration_times: Mapping[tuple[str, str], float] | None = None) -> str:
+    """A plain-text table, one line per (sweep, detector), intervals in brackets; a column of
+    mean seconds per calibration when ``calibration_times`` has any."""
     header = ["sweep", "detector", "rows", "errors"] + [_LABELS[m] for m in METRICS]
     lines = [[m.sweep, m.detector, str(m.n_rows), str(m.n_errors)] + [_cell(m.values[k], m.ci[k]) for k in METRICS]
              for m in metrics]
+    if calibration_times:
+        header.append("calib. s")
+        for line, m in zip(lines, metrics, strict=True):
+            t = calibration_times.get((m.sweep, m.detector))
+            line.append("-" if t is None else f"{t:.2f}")
     widths = [max(len(r[i]) for r in [header] + lines) for i in range(len(header))]
     fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
     out = [fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in lines]
     out.append(f"[95% percentile bootstrap intervals, {n_bootstrap} resamples of rows; FPR on the "
                "in-distribution column, detection rate off it; scores read one-sided, higher = more OOTD]")
+    if calibration_times:
+        out.append("[calib. s: mean seconds of one calibration on the sweep's probes, once per fit]")
     return "\n".join(out)
 
 
@@ -83,6 +116,9 @@ def make_report(directory: str | Path, n_bootstrap: int = DEFAULT_BOOTSTRAP, see
                 found.append(detector_metrics(
                     det_rows, sweep.unseen_values, sweep.seen_test_values, sweep=stem, sweep_id=sweep.identity(),
                     detector=label, n_seeds=len(sweep.seeds), n_bootstrap=n_bootstrap, seed=seed))
+                calibration = mean_calibration_time(det_rows)
+                if calibration is not None:
+                    report.calibration_times[(stem, label)] = calibration
             report.metrics += found
             if plots:
                 counts = {m.detector: (m.flagged, m.total) for m in found}

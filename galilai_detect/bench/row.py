@@ -72,6 +72,9 @@ class ResultRow:
     """The verdict's score, higher = more OOTD; ``inf`` allowed, NaN stored as NULL."""
     fit_time: float | None = None
     """Seconds of the fit the row's detector came from (shared by the cells of a work unit)."""
+    calibration_time: float | None = None
+    """Seconds of the calibration after that fit: building the probe envs and ``calibrate``
+    (``None``: the sweep has no probes or the detector no ``calibrate``)."""
     detect_time: float | None = None
     """Seconds of the ``detect`` call."""
     wall_time: float

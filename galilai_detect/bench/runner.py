@@ -3,7 +3,8 @@
 Planning: for each (detector, seed), the cells without a finished row (see the store's resume
 semantics) in canonical order, as one work unit, or split into several when there are fewer
 (detector, seed) pairs than workers (or when ``cells_per_unit`` says so). A split costs one
-extra fit per piece and never changes a result (see :mod:`galilai_detect.bench.work`).
+extra fit (and calibration, if the sweep has probes) per piece and never changes a result (see
+:mod:`galilai_detect.bench.work`).
 
 Running: units go to an executor; each cell's row is committed as soon as it arrives. A cell
 that raises is an ``error`` row with its traceback. When the process running a unit dies (or
@@ -106,7 +107,7 @@ def plan_units(sweep: Sweep, store: ResultStore, detectors: Sequence[DetectorSpe
                 env_kwargs=dict(sweep.env_kwargs), seen_factor=sweep.seen_factor,
                 unseen_factor=sweep.unseen_factor, train_values=sweep.train_values, nominal=sweep.nominal,
                 detector=spec, seed=seed, cells=cells[start:start + size], unit_id=len(units),
-                execution=dict(EXECUTION_DEFAULTS),
+                execution=dict(EXECUTION_DEFAULTS), probes=sweep.probes,
             ))
     return units
 

@@ -18,9 +18,11 @@ columns of those types, booleans 0/1 integers, the other fields (``params``, ``v
 ``info``) JSON text. A field that may be ``None`` is a nullable column; a NaN in a nullable
 float column (a score) is stored as NULL.
 
-Versions: a store records its :data:`SCHEMA_VERSION`. Version 2 rows were computed under the
-``SeedSequence`` seeding (:mod:`galilai_detect.seeding`); a version 1 store, whose rows came from
-the earlier SHA-256 seeds, can be read (``galilai bench report``) but not resumed or extended.
+Versions: a store records its :data:`SCHEMA_VERSION`. Version 3 rows have a
+``calibration_time`` column (sweeps may calibrate their detectors on probe envs); version 2
+rows were computed under the ``SeedSequence`` seeding (:mod:`galilai_detect.seeding`) before
+calibration probes existed, version 1 rows under the earlier SHA-256 seeds. An older store can be
+read (``galilai bench report``; a column it lacks reads as ``None``) but not resumed or extended.
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "utc_now"]
 
-#: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning).
-SCHEMA_VERSION = 2
+#: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning;
+#: 3: and a ``calibration_time`` column).
+SCHEMA_VERSION = 3
 
 #: The columns a result row carries, in table order (``id`` excluded): the ResultRow fields.
 RESULT_COLUMNS = tuple(f.name for f in dataclasses.fields(ResultRow))
@@ -261,8 +264,8 @@ class ResultStore:
         if self.schema_version < SCHEMA_VERSION:
             raise ValueError(
                 f"{self.path} is a version {self.schema_version} results store, written by an earlier galilai "
-                f"whose seeds differ from this version's: its rows cannot be resumed or extended. Run into a new "
-                "directory (`galilai bench report` still reads this one)")
+                f"whose rows differ from this version's (version {SCHEMA_VERSION}): they cannot be resumed or "
+                "extended. Run into a new directory (`galilai bench report` still reads this one)")
 
     @contextlib.contextmanager
     def _transaction(self) -> Iterator[None]:
@@ -276,6 +279,7 @@ class ResultStore:
 
 
 def _decode(row: sqlite3.Row) -> dict[str, Any]:
+    present = set(row.keys())  # an older store lacks the newer columns: they read as None
     out = {"id": row["id"]}
-    out.update((c.name, c.from_sql(row[c.name])) for c in _COLUMNS)
+    out.update((c.name, c.from_sql(row[c.name]) if c.name in present else None) for c in _COLUMNS)
     return out

@@ -28,6 +28,9 @@ not part of it. The file layout::
     [[detectors]]
     name = "galilai"                 # a registry name or "package.module:Class"
     params = { search = { n_plans = 8, n_iterations = 3 } }
+
+    [calibration]                    # optional
+    probes = 19                      # in-distribution probe envs per seed, for detectors with calibrate()
 """
 
 from __future__ import annotations
@@ -55,7 +58,8 @@ from galilai_envs.factors import env_factor_specs
 __all__ = ["DetectorSpec", "Sweep", "load_sweep", "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
-_SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors"}
+_SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors", "calibration"}
+_CALIBRATION_KEYS = {"probes"}
 
 
 def canonical_json(value: Any) -> str:
@@ -159,6 +163,9 @@ class Sweep:
         seeds: Seeds; each detector is fitted once per seed.
         env_kwargs: Extra ``gym.make`` keyword arguments for every env.
         description: Free text; a label, not part of the identity.
+        probes: Calibration probe envs per seed (the file's ``[calibration] probes``; 0: none).
+            Every detector with ``calibrate`` gets the same ones after its fit
+            (:func:`~galilai_detect.bench.work.probe_values`).
     """
 
     name: str
@@ -173,6 +180,7 @@ class Sweep:
     seeds: tuple[int, ...] = tuple(range(10))
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+    probes: int = 0
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -210,6 +218,9 @@ class Sweep:
         set_("env_kwargs", to_jsonable(self.env_kwargs))
         if any(k in self.env_kwargs for k in ("do", "randomize")):
             raise ValueError(f"sweep {self.name!r}: env_kwargs may not set 'do' or 'randomize'; the sweep sets the factors")
+        if isinstance(self.probes, bool) or not isinstance(self.probes, int) or self.probes < 0:
+            raise ValueError(f"sweep {self.name!r}: calibration probes must be a non-negative int (0: no calibration), "
+                             f"got {self.probes!r}")
 
     # -- derived ---------------------------------------------------------------------------------
     @property
@@ -277,6 +288,8 @@ class Sweep:
             "detectors": [d.to_dict() for d in self.detectors],
             "env_kwargs": dict(self.env_kwargs),
         }
+        if self.probes:  # left out when 0, so sweeps without calibration keep their identities
+            out["calibration"] = {"probes": self.probes}
         if self.description:
             out["description"] = self.description
         return out
@@ -300,6 +313,7 @@ class Sweep:
                 nominal=unseen["nominal"], detectors=tuple(DetectorSpec.from_dict(d) for d in data["detectors"]),
                 seeds=data.get("seeds", 10), env_kwargs=data.get("env_kwargs", {}) or {},
                 description=data.get("description", ""),
+                probes=_probes(data["calibration"]) if "calibration" in data else 0,
             )
         except KeyError as e:
             raise ValueError(f"sweep {data.get('name', '?')!r}: missing key {e.args[0]!r}") from None
@@ -330,6 +344,18 @@ class Sweep:
         else:
             path.write_text(self.to_toml())
         return path
+
+
+def _probes(table: Any) -> int:
+    """The probe count of a file's ``[calibration]`` table (the Sweep checks its value)."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"'calibration' must be a table, got {table!r}")
+    unknown = set(table) - _CALIBRATION_KEYS
+    if unknown:
+        raise ValueError(f"calibration: unknown keys {sorted(unknown)}; known: {sorted(_CALIBRATION_KEYS)}")
+    if "probes" not in table:
+        raise ValueError("a calibration table needs 'probes'")
+    return table["probes"]
 
 
 def _yaml() -> Any:

@@ -10,6 +10,11 @@ the same package versions). Every seed descends from the run seed by ``SeedSeque
 * the fit depends only on the run seed: the global ``random``/``numpy``/``torch`` generators are
   seeded with :func:`globals_seed` before the detector is built and fitted, training env ``i`` is
   reset with :func:`train_env_seed`, and ``fit(train_envs, seed=seed)`` gets the run seed;
+* when the sweep has calibration probes (``[calibration] probes = N``) and the detector has
+  ``calibrate`` (:class:`~galilai_detect.detection.CalibratedDetector`), the fitted detector is
+  calibrated on :func:`probe_envs` before any cell: ``N`` in-distribution envs whose seen values
+  (:func:`probe_values`) and reset seeds (:func:`probe_env_seed`) depend only on the run seed and
+  the sweep, so every detector of a seed gets the same probes, whatever the grouping;
 * each cell is detected on a deep copy of the fitted detector (so a detector must support
   :func:`copy.deepcopy`; GalilAI's copy takes milliseconds), so nothing one detection changes
   can reach another, and with its own *cell seed*, a function of the run seed and the cell's two
@@ -34,21 +39,23 @@ import socket
 import sys
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
 from galilai_detect.bench.sweep import DetectorSpec, is_nominal
+from galilai_detect.detection import CalibratedDetector
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.registry import detector_params, make_detector, resolve_detector_class
 from galilai_detect.seeding import Stream, derive_seed, float_key
 
 __all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cell_seed", "train_env_seed",
-           "globals_seed", "package_versions", "EXECUTION_DEFAULTS"]
+           "globals_seed", "probe_values", "probe_env_seed", "probe_envs", "package_versions", "EXECUTION_DEFAULTS"]
 
 #: Constructor arguments filled in when a sweep does not set them (results do not depend on them).
 EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "progress": False}
@@ -74,9 +81,43 @@ def globals_seed(seed: int) -> int:
     return derive_seed(seed, Stream.GLOBALS)
 
 
+def probe_env_seed(seed: int, index: int) -> int:
+    """The reset seed of calibration probe env ``index`` under run seed ``seed``."""
+    return derive_seed(seed, Stream.PROBES, index + 1)
+
+
+def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[float, ...]:
+    """The seen factor's values of the ``n`` calibration probe envs of run seed ``seed``.
+
+    Drawn uniformly in ``[min(train_values), max(train_values)]`` by a generator seeded with
+    ``derive_seed(seed, Stream.PROBES)``; a draw within a thousandth of that range of a training
+    value is drawn again, so a probe lies between grid points, as a real test env does.
+
+    Raises:
+        ValueError: ``n`` is negative, or the training values leave no room off the grid.
+    """
+    if n < 0:
+        raise ValueError(f"the number of probes must be non-negative, got {n}")
+    train = np.asarray(train_values, dtype=np.float64)
+    lo, hi = float(train.min()), float(train.max())
+    margin = 1e-3 * (hi - lo)
+    rng = np.random.default_rng(derive_seed(seed, Stream.PROBES))
+    values: list[float] = []
+    # A bound against a grid that leaves no room; with fewer than 250 training values a draw is
+    # kept with probability above one half.
+    for _ in range(1000 * n):
+        v = float(rng.uniform(lo, hi))
+        if np.abs(train - v).min() > margin:
+            values.append(v)
+            if len(values) == n:
+                break
+    if len(values) < n:
+        raise ValueError(f"no room for probe values between the {train.size} training values in [{lo}, {hi}]")
+    return tuple(values)
+
+
 def _seed_globals(seed: int) -> None:
     random.seed(seed)
-    import numpy as np
     np.random.seed(seed)
     torch = sys.modules.get("torch")
     if torch is not None:
@@ -102,6 +143,7 @@ class WorkUnit:
         cells: ``(unseen value, seen test value)`` pairs, in the order they are computed.
         unit_id: The unit's number within the run.
         execution: Execution settings for the detector's constructor.
+        probes: Calibration probe envs per seed (the sweep's; 0: none).
     """
 
     sweep_id: str
@@ -117,6 +159,7 @@ class WorkUnit:
     cells: tuple[Cell, ...]
     unit_id: int = 0
     execution: Mapping[str, Any] = field(default_factory=lambda: dict(EXECUTION_DEFAULTS))
+    probes: int = 0
 
     def with_cells(self, cells: tuple[Cell, ...], unit_id: int) -> "WorkUnit":
         """A copy for other cells, under another id."""
@@ -144,6 +187,29 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def probe_envs(unit: WorkUnit) -> list[gym.Env]:
+    """The unit's calibration probe envs, reset: the seen factor at :func:`probe_values`, the
+    unseen one at its nominal value, the sweep's ``env_kwargs`` (as a test env of the
+    in-distribution column). The caller closes them."""
+    envs: list[gym.Env] = []
+    try:
+        for j, value in enumerate(probe_values(unit.train_values, unit.probes, unit.seed)):
+            env = gym.make(unit.env_id, do={unit.seen_factor: value, unit.unseen_factor: unit.nominal},
+                           **unit.env_kwargs)
+            envs.append(env)
+            env.reset(seed=probe_env_seed(unit.seed, j))
+    except BaseException:
+        _close(envs)
+        raise
+    return envs
+
+
+def _close(envs: list[Any]) -> None:
+    for env in envs:
+        env.close()
+    envs.clear()
+
+
 # -- fitting ---------------------------------------------------------------------------------------
 @dataclass
 class FittedUnit:
@@ -158,8 +224,9 @@ class FittedUnit:
         versions: :func:`package_versions` of this process.
         worker: ``host:pid`` of this process.
         train_envs: The training envs (closed by :meth:`close`).
-        error: One line saying why the fit failed, or ``None``.
-        traceback: The fit's traceback, or ``None``.
+        error: One line saying why the fit (or the calibration) failed, or ``None``.
+        traceback: The failure's traceback, or ``None``.
+        calibration_time: Seconds the probe envs and ``calibrate`` took (``None``: not calibrated).
     """
 
     unit: WorkUnit
@@ -172,16 +239,30 @@ class FittedUnit:
     train_envs: list[Any] = field(default_factory=list)
     error: str | None = None
     traceback: str | None = None
+    calibration_time: float | None = None
 
     def close(self) -> None:
         """Close the training envs."""
-        for env in self.train_envs:
-            env.close()
-        self.train_envs.clear()
+        _close(self.train_envs)
+
+
+def _calibrate(unit: WorkUnit, detector: CalibratedDetector) -> tuple[Any, float, str | None, str | None]:
+    """``(calibrated detector or None, seconds, error, traceback)`` of calibrating on the unit's probes."""
+    t0 = time.perf_counter()
+    probes: list[gym.Env] = []
+    try:
+        probes = probe_envs(unit)
+        result = detector.calibrate(probes)
+        return (detector if result is None else result), time.perf_counter() - t0, None, None
+    except Exception as e:
+        return None, time.perf_counter() - t0, f"calibrate failed: {type(e).__name__}: {e}", traceback.format_exc()
+    finally:
+        _close(probes)  # calibrate keeps what it needs of them (GalilAI: simulator copies)
 
 
 def fit_unit(unit: WorkUnit) -> FittedUnit:
-    """Build the unit's detector and fit it on the training envs; a failure is recorded, not raised."""
+    """Build the unit's detector, fit it on the training envs and, if the sweep has probes and the
+    detector ``calibrate``, calibrate it; a failure of either is recorded, not raised."""
     spec = unit.detector
     started, t0 = utc_now(), time.perf_counter()
     detector: Any = None
@@ -202,8 +283,12 @@ def fit_unit(unit: WorkUnit) -> FittedUnit:
     except Exception as e:
         detector = None
         error, tb = f"fit failed: {type(e).__name__}: {e}", traceback.format_exc()
-    return FittedUnit(unit, detector, params, time.perf_counter() - t0, started, package_versions(),
-                      f"{socket.gethostname()}:{os.getpid()}", train_envs, error, tb)
+    fit_time = time.perf_counter() - t0
+    calibration_time = None
+    if detector is not None and unit.probes and isinstance(detector, CalibratedDetector):
+        detector, calibration_time, error, tb = _calibrate(unit, detector)
+    return FittedUnit(unit, detector, params, fit_time, started, package_versions(),
+                      f"{socket.gethostname()}:{os.getpid()}", train_envs, error, tb, calibration_time)
 
 
 # -- detecting -------------------------------------------------------------------------------------
@@ -239,9 +324,9 @@ def detect_cell(fitted: FittedUnit, cell: Cell) -> ResultRow:
     else:
         started = utc_now()
         outcome = _detect(fitted, cell)
-    return fitted.unit.cell_row(cell, **outcome, fit_time=fitted.fit_time, params=fitted.params,
-                                versions=fitted.versions, worker=fitted.worker, wall_time=time.perf_counter() - t,
-                                started_at=started, finished_at=utc_now())
+    return fitted.unit.cell_row(cell, **outcome, fit_time=fitted.fit_time, calibration_time=fitted.calibration_time,
+                                params=fitted.params, versions=fitted.versions, worker=fitted.worker,
+                                wall_time=time.perf_counter() - t, started_at=started, finished_at=utc_now())
 
 
 def run_unit(unit: WorkUnit) -> Iterator[ResultRow]:
