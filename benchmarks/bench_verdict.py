@@ -26,7 +26,6 @@ import numpy as np
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
-from galilai_detect.conformal import min_probes
 from galilai_detect.seeding import Stream, derive_seed
 from galilai_envs import TaskDistribution
 from verdict_study import PANES, ROBOTS, SHIFTS, off_grid
@@ -65,13 +64,14 @@ def run(args: argparse.Namespace) -> list[dict]:
                 det.fit(dist.grid_envs(), seed=seed)  # the experiment alone, timed apart from the calibration
                 fit_time = time.perf_counter() - t
                 # the probes fit(dist) would draw, timed apart
-                probes = dist.probe_envs(det.n_probes or min_probes(det.alpha), seed=derive_seed(seed, Stream.CALIBRATE))
+                probes = dist.probe_envs(det.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
                 t = time.perf_counter()
                 det.calibrate(probes)
                 calibration_time = time.perf_counter() - t
                 rng = np.random.default_rng([seed, 11, len(pane)])  # test values: not the probes' draws
                 grid = np.linspace(lo, hi, 9)
-                cases = [("id", None, 0.0)] * args.n_id + [("shift", f, s) for f in unseen for s in SHIFTS]
+                cases = [("id", None, 0.0)] * args.n_id
+                cases += [("shift", f, s) for f in unseen for s in SHIFTS for _ in range(args.repeats)]
                 for kind, factor, rel in cases:
                     do = {seen: off_grid(rng, lo, hi, grid)}
                     if factor is not None:
@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                     row = {"robot": robot, "seed": seed, "pane": pane, "kind": kind, "factor": factor, "rel": rel,
                            "do": do, "flagged": d.is_ootd, "paper": bool(d.info.get("paper_verdict", d.is_ootd)),
                            "p_value": d.info.get("p_value"), "score": d.score, "time": time.perf_counter() - t,
+                           "statistics": d.info.get("statistics", {}),
                            "fit_time": fit_time, "calibration_time": calibration_time}
                     rows.append(row)
                     if out is not None:
@@ -119,8 +120,9 @@ if __name__ == "__main__":
     parser.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
     parser.add_argument("--n-id", type=int, default=25, help="in-distribution test envs per seed and pane")
+    parser.add_argument("--repeats", type=int, default=3, help="envs per shifted factor value, seed and pane")
     parser.add_argument("--alpha", type=float, default=0.05)
-    parser.add_argument("--statistic", default="isolation_margin")
+    parser.add_argument("--statistic", default="multi_experiment")
     parser.add_argument("--iterations", type=int, default=20, help="CEM iterations of the fit (20 plans each)")
     parser.add_argument("--detect-iterations", type=int, default=20, help="CEM iterations of each detection")
     parser.add_argument("--out", default=None, help="append one JSON line per detection here")

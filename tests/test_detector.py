@@ -93,7 +93,9 @@ def test_same_seed_same_verdict_and_bit_identical_score_with_any_thread_count():
 
 
 def test_detection_info_describes_the_search(fitted):
-    d = fitted[0].detect(hopper(gravity_x=10.0))
+    state = fitted[0].get_state()
+    paper = GalilAIDetector.from_state(replace(state, params={**state.params, "verdict": "paper"}))
+    d = paper.detect(hopper(gravity_x=10.0))
     assert len(d.info["belief_set"]) == 3 and len(d.info["labels"]) == 4
     assert len(d.info["rewards_per_iteration"]) == SMALL.n_iterations
     assert np.asarray(d.info["experiment"]).shape == (SMALL.n_actions, 3)
@@ -110,8 +112,8 @@ def test_save_and_load_without_pickle_give_the_same_detection(fitted, tmp_path):
     loaded = GalilAIDetector.load(tmp_path / "det")
     test = hopper(gravity=-19.6)
     a, b = det.detect(test), loaded.detect(test)
-    assert (a.is_ootd, a.score, a.info["labels"], a.info["p_value"]) == (b.is_ootd, b.score, b.info["labels"],
-                                                                         b.info["p_value"])
+    assert (a.is_ootd, a.score, a.info["p_value"], a.info["statistics"]) == (b.is_ootd, b.score, b.info["p_value"],
+                                                                             b.info["statistics"])
     assert loaded.calibration == det.calibration and loaded.calibration is not None  # kept, as JSON
 
 
@@ -199,7 +201,15 @@ def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
         assert d.info["statistic"] == det.statistic and d.score == d.info["statistics"][det.statistic]
         assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 20
         assert d.is_ootd == (p <= det.alpha)
-        assert isinstance(d.info["paper_verdict"], bool)
+        assert d.info["paper_verdict"] is None  # the default statistic needs no second search
+
+
+def test_a_second_search_statistic_reports_the_papers_verdict_too():
+    det = GalilAIDetector(search=SMALL, progress=False, statistic="isolation_margin", alpha=0.1)
+    det.fit(HOPPER_MASS, seed=0)
+    d = det.detect(hopper(gravity_x=10.0))
+    assert isinstance(d.info["paper_verdict"], bool) and d.score == d.info["statistics"]["isolation_margin"]
+    assert len(d.info["labels"]) == 4 and d.info["p_value"] == det.calibration.p_value(d.score)
 
 
 def test_probes_are_drawn_off_the_grid_and_reproducibly():
@@ -256,5 +266,6 @@ def test_a_first_stage_statistic_needs_no_second_search():
     det.fit(train_envs(), seed=0, probe_envs=probes)
     d = det.detect(hopper(gravity_x=10.0))
     assert d.info["paper_verdict"] is None and "labels" not in d.info  # no second search ran
-    assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation"} and d.info["p_value"] is not None
+    assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment"}
+    assert d.info["p_value"] is not None
     assert d.score == d.info["statistics"]["nearest_ratio"]

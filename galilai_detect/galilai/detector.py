@@ -32,14 +32,14 @@ from galilai_detect.persistence import DetectorState, load_detector, save_detect
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
-__all__ = ["GalilAIDetector", "Experiment", "FittedGalilAI"]
+__all__ = ["GalilAIDetector", "Experiment", "FittedGalilAI", "Views"]
 
 #: Frames an action is held unless the env says otherwise (the paper's MuJoCo protocol).
 DEFAULT_HOLD = 10
 #: ``verdict=`` values: the paper's rule, or a conformal test at a false-positive rate ``alpha``.
 VERDICTS = ("calibrated", "paper")
 #: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
-DEFAULT_STATISTIC = "isolation_margin"
+DEFAULT_STATISTIC = "multi_experiment"
 
 
 @dataclass
@@ -82,16 +82,33 @@ class FittedGalilAI:
         copies: the backend's black-box copies of the training envs, in the order given to ``fit``.
         experiment: the learned experiment and the training envs' trajectories under it.
         seed: the fit's seed (detections without a seed of their own derive theirs from it).
+        views: more experiments, the best plan of every iteration of the search, and the training
+            envs' trajectories under each (what the ``multi_experiment`` statistic compares).
     """
 
     backend: type[ExperimentBackend]
     copies: tuple[Any, ...]
     experiment: Experiment
     seed: int
+    views: "Views | None" = None
 
     def signature(self) -> tuple:
         """What a test env's copy must share with the training envs' (spaces, sizes)."""
         return self.backend.signature(self.copies[0])
+
+
+@dataclass(frozen=True)
+class Views:
+    """Several experiments and the training envs' outcomes under each.
+
+    Attributes:
+        plans: ``(views, n_actions, action_dim)``; the best plan of each iteration of the fit's
+            search, those under which some training env went unstable left out.
+        trajectories: ``(views, n_train, frames, obs_dim)`` the training envs under each.
+    """
+
+    plans: np.ndarray
+    trajectories: np.ndarray
 
 
 #: Called with every batch of rollouts the first search evaluates, in order (see ``fit``).
@@ -126,13 +143,15 @@ class GalilAIDetector:
         statistic: the calibrated verdict's test statistic, a name from
             :data:`~galilai_detect.galilai.statistics.STATISTICS`.
         n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
-            (default: the fewest ``alpha`` allows, 19 for 0.05).
+            (default :attr:`probe_count`: for a statistic of the learned experiments alone, whose
+            probes cost one rollout each, enough that the 5th-highest probe sets the threshold,
+            99 for alpha 0.05; for a second-search statistic the fewest ``alpha`` allows, 19).
 
     Where the calibration's probes come from (see :meth:`fit` and :meth:`calibrate`):
 
     | source | how | what it guarantees | what it costs |
     |---|---|---|---|
-    | a `TaskDistribution` | `fit(dist)` draws `n_probes` envs off the training grid | FPR <= alpha for test envs drawn from the distribution | one detection per probe, once per fit |
+    | a `TaskDistribution` | `fit(dist)` draws `probe_count` envs off the training grid | FPR <= alpha for test envs drawn from the distribution | one detection per probe, once per fit |
     | your envs | `calibrate(envs)` or `fit(..., probe_envs=envs)` | FPR <= alpha for test envs exchangeable with them | one detection per probe |
     | the training envs | `fit(list)` with at least `min_probes(alpha)` envs: each held out in turn | approximately (a training env sits on the grid) | one detection per training env |
 
@@ -142,7 +161,7 @@ class GalilAIDetector:
     Example::
 
         dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
-        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 19 probes
+        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 99 probes
         detection = detector.detect(test_env)
         detection.is_ootd, detection.score, detection.info["p_value"]
     """
@@ -214,6 +233,18 @@ class GalilAIDetector:
         return self.statistic not in FIRST_STAGE
 
     @property
+    def probe_count(self) -> int:
+        """Probes ``fit`` draws from a :class:`~galilai_envs.TaskDistribution`.
+
+        A conformal verdict holds its false-positive rate on average over the probes drawn; how
+        far one fit's rate strays from ``alpha`` shrinks as the probes grow. With cheap probes the
+        default takes ``5 / alpha - 1`` (the threshold is then the 5th-highest probe statistic).
+        """
+        if self.n_probes is not None:
+            return self.n_probes
+        return min_probes(self.alpha) if self._needs_second_search else 5 * (min_probes(self.alpha) + 1) - 1
+
+    @property
     def calibration(self) -> Calibration | None:
         """The probe statistics of the calibrated verdict (``None`` until calibrated)."""
         return self._calibration
@@ -253,21 +284,32 @@ class GalilAIDetector:
             if probe_envs is not None:
                 probes, source = self._probe_copies(backend_cls, copies[0], probe_envs), "user"
             elif dist is not None:
-                n = self.n_probes or min_probes(self.alpha)
-                drawn = dist.probe_envs(n, seed=derive_seed(seed, Stream.CALIBRATE))
+                drawn = dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
                 probes, source = self._probe_copies(backend_cls, copies[0], drawn), "distribution"
             elif len(copies) >= min_probes(self.alpha):
                 source = "leave-one-out"
         hold = self.search.hold or int(getattr(train_envs[0].unwrapped, "experiment_hold", DEFAULT_HOLD))
         rng = make_rng(seed, Stream.FIT)
         experiment = self._search(backend_cls, copies, hold, self.search, rng, "GalilAI fit", on_rollout=on_rollout)
-        self._fitted = FittedGalilAI(backend_cls, tuple(copies), experiment, seed)
+        self._fitted = FittedGalilAI(backend_cls, tuple(copies), experiment, seed,
+                                     self._views(backend_cls, copies, experiment))
         self._calibration = None
         if source == "leave-one-out":
             self._calibration = self._calibrate([None] * len(copies), source, held_out=range(len(copies)))
         elif probes is not None and source is not None:
             self._calibration = self._calibrate(probes, source)
         return self
+
+    def _views(self, backend_cls: type[ExperimentBackend], copies: list[Any], experiment: Experiment) -> Views:
+        """The best plan of each search iteration, rolled out once more in the training envs."""
+        search = experiment.search
+        assert search.plans is not None and search.rewards is not None
+        best = np.argmax(search.rewards, axis=1)  # first maximum of each iteration
+        plans = search.plans[np.arange(len(best)), best]
+        with backend_cls(copies, self.n_threads) as backend:
+            traj = backend.rollout(expand_plan(plans, experiment.hold))
+        stable = traj.valid.all(axis=1)
+        return Views(plans[stable], traj.obs[stable])
 
     def calibrate(self, envs: Sequence[gym.Env]) -> "GalilAIDetector":
         """Calibrate the fitted detector's verdict on in-distribution probe ``envs``; return ``self``.
@@ -343,27 +385,35 @@ class GalilAIDetector:
         fitted = self.fitted
         cls, exp = fitted.backend, fitted.experiment
         keep = np.array([i for i in range(len(fitted.copies)) if i != exclude])
-        with cls([test_copy], self.n_threads) as backend:
-            outcome = backend.rollout(exp.actions[None])
-        if not outcome.valid.all():
+        views = fitted.views
+        plans = exp.plan[None] if views is None else np.concatenate([exp.plan[None], views.plans])
+        with cls([test_copy], self.n_threads) as backend:  # the experiment and the views in one batch
+            outcome = backend.rollout(expand_plan(plans, exp.hold))
+        if not outcome.valid[0].all():
             return None
         train = exp.trajectories[keep]
         distances = self._distance_fn(np.concatenate([train, outcome.obs[0]])[None])[0]
         to_test = distances[-1, :-1]
         # k is an upper bound: with k or fewer training envs the belief set holds them all
         belief = belief_set(to_test, exp.labels[keep], self.belief, min(self.k, len(to_test)), self.epsilon)
+        view_train = view_test = None
+        if views is not None:
+            view_train = views.trajectories[:, keep]
+            view_test = np.where(outcome.valid[1:, 0, None, None], outcome.obs[1:, 0], np.nan)  # NaN: diverged
+        first = {"train_trajectories": train, "test_trajectory": outcome.obs[0, 0], "distances": distances,
+                 "view_train": view_train, "view_test": view_test}
         if not second_search:
             n = len(belief) + 1
-            return Examination(train, outcome.obs[0, 0], distances, keep[belief], np.empty((0, n)),
-                               np.empty((0, n), dtype=np.int8), np.empty(0), np.empty((0, *exp.plan.shape)))
+            return Examination(belief=keep[belief], isolation=np.empty((0, n)), labels=np.empty((0, n), dtype=np.int8),
+                               rewards=np.empty(0), plans=np.empty((0, *exp.plan.shape)), **first)
         copies = [fitted.copies[i] for i in keep[belief]] + [test_copy]
         second = self._search(cls, copies, exp.hold, self.detect_search, make_rng(seed, Stream.DETECT),
                               "GalilAI detect", isolate=True)
         assert second.isolation is not None and second.plan_labels is not None
         assert second.search.rewards is not None and second.search.plans is not None
-        return Examination(train, outcome.obs[0, 0], distances, keep[belief], second.isolation,
-                           second.plan_labels, second.search.rewards.ravel(),
-                           second.search.plans.reshape(-1, *second.search.plans.shape[2:]))
+        return Examination(belief=keep[belief], isolation=second.isolation, labels=second.plan_labels,
+                           rewards=second.search.rewards.ravel(),
+                           plans=second.search.plans.reshape(-1, *second.search.plans.shape[2:]), **first)
 
     def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
         """Apply the experiment to ``test_env``, verify the belief set, return the verdict.
@@ -469,8 +519,10 @@ class GalilAIDetector:
                 "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "search": {"best_reward": exp.search.best_reward, "best_rewards": exp.search.best_rewards,
                            "mean_rewards": exp.search.mean_rewards}}
-        return DetectorState("galilai", self.get_params(), meta, {"plan": exp.plan, "trajectories": exp.trajectories},
-                             fitted.backend.name, fitted.copies)
+        arrays = {"plan": exp.plan, "trajectories": exp.trajectories}
+        if fitted.views is not None:
+            arrays.update(view_plans=fitted.views.plans, view_trajectories=fitted.views.trajectories)
+        return DetectorState("galilai", self.get_params(), meta, arrays, fitted.backend.name, fitted.copies)
 
     @classmethod
     def from_state(cls, state: DetectorState) -> "GalilAIDetector":
@@ -484,7 +536,9 @@ class GalilAIDetector:
         s = m["search"]
         exp = Experiment(plan, int(m["hold"]), float(m["reward"]), np.asarray(m["labels"], dtype=np.int8),
                          state.arrays["trajectories"], CEMResult(plan, s["best_reward"], s["best_rewards"], s["mean_rewards"]))
-        detector._fitted = FittedGalilAI(BACKENDS[state.backend], tuple(state.copies), exp, int(m["seed"]))
+        views = (Views(state.arrays["view_plans"], state.arrays["view_trajectories"])
+                 if "view_plans" in state.arrays else None)
+        detector._fitted = FittedGalilAI(BACKENDS[state.backend], tuple(state.copies), exp, int(m["seed"]), views)
         if m.get("calibration") is not None:
             detector._calibration = Calibration.from_dict(m["calibration"])
         return detector

@@ -13,17 +13,20 @@ ones, not to be on any particular scale.
 | `nearest_ratio` | learned experiment | distance to the nearest training env, over that env's distance to its own nearest neighbour |
 | `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
 | `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
+| `multi_experiment` | the fit's best plan of every search iteration | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
-           "nearest_ratio", "interpolation", "local_interpolation", "resolve_statistic", "available"]
+           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "resolve_statistic",
+           "available"]
 
 _TINY = 1e-12
 
@@ -43,6 +46,9 @@ class Examination:
         labels: ``(plans, len(belief) + 1)`` every plan's best bipartition.
         rewards: ``(plans,)`` every plan's curiosity reward, in evaluation order.
         plans: ``(plans, n_actions, action_dim)`` the second search's plans, in evaluation order.
+        view_train: ``(views, n_train, frames, obs_dim)`` the training envs under the fit's further
+            experiments (see :class:`~galilai_detect.galilai.detector.Views`), or ``None``.
+        view_test: ``(views, frames, obs_dim)`` the test env under them (NaN where it diverged).
     """
 
     train_trajectories: np.ndarray
@@ -53,11 +59,13 @@ class Examination:
     labels: np.ndarray
     rewards: np.ndarray
     plans: np.ndarray
+    view_train: np.ndarray | None = None
+    view_test: np.ndarray | None = None
 
     def truncated(self, n_plans: int) -> "Examination":
         """The examination a second search of only its first ``n_plans`` plans would have given."""
-        return Examination(self.train_trajectories, self.test_trajectory, self.distances, self.belief,
-                           self.isolation[:n_plans], self.labels[:n_plans], self.rewards[:n_plans], self.plans[:n_plans])
+        return dataclasses.replace(self, isolation=self.isolation[:n_plans], labels=self.labels[:n_plans],
+                                   rewards=self.rewards[:n_plans], plans=self.plans[:n_plans])
 
     @property
     def searched(self) -> bool:
@@ -104,14 +112,16 @@ def nearest_ratio(ex: Examination) -> float:
     return float(to_test[nearest] / max(_nearest_spacing(train)[nearest], _TINY))
 
 
-def _standardized(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
+def _standardize(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flattened trajectories, each observation dimension standardised over the training envs."""
-    train, test = ex.train_trajectories, ex.test_trajectory
     mean, std = train.mean(axis=(0, 1)), train.std(axis=(0, 1))
     keep = std > 1e-8
     z = (train[..., keep] - mean[keep]) / std[keep]
-    t = (test[..., keep] - mean[keep]) / std[keep]
-    return z.reshape(len(z), -1), t.ravel()
+    return z.reshape(len(z), -1), ((test[..., keep] - mean[keep]) / std[keep]).ravel()
+
+
+def _standardized(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
+    return _standardize(ex.train_trajectories, ex.test_trajectory)
 
 
 def _segment_residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
@@ -155,9 +165,37 @@ def local_interpolation(ex: Examination) -> float:
     return residual / max(local, _TINY)
 
 
+def multi_experiment(ex: Examination) -> float:
+    """Interpolation residual and nearest-neighbour ratio, in agreement over many experiments.
+
+    Under each of the fit's further experiments (the best plan of every search iteration, from
+    the first, nearly random ones to the refined last ones), the test trajectory's residual from
+    the segment between its two nearest training trajectories (over the segment's length) and its
+    distance to the nearest (over that env's own nearest-neighbour distance); the statistic is the
+    mean of their logarithms over experiments and the two measures. One experiment's outcome can
+    be far from the training envs' by chance where the seen factor's effect is strongly
+    non-linear; a shift in an unseen factor moves the outcome off under most of them. Infinite
+    when the test env diverges under an experiment no training env diverged under.
+    """
+    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
+        raise ValueError("the multi_experiment statistic needs the fit's views (a detector fitted by 0.1 has none)")
+    logs = []
+    for train, test in zip(ex.view_train, ex.view_test, strict=True):
+        if not np.isfinite(test).all():
+            return float("inf")
+        z, t = _standardize(train, test)
+        everyone = np.arange(len(z))
+        residual = _segment_residual(z, t, everyone)[0]
+        to_test = np.linalg.norm(z - t, axis=1)
+        nearest = int(np.argmin(to_test))
+        spacing = np.delete(np.linalg.norm(z - z[nearest], axis=1), nearest).min()
+        logs += [np.log(residual + _TINY), np.log(to_test[nearest] / max(spacing, _TINY) + _TINY)]
+    return float(np.mean(logs))
+
+
 #: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
 #: of them needs one rollout per env and no second search.
-FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation"})
+FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment"})
 
 #: By name: what ``GalilAIDetector(statistic=...)`` accepts.
 STATISTICS: dict[str, StatisticFn] = {
@@ -166,6 +204,7 @@ STATISTICS: dict[str, StatisticFn] = {
     "nearest_ratio": nearest_ratio,
     "interpolation": interpolation,
     "local_interpolation": local_interpolation,
+    "multi_experiment": multi_experiment,
 }
 
 
@@ -178,4 +217,5 @@ def resolve_statistic(name: str) -> StatisticFn:
 
 def available(ex: Examination) -> dict[str, float]:
     """Every statistic the examination can give (the second search's only if it ran)."""
-    return {name: fn(ex) for name, fn in STATISTICS.items() if ex.searched or name in FIRST_STAGE}
+    return {name: fn(ex) for name, fn in STATISTICS.items()
+            if (ex.searched or name in FIRST_STAGE) and (name != "multi_experiment" or ex.view_train is not None)}

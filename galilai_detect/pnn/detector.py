@@ -170,8 +170,10 @@ class PNNDetector:
         seed = resolve_seed(seed)
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
         train_envs = list(dist.grid_envs() if dist is not None else train_envs)
+        source = "user"
         if probe_envs is None and dist is not None and self.verdict == "calibrated":
             probe_envs = dist.probe_envs(self.n_probes or min_probes(self.alpha), seed=derive_seed(seed, Stream.CALIBRATE))
+            source = "distribution"
         if probe_envs is not None:
             self._check_probe_count(probe_envs)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
@@ -189,7 +191,7 @@ class PNNDetector:
         self.model = self._fit_model(self._to_transitions(rollouts, single_env=False), derive_seed(seed, Stream.FIT))
         self.calibration = None
         if probe_envs is not None:
-            self.calibrate(probe_envs)
+            self._calibrate(probe_envs, source)
         elif self.verdict == "paper" and (self.threshold is None or self.calibration_scores):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
             self._paper_threshold([fitted.copies[i] for i in probes])
@@ -205,6 +207,9 @@ class PNNDetector:
         Raises:
             ValueError: too few probes for ``alpha``, or probes of another kind (before any rollout).
         """
+        return self._calibrate(envs, "user", seeds)
+
+    def _calibrate(self, envs: Sequence[gym.Env], source: str, seeds: int | None = None) -> "PNNDetector":
         self._require_fitted()
         assert self._backend_cls is not None
         envs = list(envs)
@@ -218,7 +223,7 @@ class PNNDetector:
         data = [self._rollout_transitions([c]) for c in copies]
         scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, 0, j))
                   for j, d in enumerate(tqdm(data, desc="PNN calibrate", leave=False, disable=not self.progress))]
-        self.calibration = Calibration("kl", self.alpha, tuple(scores), "user")
+        self.calibration = Calibration("kl", self.alpha, tuple(scores), source)
         self.calibration_scores = scores
         return self
 
