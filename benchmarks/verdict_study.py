@@ -96,10 +96,13 @@ def auroc(neg: np.ndarray, pos: np.ndarray) -> float:
     return float(greater + 0.5 * ties)
 
 
-def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 200) -> None:
+def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 200, markdown: bool = False,
+            plot: Path | None = None) -> None:
     rows = [json.loads(line) for line in path.read_text().splitlines()]
     rng = np.random.default_rng(0)
-    stats = [*STATISTICS, "paper"]
+    present = set().union(*(r["prefix"]["400"] for r in rows if "prefix" in r))
+    stats = [s for s in [*STATISTICS, "paper"] if s in present]
+    table: dict = {}
     for prefix in map(str, PREFIXES):
         print(f"\n== second search: first {prefix} plans ==")
         for robot in dict.fromkeys(r["robot"] for r in rows):
@@ -141,6 +144,7 @@ def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 2
             print(f"{robot} ({n} examinations, {len(groups)} fits)")
             for s in stats:
                 m = {k: np.nanmean(v) for k, v in line[s].items()}
+                table[(prefix, robot, s)] = m
                 print(f"  {s:18s} AUROC {m['auroc']:.3f}  FPR {m['fpr']:.3f}  det@25% {m['det25']:.3f}  "
                       f"det@50% {m['det50']:.3f}")
     per_factor: dict = {}
@@ -150,6 +154,47 @@ def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 2
     print("\npaper verdict by factor and shift (400 plans):")
     for k, v in sorted(per_factor.items()):
         print(f"  {k}: {np.mean(v):.2f} of {len(v)}")
+    if markdown:
+        robots = list(dict.fromkeys(r["robot"] for r in rows))
+        print("\n| statistic | " + " | ".join(f"{r}: AUROC / FPR / det 25% / det 50%" for r in robots) + " |")
+        print("|---|" + "---|" * len(robots))
+        for s in stats:
+            cells = [table.get(("400", r, s)) for r in robots]
+            print(f"| `{s}` | " + " | ".join("n/a" if c is None else
+                  f"{c['auroc']:.2f} / {c['fpr']:.2f} / {c['det25']:.2f} / {c['det50']:.2f}" for c in cells) + " |")
+        print("\n| second search, plans | " + " | ".join(f"{r}: `isolation_margin` det 25% / `paper` det 25%, FPR"
+                                                      for r in robots) + " |")
+        print("|---|" + "---|" * len(robots))
+        for prefix in map(str, PREFIXES):
+            cells = [(table.get((prefix, r, "isolation_margin")), table.get((prefix, r, "paper"))) for r in robots]
+            print(f"| {prefix} | " + " | ".join("n/a" if a is None or b is None else
+                  f"{a['det25']:.2f} / {b['det25']:.2f}, {b['fpr']:.2f}" for a, b in cells) + " |")
+    if plot is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        robots = list(dict.fromkeys(r["robot"] for r in rows))
+        fig, axes = plt.subplots(1, len(robots), figsize=(4 * len(robots), 3.2), sharey=True, squeeze=False)
+        budgets = [int(p) for p in map(str, PREFIXES)]
+        for ax, robot in zip(axes[0], robots, strict=True):
+            for s, colour in (("paper", "tab:gray"), ("isolation_margin", "tab:blue"), ("isolation", "tab:green")):
+                got = [table.get((str(b), robot, s)) for b in budgets]
+                if any(g is None for g in got):
+                    continue
+                ax.plot(budgets, [g["det25"] for g in got], "-o", color=colour, label=f"{s}: detection, 25% shifts")
+                ax.plot(budgets, [g["fpr"] for g in got], "--x", color=colour, label=f"{s}: false positives")
+            ax.set_title(robot)
+            ax.set_xscale("log")
+            ax.minorticks_off()
+            ax.set_xticks(budgets, [str(b) for b in budgets])
+            ax.set_xlabel("plans in the second search")
+        axes[0][0].set_ylabel("rate")
+        axes[0][-1].legend(fontsize=7, loc="center right")
+        fig.tight_layout()
+        fig.savefig(plot, dpi=110)
+        print(f"wrote {plot}")
     times = [r["time"] for r in rows if "time" in r]
     print(f"\nexamination wall time: median {np.median(times):.1f}s; load average {os.getloadavg()}")
 
@@ -163,5 +208,8 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--iterations", type=int, default=20, help="CEM iterations of 20 plans (both searches)")
     parser.add_argument("--analyse", action="store_true")
+    parser.add_argument("--markdown", action="store_true", help="with --analyse: also print the tables as Markdown")
+    parser.add_argument("--plot", type=Path, default=None, help="with --analyse: detection and false positives "
+                        "against the second search's budget, as a PNG")
     a = parser.parse_args()
-    analyse(Path(a.out)) if a.analyse else run(a)
+    analyse(Path(a.out), markdown=a.markdown, plot=a.plot) if a.analyse else run(a)

@@ -2,7 +2,7 @@
 
 Part 1 replays the same open-loop actions under gravity and wind interventions: every difference
 in the trajectory is the factor's effect. Part 2 fits a GalilAI detector on Hoppers of varied mass
-(the training distribution of a transfer policy), calibrates its verdict on 19 fresh Hoppers of
+(the training distribution of a transfer policy), calibrates its verdict on 99 fresh Hoppers of
 that distribution (a false-positive rate of at most 5%), and asks it about test envs: some of a
 mass it never saw (in distribution) and some with a factor it never saw varied (out of
 distribution).
@@ -71,7 +71,7 @@ def interventions(seed: int) -> None:
 def detection(seed: int, gif: str | None) -> None:
     print(f"\nPart 2. GalilAI detector trained on Hopper masses {TRAIN_MASSES.tolist()} (x nominal)\n")
     t = time.perf_counter()
-    detector = GalilAIDetector(alpha=0.05).fit(DIST, seed=seed)  # the 9-mass grid, then 19 probes off it
+    detector = GalilAIDetector(alpha=0.05).fit(DIST, seed=seed)  # the 9-mass grid, then 99 probes off it
     cal = detector.calibration
     print(f"  fit and calibration: {time.perf_counter() - t:.1f} s, experiment reward {detector.experiment.reward:.3f}, "
           f"training clusters {detector.experiment.labels.tolist()}")

@@ -131,9 +131,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path)
     parser.add_argument("--bootstrap", type=int, default=1000)
+    parser.add_argument("--groups", nargs="+", default=["full", "quick"], help="subdirectories of RUNS to collect")
     args = parser.parse_args()
     versions = None
-    for group in ("full", "quick"):
+    for group in args.groups:
         root = args.runs / group
         if not root.is_dir():
             continue

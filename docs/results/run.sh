@@ -34,3 +34,17 @@ galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-subgri
 
 # 5. Not run yet: more seeds for the Hopper panes (the paper used 10: `full PANE 10`).
 for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do full "$pane" 10; done
+
+# 6. Release 0.2: the calibrated verdict (the default, 19 probes per seed from the harness) beside
+#    the paper's (`galilai-paper`), on the nine MuJoCo quick panes and the three full Hopper panes
+#    (seed 0). New seeding scheme, so these rows are not the rows above re-run bit for bit.
+verdicts_quick() { galilai bench run "$1-quick" --out "$RUNS/verdicts/$1-quick" --detector galilai --detector galilai-paper --workers 2; }
+for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction \
+            walker2d-gravity_x-mass walker2d-gravity-mass walker2d-mass-friction \
+            halfcheetah-gravity_x-mass halfcheetah-gravity-mass halfcheetah-mass-friction; do
+  verdicts_quick "$pane"
+done
+for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do
+  galilai bench run "$pane" --out "$RUNS/verdicts/$pane" --detector galilai --seeds 1 --workers 2
+done
+# collect with: python docs/results/collect.py RUNS --groups verdicts
