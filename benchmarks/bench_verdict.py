@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                     t = time.perf_counter()
                     d = det.detect(gym.make(ROBOTS[robot], do=do))
                     row = {"robot": robot, "seed": seed, "pane": pane, "kind": kind, "factor": factor, "rel": rel,
-                           "do": do, "flagged": d.is_ootd, "paper": bool(d.info.get("paper_verdict", d.is_ootd)),
+                           "do": do, "flagged": d.is_ootd, "paper": d.info.get("paper_verdict"),
                            "p_value": d.info.get("p_value"), "score": d.score, "time": time.perf_counter() - t,
                            "statistics": d.info.get("statistics", {}),
                            "fit_time": fit_time, "calibration_time": calibration_time}
@@ -98,21 +98,23 @@ def report(rows: list[dict], alpha: float) -> None:
     for robot in dict.fromkeys(r["robot"] for r in rows):
         rs = [r for r in rows if r["robot"] == robot]
         ids = [r for r in rs if r["kind"] == "id"]
-        k, k_paper, n = sum(r["flagged"] for r in ids), sum(r["paper"] for r in ids), len(ids)
+        k, n = sum(r["flagged"] for r in ids), len(ids)
+        has_paper = all(r["paper"] is not None for r in rs)  # the paper's rule needs the second search
         lo, hi = clopper_pearson(k, n)
         seeds = sorted({r["seed"] for r in rs})
         fits = {(r["seed"], r["pane"]): (r["fit_time"], r["calibration_time"]) for r in rs}
         ratio = np.mean([c / f for f, c in fits.values()])
         print(f"\n{robot}: {n} in-distribution envs over seeds {seeds}: false positives {k}/{n} = {k / n:.3f} "
-              f"(95% CI {lo:.3f}-{hi:.3f}; target <= {alpha}); paper rule {k_paper}/{n}")
+              f"(95% CI {lo:.3f}-{hi:.3f}, rows taken as independent; target <= {alpha})"
+              + (f"; paper rule {sum(r['paper'] for r in ids)}/{n}" if has_paper else ""))
         print(f"  calibration {np.mean([c for _, c in fits.values()]):.1f}s = {ratio:.1f}x the fit "
               f"({np.mean([f for f, _ in fits.values()]):.1f}s); detection {np.median([r['time'] for r in rs]):.1f}s")
         for factor in dict.fromkeys(r["factor"] for r in rs if r["kind"] == "shift"):
             for size in (0.25, 0.5):
                 sh = [r for r in rs if r["factor"] == factor and abs(r["rel"]) == size]
                 if sh:
-                    print(f"  {factor:9s} shifted {size:4.0%}: calibrated {sum(r['flagged'] for r in sh)}/{len(sh)}, "
-                          f"paper rule {sum(r['paper'] for r in sh)}/{len(sh)}")
+                    paper = f", paper rule {sum(r['paper'] for r in sh)}/{len(sh)}" if has_paper else ""
+                    print(f"  {factor:9s} shifted {size:4.0%}: calibrated {sum(r['flagged'] for r in sh)}/{len(sh)}{paper}")
 
 
 if __name__ == "__main__":

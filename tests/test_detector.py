@@ -194,12 +194,12 @@ def test_works_with_the_manipulation_envs():
 def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
     det = fitted[0]
     cal = det.calibration
-    assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == 19
+    assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == det.probe_count == 99
     for do in ({"gravity_x": 10.0}, {"mass": 1.3}):
         d = det.detect(hopper(**do))
         p = d.info["p_value"]
         assert d.info["statistic"] == det.statistic and d.score == d.info["statistics"][det.statistic]
-        assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 20
+        assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 100
         assert d.is_ootd == (p <= det.alpha)
         assert d.info["paper_verdict"] is None  # the default statistic needs no second search
 
