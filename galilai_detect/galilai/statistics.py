@@ -1,0 +1,221 @@
+"""Test statistics of a detection: how strongly the evidence says the test env is OOTD.
+
+Each statistic is a pure function of what a detection computed (:class:`Examination`), higher
+meaning more OOTD. The paper's verdict looks only at the second search's best bipartition; a
+calibrated verdict compares one of these statistics with its values on in-distribution probe envs
+(:mod:`galilai_detect.conformal`), so it only needs them to rank OOTD envs above in-distribution
+ones, not to be on any particular scale.
+
+| statistic | from | what it measures |
+|---|---|---|
+| `isolation` | second search | the best reward, over all plans, of the bipartition {test env} vs the belief set (0.1's score) |
+| `isolation_margin` | second search | the same, minus the best reward of isolating any belief-set training env under the same plan |
+| `nearest_ratio` | learned experiment | distance to the nearest training env, over that env's distance to its own nearest neighbour |
+| `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
+| `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
+| `multi_experiment` | the fit's best plan of every search iteration | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
+           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "resolve_statistic",
+           "available"]
+
+_TINY = 1e-12
+
+
+@dataclass(frozen=True)
+class Examination:
+    """What one detection computed, before any verdict.
+
+    Attributes:
+        train_trajectories: ``(n_train, frames, obs_dim)`` the training envs under the learned experiment.
+        test_trajectory: ``(frames, obs_dim)`` the test env under it.
+        distances: ``(n_train + 1, n_train + 1)`` pairwise distances under it, the test env last.
+        belief: indices of the belief-set training envs, nearest first.
+        isolation: ``(plans, len(belief) + 1)`` for every plan of the second search, the reward of
+            isolating each env of (belief set, test env); ``-inf`` for unstable plans. No rows
+            when the second search was skipped (a first-stage statistic needs none).
+        labels: ``(plans, len(belief) + 1)`` every plan's best bipartition.
+        rewards: ``(plans,)`` every plan's curiosity reward, in evaluation order.
+        plans: ``(plans, n_actions, action_dim)`` the second search's plans, in evaluation order.
+        view_train: ``(views, n_train, frames, obs_dim)`` the training envs under the fit's further
+            experiments (see :class:`~galilai_detect.galilai.detector.Views`), or ``None``.
+        view_test: ``(views, frames, obs_dim)`` the test env under them (NaN where it diverged).
+    """
+
+    train_trajectories: np.ndarray
+    test_trajectory: np.ndarray
+    distances: np.ndarray
+    belief: np.ndarray
+    isolation: np.ndarray
+    labels: np.ndarray
+    rewards: np.ndarray
+    plans: np.ndarray
+    view_train: np.ndarray | None = None
+    view_test: np.ndarray | None = None
+
+    def truncated(self, n_plans: int) -> "Examination":
+        """The examination a second search of only its first ``n_plans`` plans would have given."""
+        return dataclasses.replace(self, isolation=self.isolation[:n_plans], labels=self.labels[:n_plans],
+                                   rewards=self.rewards[:n_plans], plans=self.plans[:n_plans])
+
+    @property
+    def searched(self) -> bool:
+        """Whether the second search ran."""
+        return len(self.rewards) > 0
+
+    @property
+    def best(self) -> int:
+        """Index of the second search's best plan (the first maximum, as the search picks it)."""
+        return int(np.argmax(self.rewards))
+
+
+StatisticFn = Callable[[Examination], float]
+
+
+def isolation(ex: Examination) -> float:
+    """The best reward of isolating the test env from the belief set, over the second search."""
+    return float(np.max(ex.isolation[:, -1]))
+
+
+def isolation_margin(ex: Examination) -> float:
+    """Isolating the test env against isolating a belief-set training env, under the same plans.
+
+    An in-distribution test env lies among its belief set, so some training env there is as easy
+    to single out as it is; an OOTD one stands apart. The null comes from the same rollouts.
+    """
+    iso = ex.isolation
+    margin = iso[:, -1] - iso[:, :-1].max(axis=1)
+    margin = margin[np.isfinite(iso).all(axis=1)]
+    return float(margin.max()) if margin.size else float("inf")
+
+
+def _nearest_spacing(train: np.ndarray) -> np.ndarray:
+    """Each training env's distance to its nearest other training env."""
+    d = train.copy()
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def nearest_ratio(ex: Examination) -> float:
+    """Distance to the nearest training env relative to the training envs' local spacing there."""
+    to_test, train = ex.distances[-1, :-1], ex.distances[:-1, :-1]
+    nearest = int(np.argmin(to_test))
+    return float(to_test[nearest] / max(_nearest_spacing(train)[nearest], _TINY))
+
+
+def _standardize(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flattened trajectories, each observation dimension standardised over the training envs."""
+    mean, std = train.mean(axis=(0, 1)), train.std(axis=(0, 1))
+    keep = std > 1e-8
+    z = (train[..., keep] - mean[keep]) / std[keep]
+    return z.reshape(len(z), -1), ((test[..., keep] - mean[keep]) / std[keep]).ravel()
+
+
+def _standardized(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
+    return _standardize(ex.train_trajectories, ex.test_trajectory)
+
+
+def _segment_residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
+    """Distance from ``point`` to the segment joining its two nearest ``candidates``, over the
+    segment's length; and those two."""
+    near = candidates[np.argsort(np.linalg.norm(z[candidates] - point, axis=1), kind="stable")[:2]]
+    a, b = z[near[0]], z[near[1]]
+    ab = b - a
+    length2 = max(float(ab @ ab), _TINY)
+    lam = float(np.clip((point - a) @ ab / length2, 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + lam * ab)) / np.sqrt(length2)), int(near[0]), int(near[1])
+
+
+def interpolation(ex: Examination) -> float:
+    """How far the test trajectory lies from the segment joining its two nearest training ones.
+
+    Trajectories are standardised per observation dimension over the training envs, so every
+    dimension counts alike; the residual is divided by the segment's length, so dense and
+    sparse regions of the seen range compare alike. Between two neighbouring training values an
+    in-distribution env's trajectory lies near that segment; a shift in another factor moves it off.
+    """
+    z, t = _standardized(ex)
+    return _segment_residual(z, t, np.arange(len(z)))[0]
+
+
+def local_interpolation(ex: Examination) -> float:
+    """:func:`interpolation` relative to how well the training envs there interpolate each other.
+
+    Where the seen factor changes the outcome fast (a light robot), even in-distribution
+    trajectories lie far from the segments between training envs. Each of the two training envs
+    nearest the test env is interpolated from its own two nearest others (leave one out); the
+    test env's residual is divided by the larger of theirs, so a global threshold fits the
+    whole seen range.
+    """
+    z, t = _standardized(ex)
+    everyone = np.arange(len(z))
+    if len(z) < 3:
+        return _segment_residual(z, t, everyone)[0]
+    residual, a, b = _segment_residual(z, t, everyone)
+    local = max(_segment_residual(z, z[j], everyone[everyone != j])[0] for j in (a, b))
+    return residual / max(local, _TINY)
+
+
+def multi_experiment(ex: Examination) -> float:
+    """Interpolation residual and nearest-neighbour ratio, in agreement over many experiments.
+
+    Under each of the fit's further experiments (the best plan of every search iteration, from
+    the first, nearly random ones to the refined last ones), the test trajectory's residual from
+    the segment between its two nearest training trajectories (over the segment's length) and its
+    distance to the nearest (over that env's own nearest-neighbour distance); the statistic is the
+    mean of their logarithms over experiments and the two measures. One experiment's outcome can
+    be far from the training envs' by chance where the seen factor's effect is strongly
+    non-linear; a shift in an unseen factor moves the outcome off under most of them. Infinite
+    when the test env diverges under an experiment no training env diverged under.
+    """
+    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
+        raise ValueError("the multi_experiment statistic needs the fit's views (a detector fitted by 0.1 has none)")
+    logs = []
+    for train, test in zip(ex.view_train, ex.view_test, strict=True):
+        if not np.isfinite(test).all():
+            return float("inf")
+        z, t = _standardize(train, test)
+        everyone = np.arange(len(z))
+        residual = _segment_residual(z, t, everyone)[0]
+        to_test = np.linalg.norm(z - t, axis=1)
+        nearest = int(np.argmin(to_test))
+        spacing = np.delete(np.linalg.norm(z - z[nearest], axis=1), nearest).min()
+        logs += [np.log(residual + _TINY), np.log(to_test[nearest] / max(spacing, _TINY) + _TINY)]
+    return float(np.mean(logs))
+
+
+#: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
+#: of them needs one rollout per env and no second search.
+FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment"})
+
+#: By name: what ``GalilAIDetector(statistic=...)`` accepts.
+STATISTICS: dict[str, StatisticFn] = {
+    "isolation": isolation,
+    "isolation_margin": isolation_margin,
+    "nearest_ratio": nearest_ratio,
+    "interpolation": interpolation,
+    "local_interpolation": local_interpolation,
+    "multi_experiment": multi_experiment,
+}
+
+
+def resolve_statistic(name: str) -> StatisticFn:
+    """The statistic called ``name``; ``ValueError`` naming the known ones otherwise."""
+    if name not in STATISTICS:
+        raise ValueError(f"unknown statistic {name!r}; known: {sorted(STATISTICS)}")
+    return STATISTICS[name]
+
+
+def available(ex: Examination) -> dict[str, float]:
+    """Every statistic the examination can give (the second search's only if it ran)."""
+    return {name: fn(ex) for name, fn in STATISTICS.items()
+            if (ex.searched or name in FIRST_STAGE) and (name != "multi_experiment" or ex.view_train is not None)}
