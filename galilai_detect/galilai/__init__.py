@@ -8,7 +8,8 @@ One module per stage of the data flow:
 | `distances` | pairwise distances between the envs' observation trajectories |
 | `curiosity` | the curiosity reward of the best bipartition of those trajectories |
 | `belief` | the belief set: the training envs near the test env under the experiment |
-| `verdict` | is the test env alone in its own cluster? |
+| `verdict` | the paper's rule: is the test env alone in its own cluster? |
+| `statistics` | test statistics of a detection, for the calibrated verdict (:mod:`galilai_detect.conformal`) |
 | `detector` | `GalilAIDetector`, a thin composition of the above |
 """
 
