@@ -23,12 +23,12 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from verdict_study import PANES, ROBOTS, test_cases
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
 from galilai_detect.seeding import Stream, derive_seed
 from galilai_envs import TaskDistribution
-from verdict_study import PANES, ROBOTS, SHIFTS, off_grid
 
 
 def _binom_cdf(k: int, n: int, p: float) -> float:
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> list[dict]:
     out = Path(args.out) if args.out else None
     for robot in args.robots:
         for seed in args.seeds:
-            for pane, (seen, (lo, hi), unseen) in PANES.items():
+            for pane, (seen, (lo, hi), _) in PANES.items():
                 dist = TaskDistribution(ROBOTS[robot], {seen: (lo, hi)})
                 det = GalilAIDetector(search=CEMConfig(n_plans=20, n_iterations=args.iterations),
                                       detect_search=CEMConfig(n_plans=20, n_iterations=args.detect_iterations),
@@ -69,14 +69,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 det.calibrate(probes)
                 calibration_time = time.perf_counter() - t
                 rng = np.random.default_rng([seed, 11, len(pane)])  # test values: not the probes' draws
-                grid = np.linspace(lo, hi, 9)
-                cases = [("id", None, 0.0)] * args.n_id
-                cases += [("shift", f, s) for f in unseen for s in SHIFTS for _ in range(args.repeats)]
-                for kind, factor, rel in cases:
-                    do = {seen: off_grid(rng, lo, hi, grid)}
-                    if factor is not None:
-                        nominal, unit = unseen[factor]
-                        do[factor] = round(nominal + rel * unit if factor != "mass" else nominal * (1 + rel), 4)
+                for kind, factor, rel, do in test_cases(pane, args.n_id, args.repeats, rng):
                     t = time.perf_counter()
                     d = det.detect(gym.make(ROBOTS[robot], do=do))
                     row = {"robot": robot, "seed": seed, "pane": pane, "kind": kind, "factor": factor, "rel": rel,

@@ -47,27 +47,37 @@ def off_grid(rng: np.random.Generator, low: float, high: float, grid: np.ndarray
             return round(v, 4)
 
 
+def test_cases(pane: str, n_id: int, repeats: int, rng: np.random.Generator) -> list[tuple[str, str | None, float, dict]]:
+    """``(kind, shifted factor, relative shift, do)`` of every test env of a pane: ``n_id``
+    in-distribution envs, then ``repeats`` envs per shifted value, each at a random seen value."""
+    seen, (lo, hi), unseen = PANES[pane]
+    grid = np.linspace(lo, hi, 9)
+    cases = [("id", None, 0.0)] * n_id + [("shift", f, s) for f in unseen for s in SHIFTS for _ in range(repeats)]
+    out = []
+    for kind, factor, rel in cases:
+        do = {seen: off_grid(rng, lo, hi, grid)}
+        if factor is not None:
+            nominal, unit = unseen[factor]
+            do[factor] = round(nominal + rel * unit if factor != "mass" else nominal * (1 + rel), 4)
+        out.append((kind, factor, rel, do))
+    return out
+
+
 def run(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     search = CEMConfig(n_plans=20, n_iterations=args.iterations)
     for robot in args.robots:
         for seed in args.seeds:
-            for pane, (seen, (lo, hi), unseen) in PANES.items():
+            for pane, (seen, (lo, hi), _) in PANES.items():
                 grid = np.linspace(lo, hi, 9)
                 rng = np.random.default_rng([seed, 7, len(pane)])
                 train = [gym.make(ROBOTS[robot], do={seen: float(v)}) for v in grid]
                 t0 = time.perf_counter()
                 det = GalilAIDetector(search=search, progress=False).fit(train, seed=seed)
                 fit_time = time.perf_counter() - t0
-                cases = [("id", None, 0.0) for _ in range(args.n_id)]
-                cases += [("shift", f, s) for f in unseen for s in SHIFTS for _ in range(args.repeats)]
-                for kind, factor, rel in cases:
-                    v = off_grid(rng, lo, hi, grid)
-                    do = {seen: v}
-                    if factor is not None:
-                        nominal, unit = unseen[factor]
-                        do[factor] = round(nominal + rel * unit if factor != "mass" else nominal * (1 + rel), 4)
+                cases = test_cases(pane, args.n_id, args.repeats, rng)
+                for kind, factor, rel, do in cases:
                     t = time.perf_counter()
                     ex = det.examine(gym.make(ROBOTS[robot], do=do))
                     row = {"robot": robot, "seed": seed, "pane": pane, "kind": kind, "factor": factor, "rel": rel,
@@ -86,6 +96,10 @@ def run(args: argparse.Namespace) -> None:
                     with out.open("a") as f:
                         f.write(json.dumps(row) + "\n")
                 print(f"{robot} seed {seed} {pane}: fit {fit_time:.1f}s, {len(cases)} examinations", flush=True)
+
+
+def _p_values(x: np.ndarray, probes: np.ndarray) -> np.ndarray:
+    return (1 + (probes[None] >= x[:, None]).sum(axis=1)) / (len(probes) + 1)
 
 
 def auroc(neg: np.ndarray, pos: np.ndarray) -> float:
@@ -131,12 +145,9 @@ def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 2
                         perm = rng.permutation(len(v_id))
                         probes, held = v_id[perm[:n_probes]], v_id[perm[n_probes:]]
 
-                        def p(x: np.ndarray) -> np.ndarray:
-                            return (1 + (probes[None] >= x[:, None]).sum(axis=1)) / (len(probes) + 1)
-
-                        fp.append((p(held) <= alpha).mean())
-                        d25.append((p(v_sh[~big]) <= alpha).mean())
-                        d50.append((p(v_sh[big]) <= alpha).mean())
+                        fp.append((_p_values(held, probes) <= alpha).mean())
+                        d25.append((_p_values(v_sh[~big], probes) <= alpha).mean())
+                        d50.append((_p_values(v_sh[big], probes) <= alpha).mean())
                     line[s]["fpr"].append(np.mean(fp))
                     line[s]["det25"].append(np.mean(d25))
                     line[s]["det50"].append(np.mean(d50))

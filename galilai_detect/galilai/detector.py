@@ -20,12 +20,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
+from galilai_detect.conformal import Calibration, check_alpha, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
 from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
-from galilai_detect.conformal import Calibration, check_alpha, min_probes
 from galilai_detect.galilai.statistics import FIRST_STAGE, Examination, available, resolve_statistic
 from galilai_detect.galilai.verdict import is_alone, isolation_masks
 from galilai_detect.persistence import DetectorState, load_detector, save_detector
