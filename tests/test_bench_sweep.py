@@ -166,3 +166,13 @@ def test_seeds_follow_the_seeding_scheme():
     assert globals_seed(3) == derive_seed(3, Stream.GLOBALS)
     # pinned: a change would silently make every stored row irreproducible
     assert (cell_seed(0, 0.0, 0.4), train_env_seed(0, 0), globals_seed(0)) == PINNED_SEEDS
+
+
+def test_a_label_chooses_one_detector_and_a_name_every_detector_of_it():
+    sweep = shipped_sweeps()["hopper-gravity_x-mass-quick"]
+    assert [d.key for d in sweep.select(["galilai"]).detectors] == ["galilai"]  # the label, not the name
+    assert [d.key for d in sweep.select(["galilai-paper"]).detectors] == ["galilai-paper"]
+    two = dataclasses.replace(sweep, detectors=(DetectorSpec("galilai", label="a"), DetectorSpec("galilai", label="b")))
+    assert [d.key for d in two.select(["galilai"]).detectors] == ["a", "b"]  # no such label: every "galilai"
+    with pytest.raises(ValueError, match="no detector"):
+        sweep.select(["nope"])

@@ -242,11 +242,21 @@ class Sweep:
         raise KeyError(key)
 
     def select(self, detectors: Sequence[str] | None = None, n_seeds: int | None = None) -> "Sweep":
-        """A copy restricted to some detectors (by label or name) and/or with seeds ``0..n_seeds-1``."""
+        """A copy restricted to some detectors and/or with seeds ``0..n_seeds-1``.
+
+        A detector is chosen by its label (``key``); a name that is no detector's label chooses
+        every detector of that name (``"galilai"`` is the label of the calibrated GalilAI in the
+        shipped sweeps, ``"galilai-paper"`` that of the paper's verdict).
+        """
         out = self
         if detectors:
-            chosen = [d for d in self.detectors if d.key in detectors or d.name in detectors]
-            missing = [n for n in detectors if not any(n in (d.key, d.name) for d in self.detectors)]
+            def matches(n: str) -> list[DetectorSpec]:
+                by_key = [d for d in self.detectors if d.key == n]
+                return by_key or [d for d in self.detectors if d.name == n]
+
+            picked = {d.key for n in detectors for d in matches(n)}
+            chosen = [d for d in self.detectors if d.key in picked]
+            missing = [n for n in detectors if not matches(n)]
             if missing:
                 raise ValueError(f"sweep {self.name!r} has no detector {missing}; it has {[d.key for d in self.detectors]}")
             out = dataclasses.replace(out, detectors=tuple(chosen))
