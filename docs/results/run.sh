@@ -47,4 +47,6 @@ done
 for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do
   galilai bench run "$pane" --out "$RUNS/verdicts/$pane" --detector galilai --seeds 1 --workers 2
 done
+galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-3x3.toml" \
+  --out "$RUNS/verdicts/trifinger-perception_frequency-block_mass-3x3" --workers 1
 # collect with: python docs/results/collect.py RUNS --groups verdicts
