@@ -114,7 +114,7 @@ def analyse(path: Path, n_probes: int = 19, alpha: float = 0.05, splits: int = 2
             plot: Path | None = None) -> None:
     rows = [json.loads(line) for line in path.read_text().splitlines()]
     rng = np.random.default_rng(0)
-    present = set().union(*(r["prefix"]["400"] for r in rows if "prefix" in r))
+    present = set.intersection(*(set(r["prefix"]["400"]) for r in rows if "prefix" in r))  # in every row
     stats = [s for s in [*STATISTICS, "paper"] if s in present]
     table: dict = {}
     for prefix in map(str, PREFIXES):
