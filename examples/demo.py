@@ -3,7 +3,7 @@
 Part 1 replays the same open-loop actions under gravity and wind interventions: every difference
 in the trajectory is the factor's effect. Part 2 fits a GalilAI detector on Hoppers of varied mass
 (the training distribution of a transfer policy), calibrates its verdict on 99 fresh Hoppers of
-that distribution (a false-positive rate of at most 5%), and asks it about test envs: some of a
+that distribution (a false-positive rate of at most 1%), and asks it about test envs: some of a
 mass it never saw (in distribution) and some with a factor it never saw varied (out of
 distribution).
 
@@ -13,6 +13,7 @@ distribution).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import gymnasium as gym
@@ -71,7 +72,13 @@ def interventions(seed: int) -> None:
 def detection(seed: int, gif: str | None) -> None:
     print(f"\nPart 2. GalilAI detector trained on Hopper masses {TRAIN_MASSES.tolist()} (x nominal)\n")
     t = time.perf_counter()
-    detector = GalilAIDetector(alpha=0.05).fit(DIST, seed=seed)  # the 9-mass grid, then 99 probes off it
+    # At most 1% false alarms: a guard that rarely stops a policy for nothing. 99 probes are the
+    # fewest that allow 0.01 (the default, 0.05, draws 99 and flags above the 5th-highest).
+    detector = GalilAIDetector(alpha=0.01, n_probes=99).fit(DIST, seed=seed)  # the 9-mass grid, 99 probes off it
+    # The paper's own rule on the same fitted experiment: a second search per test env.
+    state = detector.get_state()
+    paper = GalilAIDetector.from_state(dataclasses.replace(state, params={**state.params, "verdict": "paper",
+                                                                           "progress": False}))
     cal = detector.calibration
     print(f"  fit and calibration: {time.perf_counter() - t:.1f} s, experiment reward {detector.experiment.reward:.3f}, "
           f"training clusters {detector.experiment.labels.tolist()}")
@@ -82,16 +89,17 @@ def detection(seed: int, gif: str | None) -> None:
         test_env = gym.make("GalilAI/Hopper-v0", do=do)
         t = time.perf_counter()
         d = detector.detect(test_env)
+        elapsed = time.perf_counter() - t
         belief = [float(TRAIN_MASSES[i]) for i in d.info["belief_set"]]
-        paper = "alone" if d.info["paper_verdict"] else "not alone"
-        print(f"  {label:32s} {'yes' if d.is_ootd else 'no':>6s} {d.score:7.3f} {d.info['p_value']:8.3f} {paper:>10s}  "
-              f"{str(belief):24s} {time.perf_counter() - t:5.1f}s")
+        rule = "OOTD" if paper.detect(test_env).is_ootd else "in dist."
+        print(f"  {label:32s} {'yes' if d.is_ootd else 'no':>6s} {d.score:7.3f} {d.info['p_value']:8.3f} {rule:>10s}  "
+              f"{str(belief):24s} {elapsed:5.2f}s")
         if gif and do == {"gravity_x": 10.0}:
             from galilai_detect.render import render_detection
             print(f"    (experiment in the belief set and the test env written to {render_detection(detector, test_env, d, gif)})")
     print(f"\n  score: the {cal.statistic} statistic (higher = more OOTD); OOTD when its p-value among the probes is "
-          f"at most alpha = {detector.alpha}.\n  paper rule: whether the second search leaves the test env alone in "
-          "its cluster (GalilAIDetector(verdict='paper')).")
+          f"at most alpha = {detector.alpha}.\n  paper rule: the paper's verdict, OOTD when its second search leaves "
+          "the test env alone in its cluster (GalilAIDetector(verdict='paper'), no stated false-alarm rate).")
 
 
 def main() -> None:
