@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DetectorState", "StatefulDetector", "save_detector", "load_detector", "FORMAT", "FORMAT_VERSION"]
+__all__ = ["DetectorState", "StatefulDetector", "Persistent", "save_detector", "load_detector", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "galilai-detector"
 #: 2: one layout for every detector (1: GalilAI and the PNN each had their own).
@@ -59,6 +59,23 @@ class StatefulDetector(Protocol):
 
     @classmethod
     def from_state(cls, state: DetectorState) -> Any: ...
+
+
+class Persistent:
+    """``save`` and ``load`` for a detector with ``get_state`` / ``from_state``: every detector the same way."""
+
+    def save(self, path: str | Path) -> Path:
+        """Write the fitted detector to the directory ``path`` (see :mod:`galilai_detect.persistence`)."""
+        return save_detector(self, path)  # type: ignore[arg-type]
+
+    @classmethod
+    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> Any:
+        """Read a detector saved by ``save`` (``train_envs``: the training envs, in the fit's order,
+        where its backend cannot store copies of them)."""
+        detector = load_detector(path, train_envs)
+        if not isinstance(detector, cls):
+            raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
+        return detector
 
 
 def save_detector(detector: StatefulDetector, path: str | Path) -> Path:

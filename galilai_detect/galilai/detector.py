@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -28,7 +27,7 @@ from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
 from galilai_detect.galilai.statistics import FIRST_STAGE, Examination, available, resolve_statistic
 from galilai_detect.galilai.verdict import is_alone, isolation_masks
-from galilai_detect.persistence import DetectorState, load_detector, save_detector
+from galilai_detect.persistence import DetectorState, Persistent
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
@@ -119,7 +118,7 @@ def _config(value: CEMConfig | Mapping[str, Any] | None) -> CEMConfig | None:
     return CEMConfig(**value) if isinstance(value, Mapping) else value
 
 
-class GalilAIDetector:
+class GalilAIDetector(Persistent):
     """Out-of-task-distribution detection by causal active experimentation (GalilAI).
 
     Args:
@@ -541,18 +540,6 @@ class GalilAIDetector:
         detector._fitted = FittedGalilAI(BACKENDS[state.backend], tuple(state.copies), exp, int(m["seed"]), views)
         if m.get("calibration") is not None:
             detector._calibration = Calibration.from_dict(m["calibration"])
-        return detector
-
-    def save(self, path: str | Path) -> Path:
-        """Save the fitted detector to directory ``path``; see :mod:`galilai_detect.persistence`."""
-        return save_detector(self, path)
-
-    @classmethod
-    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> "GalilAIDetector":
-        """Load a detector saved by :meth:`save` (``train_envs`` if its backend cannot store copies)."""
-        detector = load_detector(path, train_envs)
-        if not isinstance(detector, cls):
-            raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
         return detector
 
     def get_params(self) -> dict[str, Any]:

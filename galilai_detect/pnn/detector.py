@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -30,7 +29,7 @@ from galilai_detect.conformal import Calibration, check_alpha, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
-from galilai_detect.persistence import DetectorState, load_detector, save_detector
+from galilai_detect.persistence import DetectorState, Persistent
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
@@ -42,7 +41,7 @@ __all__ = ["PNNDetector"]
 _MODEL = "model."  # prefix of the ensemble's tensors among the state's arrays
 
 
-class PNNDetector:
+class PNNDetector(Persistent):
     """Out-of-task-distribution detection by comparing learnt dynamics models (the PNN baseline).
 
     Args:
@@ -317,18 +316,6 @@ class PNNDetector:
         if m.get("calibration") is not None:
             det.calibration = Calibration.from_dict(m["calibration"])
         return det
-
-    def save(self, path: str | Path) -> Path:
-        """Write the fitted detector to directory ``path`` (see :mod:`galilai_detect.persistence`)."""
-        return save_detector(self, path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> "PNNDetector":
-        """Read a detector written by :meth:`save` (no pickle: JSON and ``.npz``)."""
-        detector = load_detector(path)
-        if not isinstance(detector, cls):
-            raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
-        return detector
 
     def __repr__(self) -> str:
         verdict = f"threshold={self.threshold}" if self.verdict == "paper" else f"calibrated, alpha={self.alpha}"
