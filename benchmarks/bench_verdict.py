@@ -24,6 +24,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 from verdict_study import PANES, ROBOTS, test_cases
+from views_study import with_views
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
@@ -62,6 +63,10 @@ def run(args: argparse.Namespace) -> list[dict]:
                                       alpha=args.alpha, statistic=args.statistic, progress=False)
                 t = time.perf_counter()
                 det.fit(dist.grid_envs(), seed=seed)  # the experiment alone, timed apart from the calibration
+                if args.first_plans:  # other views: the first plans the search evaluated (see views_study.py)
+                    search = det.fitted.experiment.search
+                    assert search.plans is not None
+                    det = with_views(det, search.plans.reshape(-1, *search.plans.shape[2:])[: args.first_plans])
                 fit_time = time.perf_counter() - t
                 # the probes fit(dist) would draw, timed apart
                 probes = dist.probe_envs(det.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
@@ -120,6 +125,8 @@ if __name__ == "__main__":
     parser.add_argument("--statistic", default="multi_experiment")
     parser.add_argument("--iterations", type=int, default=20, help="CEM iterations of the fit (20 plans each)")
     parser.add_argument("--detect-iterations", type=int, default=20, help="CEM iterations of each detection")
+    parser.add_argument("--first-plans", type=int, default=0, help="compare under the search's first N plans "
+                        "instead of the default views (0: the default)")
     parser.add_argument("--out", default=None, help="append one JSON line per detection here")
     parser.add_argument("--report", default=None, help="only print the report of a JSON-lines file")
     a = parser.parse_args()
