@@ -63,10 +63,13 @@ def run(args: argparse.Namespace) -> list[dict]:
                                       alpha=args.alpha, statistic=args.statistic, progress=False)
                 t = time.perf_counter()
                 det.fit(dist.grid_envs(), seed=seed)  # the experiment alone, timed apart from the calibration
-                if args.first_plans:  # other views: the first plans the search evaluated (see views_study.py)
-                    search = det.fitted.experiment.search
-                    assert search.plans is not None
+                search = det.fitted.experiment.search
+                assert search.plans is not None and search.rewards is not None
+                if args.first_plans:  # other views: the first N plans the search evaluated (see views_study.py)
                     det = with_views(det, search.plans.reshape(-1, *search.plans.shape[2:])[: args.first_plans])
+                elif args.iteration_best_views:  # the best plan of each iteration (the views 0.2 was first measured with)
+                    best = search.rewards.argmax(axis=1)
+                    det = with_views(det, search.plans[np.arange(len(best)), best])
                 fit_time = time.perf_counter() - t
                 # the probes fit(dist) would draw, timed apart
                 probes = dist.probe_envs(det.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
@@ -126,7 +129,9 @@ if __name__ == "__main__":
     parser.add_argument("--iterations", type=int, default=20, help="CEM iterations of the fit (20 plans each)")
     parser.add_argument("--detect-iterations", type=int, default=20, help="CEM iterations of each detection")
     parser.add_argument("--first-plans", type=int, default=0, help="compare under the search's first N plans "
-                        "instead of the default views (0: the default)")
+                        "instead of the default views (the first 40; 0: the default)")
+    parser.add_argument("--iteration-best-views", action="store_true", help="compare under the best plan of "
+                        "each search iteration instead (docs/results/verdict/bench-verdict.txt)")
     parser.add_argument("--out", default=None, help="append one JSON line per detection here")
     parser.add_argument("--report", default=None, help="only print the report of a JSON-lines file")
     a = parser.parse_args()

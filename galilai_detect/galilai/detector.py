@@ -37,6 +37,9 @@ __all__ = ["GalilAIDetector", "Experiment", "FittedGalilAI", "Views"]
 DEFAULT_HOLD = 10
 #: ``verdict=`` values: the paper's rule, or a conformal test at a false-positive rate ``alpha``.
 VERDICTS = ("calibrated", "paper")
+#: Experiments the ``multi_experiment`` statistic compares under: the search's first plans (a
+#: 20-plan search's first two iterations).
+VIEWS = 40
 #: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
 DEFAULT_STATISTIC = "multi_experiment"
 
@@ -81,8 +84,8 @@ class FittedGalilAI:
         copies: the backend's black-box copies of the training envs, in the order given to ``fit``.
         experiment: the learned experiment and the training envs' trajectories under it.
         seed: the fit's seed (detections without a seed of their own derive theirs from it).
-        views: more experiments, the best plan of every iteration of the search, and the training
-            envs' trajectories under each (what the ``multi_experiment`` statistic compares).
+        views: more experiments, the first :data:`VIEWS` plans the search evaluated, and the
+            training envs' trajectories under each (what the ``multi_experiment`` statistic compares).
     """
 
     backend: type[ExperimentBackend]
@@ -101,7 +104,7 @@ class Views:
     """Several experiments and the training envs' outcomes under each.
 
     Attributes:
-        plans: ``(views, n_actions, action_dim)``; the best plan of each iteration of the fit's
+        plans: ``(views, n_actions, action_dim)``; the first :data:`VIEWS` plans of the fit's
             search, those under which some training env went unstable left out.
         trajectories: ``(views, n_train, frames, obs_dim)`` the training envs under each.
     """
@@ -300,11 +303,15 @@ class GalilAIDetector(Persistent):
         return self
 
     def _views(self, backend_cls: type[ExperimentBackend], copies: list[Any], experiment: Experiment) -> Views:
-        """The best plan of each search iteration, rolled out once more in the training envs."""
+        """The first :data:`VIEWS` plans the search evaluated, rolled out once more in the training envs.
+
+        Those are drawn (nearly) uniformly over the action range, before the search narrows on
+        plans that separate the training envs: diverse experiments, and measured as better views
+        than the best plan of each iteration (``benchmarks/views_study.py``, ``bench_verdict.py``).
+        """
         search = experiment.search
-        assert search.plans is not None and search.rewards is not None
-        best = np.argmax(search.rewards, axis=1)  # first maximum of each iteration
-        plans = search.plans[np.arange(len(best)), best]
+        assert search.plans is not None
+        plans = search.plans.reshape(-1, *search.plans.shape[2:])[:VIEWS]
         with backend_cls(copies, self.n_threads) as backend:
             traj = backend.rollout(expand_plan(plans, experiment.hold))
         stable = traj.valid.all(axis=1)

@@ -13,7 +13,7 @@ ones, not to be on any particular scale.
 | `nearest_ratio` | learned experiment | distance to the nearest training env, over that env's distance to its own nearest neighbour |
 | `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
 | `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
-| `multi_experiment` | the fit's best plan of every search iteration | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
+| `multi_experiment` | the fit's search's first 40 plans | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
 """
 
 from __future__ import annotations
@@ -168,8 +168,8 @@ def local_interpolation(ex: Examination) -> float:
 def multi_experiment(ex: Examination) -> float:
     """Interpolation residual and nearest-neighbour ratio, in agreement over many experiments.
 
-    Under each of the fit's further experiments (the best plan of every search iteration, from
-    the first, nearly random ones to the refined last ones), the test trajectory's residual from
+    Under each of the fit's further experiments (the first 40 plans its search evaluated, drawn
+    nearly uniformly over the action range: diverse experiments), the test trajectory's residual from
     the segment between its two nearest training trajectories (over the segment's length) and its
     distance to the nearest (over that env's own nearest-neighbour distance); the statistic is the
     mean of their logarithms over experiments and the two measures. One experiment's outcome can
