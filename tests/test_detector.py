@@ -33,7 +33,7 @@ HOPPER_MASS = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})  # its
 @pytest.fixture(scope="module")
 def fitted() -> dict[int, GalilAIDetector]:
     """The default (calibrated) verdict, on 19 probes drawn from the distribution."""
-    return {seed: GalilAIDetector(search=SMALL, progress=False).fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
+    return {seed: GalilAIDetector(search=SMALL, progress=False, n_probes=19).fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
 
 
 @pytest.mark.parametrize("do", [{"gravity": -19.6}, {"gravity": -2.0}, {"gravity_x": 10.0}],
@@ -194,12 +194,13 @@ def test_works_with_the_manipulation_envs():
 def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
     det = fitted[0]
     cal = det.calibration
-    assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == det.probe_count == 99
+    assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == det.probe_count == 19
+    assert GalilAIDetector().probe_count == 99 and GalilAIDetector(statistic="isolation").probe_count == 19
     for do in ({"gravity_x": 10.0}, {"mass": 1.3}):
         d = det.detect(hopper(**do))
         p = d.info["p_value"]
         assert d.info["statistic"] == det.statistic and d.score == d.info["statistics"][det.statistic]
-        assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 100
+        assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 20
         assert d.is_ootd == (p <= det.alpha)
         assert d.info["paper_verdict"] is None  # the default statistic needs no second search
 
