@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "min_probes", "p_value"]
+__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "check_probe_count", "min_probes", "p_value"]
 
 #: Where probes come from: drawn from a TaskDistribution, given by the user, or the training envs
 #: held out one at a time.
@@ -44,6 +44,13 @@ def check_alpha(alpha: object) -> float:
 def min_probes(alpha: float) -> int:
     """The fewest probes with which a p-value can reach ``alpha``: ``1 / (n + 1) <= alpha``."""
     return max(1, math.ceil(1.0 / check_alpha(alpha) - 1e-9) - 1)
+
+
+def check_probe_count(n: int, alpha: float) -> None:
+    """``ValueError`` unless ``n`` probes can give a p-value as small as ``alpha``."""
+    if n < min_probes(alpha):
+        raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} in-distribution probe envs "
+                         f"(the smallest p-value with n probes is 1/(n+1)), got {n}")
 
 
 def p_value(statistic: float, probe_statistics: Sequence[float] | np.ndarray) -> float:

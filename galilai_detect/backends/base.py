@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Trajectories", "ExperimentBackend"]
+__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +125,23 @@ class ExperimentBackend(ABC):
         if not np.all(np.isfinite(actions)):
             raise ValueError("actions must be finite")
         return actions
+
+
+def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple,
+              what: str = "probe env") -> list[Any]:
+    """Copies of ``envs`` for ``backend_cls``; ``ValueError`` naming the first that it cannot run or
+    whose spaces differ from ``signature`` (that of the envs they are to run with)."""
+    copies = []
+    for i, env in enumerate(envs):
+        if not backend_cls.supports(env):
+            raise ValueError(f"{what} #{i} ({type(env.unwrapped).__name__}) cannot run on the "
+                             f"{backend_cls.name!r} backend of the training envs")
+        c = backend_cls.copy_env(env)
+        if backend_cls.signature(c) != signature:
+            raise ValueError(f"{what} #{i} differs from the training envs in its spaces: "
+                             f"{backend_cls.signature(c)} vs {signature}")
+        copies.append(c)
+    return copies
 
 
 def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any], what: str = "environments") -> None:

@@ -19,7 +19,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
-from galilai_detect.conformal import Calibration, check_alpha, min_probes
+from galilai_detect.backends.base import copy_like
+from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
 from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
@@ -335,21 +336,8 @@ class GalilAIDetector(Persistent):
 
     def _probe_copies(self, backend_cls: type[ExperimentBackend], reference: Any, envs: Sequence[gym.Env]) -> list[Any]:
         envs = list(envs)
-        need = min_probes(self.alpha)
-        if len(envs) < need:
-            raise ValueError(f"alpha={self.alpha} needs at least {need} in-distribution probe envs "
-                             f"(the smallest p-value with n probes is 1/(n+1)), got {len(envs)}")
-        copies = []
-        for i, env in enumerate(envs):
-            if not backend_cls.supports(env):
-                raise ValueError(f"probe env #{i} ({type(env.unwrapped).__name__}) cannot run on the "
-                                 f"{backend_cls.name!r} backend of the training envs")
-            c = backend_cls.copy_env(env)
-            if backend_cls.signature(c) != backend_cls.signature(reference):
-                raise ValueError(f"probe env #{i} differs from the training envs in its spaces: "
-                                 f"{backend_cls.signature(c)} vs {backend_cls.signature(reference)}")
-            copies.append(c)
-        return copies
+        check_probe_count(len(envs), self.alpha)
+        return copy_like(backend_cls, envs, backend_cls.signature(reference))
 
     def _calibrate(self, copies: list[Any], source: str, held_out: Sequence[int] | None = None) -> Calibration:
         """The statistic on every probe copy (or on every held-out training env)."""

@@ -158,9 +158,9 @@ def local_interpolation(ex: Examination) -> float:
     """
     z, t = _standardized(ex)
     everyone = np.arange(len(z))
-    if len(z) < 3:
-        return _segment_residual(z, t, everyone)[0]
     residual, a, b = _segment_residual(z, t, everyone)
+    if len(z) < 3:  # no training env can be interpolated from two others
+        return residual
     local = max(_segment_residual(z, z[j], everyone[everyone != j])[0] for j in (a, b))
     return residual / max(local, _TINY)
 

@@ -25,7 +25,8 @@ import torch
 from tqdm.auto import tqdm
 
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
-from galilai_detect.conformal import Calibration, check_alpha, min_probes
+from galilai_detect.backends.base import copy_like
+from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
@@ -174,7 +175,7 @@ class PNNDetector(Persistent):
             probe_envs = dist.probe_envs(self.n_probes or min_probes(self.alpha), seed=derive_seed(seed, Stream.CALIBRATE))
             source = "distribution"
         if probe_envs is not None:
-            self._check_probe_count(probe_envs)
+            check_probe_count(len(probe_envs), self.alpha)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
         # GalilAI's first search with the same seed: both detectors see the same experiments.
         fitted = GalilAIDetector(search=self.search, backend=self.backend, n_threads=self.n_threads,
@@ -213,8 +214,9 @@ class PNNDetector(Persistent):
         assert self._backend_cls is not None
         envs = list(envs)
         if self.verdict == "calibrated":
-            self._check_probe_count(envs)
-        copies = [self._probe_copy(e, i) for i, e in enumerate(envs)]
+            check_probe_count(len(envs), self.alpha)
+        assert self._signature is not None
+        copies = copy_like(self._backend_cls, envs, self._signature)
         if self.verdict == "paper":
             spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
             self._paper_threshold([copies[int(i)] for i in spread], seeds)
@@ -225,21 +227,6 @@ class PNNDetector(Persistent):
         self.calibration = Calibration("kl", self.alpha, tuple(scores), source)
         self.calibration_scores = scores
         return self
-
-    def _check_probe_count(self, envs: Sequence[gym.Env]) -> None:
-        if len(envs) < min_probes(self.alpha):
-            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} in-distribution probe envs "
-                             f"(the smallest p-value with n probes is 1/(n+1)), got {len(envs)}")
-
-    def _probe_copy(self, env: gym.Env, index: int) -> Any:
-        assert self._backend_cls is not None
-        if not self._backend_cls.supports(env):
-            raise ValueError(f"probe env #{index} ({type(env.unwrapped).__name__}) cannot run on the "
-                             f"{self._backend_cls.name!r} backend of the training envs")
-        copy = self._backend_cls.copy_env(env)
-        if self._backend_cls.signature(copy) != self._signature:
-            raise ValueError(f"probe env #{index} differs from the training envs in its spaces")
-        return copy
 
     def _paper_threshold(self, copies: list[Any], seeds: int | None = None) -> None:
         """The paper's threshold: the mean KL of ``copies`` over held-out seeds."""
