@@ -84,9 +84,37 @@ class CalibratedFakeDetector(FakeDetector):
         return Detection(d.is_ootd, d.score - shift, {**d.info, "probes": self.probes})
 
 
+class BudgetFakeDetector(FakeDetector):
+    """A FakeDetector whose seconds follow the PNN's cost form: a fit sleeps
+    ``per_iteration * I + per_epoch * I * E`` (``I``: the search's iterations, ``E``: the epochs),
+    a detection ``detect_per_epoch * I * E``."""
+
+    def __init__(self, search=None, epochs: int = 8, per_iteration: float = 0.02, per_epoch: float = 0.01,
+                 detect_per_epoch: float = 0.002, **kwargs) -> None:
+        from galilai_detect import CEMConfig
+
+        super().__init__(**kwargs)
+        self.search = CEMConfig(**(search or {}))
+        self.train_params = {"epochs": int(epochs)}
+        self.per_iteration, self.per_epoch, self.detect_per_epoch = per_iteration, per_epoch, detect_per_epoch
+
+    def full_fit_seconds(self) -> float:
+        i, e = self.search.n_iterations, self.train_params["epochs"]
+        return self.per_iteration * i + self.per_epoch * i * e
+
+    def fit(self, train_envs, seed=None):
+        time.sleep(self.full_fit_seconds())
+        return super().fit(train_envs, seed)
+
+    def detect(self, test_env, seed=None):
+        time.sleep(self.detect_per_epoch * self.search.n_iterations * self.train_params["epochs"])
+        return super().detect(test_env, seed)
+
+
 # -- tiny sweeps -----------------------------------------------------------------------------------
 FAKE = "bench_fakes:FakeDetector"
 CALIBRATED = "bench_fakes:CalibratedFakeDetector"
+BUDGET = "bench_fakes:BudgetFakeDetector"
 
 
 def tiny_sweep(name="tiny", detectors=None, seeds=2, unseen=(0.0, 5.0), seen=(0.4, 1.4), **kw):

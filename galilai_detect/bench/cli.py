@@ -70,6 +70,29 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plan(args: argparse.Namespace) -> int:
+    from galilai_detect.bench.plan import plan_sweep
+    from galilai_detect.bench.sweep import resolve_sweep
+
+    if "" not in sys.path and os.getcwd() not in sys.path:  # as for `run`
+        sys.path.insert(0, os.getcwd())
+    try:
+        sweep = resolve_sweep(args.sweep)
+        if args.seeds is not None:
+            sweep = sweep.select(n_seeds=args.seeds)
+        if args.probes is not None:
+            sweep = dataclasses.replace(sweep, probes=args.probes)
+        if args.stored is None:
+            print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
+        cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
+                          cells_per_unit=args.cells_per_unit)
+    except (ValueError, RuntimeError) as e:
+        print(f"galilai bench plan: {e}", file=sys.stderr)
+        return 2
+    print(cost)
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from galilai_detect.bench.report import make_report
 
@@ -114,6 +137,19 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                    help="cells per work unit (default: a whole seed, split only to keep workers busy)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=_run)
+
+    p = bsub.add_parser("plan", help="cells, fits, detections and the time a sweep will take, before running it",
+                        description="Estimate a sweep's cost on this machine from a short measured probe "
+                                    "(a few real work units at reduced budgets) or from an earlier run's rows.")
+    p.add_argument("sweep", metavar="SWEEP", help="a shipped sweep name or a .toml/.yaml file")
+    p.add_argument("--workers", type=int, metavar="N", help="workers of the run to plan (default: CPUs)")
+    p.add_argument("--detector", action="append", metavar="NAME", help="only this detector (repeatable)")
+    p.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 instead of the sweep's")
+    p.add_argument("--probes", type=int, metavar="N", help="calibration probes per seed instead of the sweep's")
+    p.add_argument("--cells-per-unit", type=int, metavar="N", help="as for `run`")
+    p.add_argument("--from", dest="stored", metavar="DIR",
+                   help="take the seconds from the rows of an earlier run in DIR instead of measuring")
+    p.set_defaults(run=_plan)
 
     p = bsub.add_parser("report", help="metrics table, CSVs and PNG heatmaps of a run directory")
     p.add_argument("dir", metavar="DIR")
