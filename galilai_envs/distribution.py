@@ -49,7 +49,7 @@ class TaskDistribution:
         clash = set(self.seen) & set(self.env_kwargs.get("do") or {})
         if clash:
             raise ValueError(f"factor(s) {sorted(clash)} are both seen (varied) and held fixed by 'do'")
-        self.make()  # validates names and ranges against the env's factor specifications
+        self.make().close()  # validates names and ranges against the env's factor specifications
 
     @property
     def importable_id(self) -> str:
@@ -77,7 +77,7 @@ class TaskDistribution:
         if n < 2:
             raise ValueError("a grid needs at least two values per factor")
         axes = {k: np.linspace(lo, hi, n).round(10).tolist() for k, (lo, hi) in self.seen.items()}
-        return [dict(zip(axes, values)) for values in itertools.product(*axes.values())]
+        return [dict(zip(axes, values, strict=True)) for values in itertools.product(*axes.values())]
 
     def envs_at(self, points: list[dict[str, float]], **make_kwargs: Any) -> list[gym.Env]:
         """One env per point, its seen factors fixed there (the held ones as in training)."""

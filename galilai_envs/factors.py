@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, ClassVar
 
 import gymnasium as gym
+import numpy as np
 
-__all__ = ["FactorSpec", "CausalFactorsMixin", "factor_table", "intervention_table", "specs_by_name", "env_factor_specs"]
+__all__ = ["FactorSpec", "CausalFactorsMixin", "factor_table", "intervention_table", "specs_by_name",
+           "env_factor_specs", "check_action"]
 
 #: Keys accepted under ``reset(options=...)``.
 RESET_OPTION_KEYS = ("do", "undo")
@@ -57,7 +59,11 @@ class FactorSpec:
             raise ValueError(
                 f"factor {self.name!r} takes a real number, got {type(value).__name__} {value!r}"
             )
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an int (or Fraction) beyond float's range
+            raise ValueError(f"factor {self.name!r} got a number too large for a float, far outside "
+                             f"its bounds [{self.low}, {self.high}] ({self.unit})") from None
         if not math.isfinite(value):
             raise ValueError(f"factor {self.name!r} must be finite, got {value}")
         if not self.low <= value <= self.high:
@@ -65,6 +71,24 @@ class FactorSpec:
                 f"factor {self.name!r} = {value} is outside its bounds [{self.low}, {self.high}] ({self.unit})"
             )
         return value
+
+
+def check_action(action: object) -> np.ndarray:
+    """``action`` as a float64 array, or ``ValueError`` if any entry is NaN or infinite.
+
+    Simulators do not refuse such actions: MuJoCo restarts the episode with a warning, pybullet
+    carries the NaN into every later state, even across resets. The envs refuse them before
+    anything changes.
+    """
+    try:
+        values = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"an action must be an array of numbers, got {type(action).__name__}: {err}") from None
+    finite = np.isfinite(values)
+    if not finite.all():
+        raise ValueError(f"an action must be finite, got {values.tolist()} (NaN or infinity at flat "
+                         f"index {np.flatnonzero(~finite).tolist()}); the env was not stepped")
+    return values
 
 
 def env_factor_specs(env_id: str) -> Mapping[str, FactorSpec]:
@@ -135,7 +159,9 @@ class CausalFactorsMixin:
       given in the same call);
     * factors named in ``randomize`` are drawn uniformly from their ranges at every reset, from
       the env's own generator, so ``reset(seed=s)`` reproduces the draws;
-    * bad input raises ``ValueError`` before anything changes.
+    * bad input raises ``ValueError`` before anything changes;
+    * ``step`` refuses an action holding NaN or infinity (:func:`check_action`) before the base
+      env's ``step`` sees it; an env with a ``step`` of its own calls :func:`check_action` itself.
     """
 
     #: Specifications of the factors this env exposes, by name. Set by each env class.
@@ -181,12 +207,17 @@ class CausalFactorsMixin:
         if randomize is None:
             return {}
         if not isinstance(randomize, Mapping):
-            raise ValueError("'randomize' must be a mapping of factor name to a (low, high) range")
+            raise ValueError("'randomize' must be a mapping of factor name to a (low, high) range, "
+                             f"got {type(randomize).__name__}")
         ranges = {}
         for name, bounds in randomize.items():
             spec = self._spec(name)
-            if isinstance(bounds, (str, bytes)) or not hasattr(bounds, "__len__") or len(bounds) != 2:
-                raise ValueError(f"randomize[{name!r}] must be a (low, high) pair, got {bounds!r}")
+            if isinstance(bounds, np.ndarray):
+                bounds = bounds.tolist()
+            # Only an ordered pair: a set has no order, a {0: lo, 1: hi} dict only looks like one.
+            if isinstance(bounds, (str, bytes)) or not isinstance(bounds, Sequence) or len(bounds) != 2:
+                raise ValueError(f"randomize[{name!r}] must be a (low, high) pair, a tuple or list of two "
+                                 f"numbers; got {type(bounds).__name__} {bounds!r}")
             low, high = spec.check(bounds[0]), spec.check(bounds[1])
             if low > high:
                 raise ValueError(f"randomize[{name!r}]: low {low} is above high {high}")
@@ -212,13 +243,22 @@ class CausalFactorsMixin:
 
     # -- state ---------------------------------------------------------------------------------
     def _init_factors(self, do: Mapping[str, float] | None, randomize: Mapping[str, Any] | None) -> None:
-        """Validate construction-time interventions and write them into the simulator."""
+        """Validate construction-time interventions and write them into the simulator.
+
+        Call it after ``EzPickle.__init__``: the constructor arguments that pickles and deep copies
+        rebuild from become a snapshot of the validated ``do`` and ``randomize``, so changing the
+        caller's dicts afterwards changes no copy.
+        """
         self._randomize = self._check_randomize(randomize)
         self._sticky = {}
         self._in_force = {}
-        _, sticky = self._check_options({"do": do} if do else None)
+        _, sticky = self._check_options({"do": do})  # the same check as reset's: None or a mapping
         self._sticky = sticky
         self._set_in_force(self._nominal_with(sticky))
+        kwargs = getattr(self, "_ezpickle_kwargs", None)
+        if kwargs is not None:
+            kwargs["do"] = None if do is None else dict(sticky)
+            kwargs["randomize"] = None if randomize is None else dict(self._randomize)
 
     def _nominal_with(self, overrides: Mapping[str, float]) -> dict[str, float]:
         return {name: overrides.get(name, spec.nominal) for name, spec in self.factor_specs.items()}
@@ -256,6 +296,12 @@ class CausalFactorsMixin:
         obs, info = self._reset_episode()
         info["causal_factors"] = self._read_factors()
         return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        """The base env's step, after :func:`check_action`: a NaN or infinite action raises
+        ``ValueError`` and leaves the env as it was."""
+        check_action(action)
+        return super().step(action)  # type: ignore[misc]
 
     def _intervene_at_reset(self, seed: int | None, options: object) -> None:
         """Validate ``options``, seed the generator, draw and write the factors of this episode."""

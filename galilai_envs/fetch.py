@@ -171,7 +171,9 @@ episode is 50 steps of 0.04 s (the registration's `max_episode_steps`, as `Fetch
 ## Action space
 
 `Box(-1, 1, (4,), float32)`: the gripper's displacement (x, y, z, up to 5 cm per step, through a
-mocap weld) and the gripper opening (ignored: the gripper is blocked).
+mocap weld) and the gripper opening (ignored: the gripper is blocked). An action holding NaN or
+infinity raises `ValueError` and leaves the env as it was. `structure_id` names the robot (a hash
+of the model's bodies, joints and actuators; no factor changes it).
 
 ## Observation space
 

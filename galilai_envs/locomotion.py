@@ -44,7 +44,10 @@ observations and rewards for the same seed and actions).
 
 ## Action and observation spaces, rewards, termination
 
-Those of `{base}`, unchanged. The causal factors are never part of the observation.
+Those of `{base}`, unchanged. The causal factors are never part of the observation. An action
+holding NaN or infinity raises `ValueError` and leaves the env as it was (MuJoCo itself would
+restart the episode). `structure_id` names the robot (a hash of its model's bodies, joints and
+actuators; no factor changes it).
 
 ## Causal factors
 

@@ -7,12 +7,14 @@ differ only in their factors, hence in their writer, and in what they keep outsi
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import cached_property
 from typing import Protocol
 
 import mujoco
 import numpy as np
 
 from galilai_envs.factors import CausalFactorsMixin
+from galilai_envs.structure import mujoco_structure_id
 
 __all__ = ["FULL_STATE", "ModelFactorWriter", "MujocoFactorsMixin"]
 
@@ -37,13 +39,22 @@ class MujocoFactorsMixin(CausalFactorsMixin):
     a gymnasium-robotics ``MujocoRobotEnv``).
 
     The env's ``__init__`` sets ``self._writer`` before calling ``_init_factors``. Factors go into
-    ``self.model`` only, so stepping is the base env's own ``step`` and costs nothing extra.
-    Pickles and deep copies restore MuJoCo's :data:`FULL_STATE`.
+    ``self.model`` only, so stepping is the base env's own ``step`` and costs nothing extra (but
+    the check that refuses a non-finite action).
+    Pickles and deep copies restore MuJoCo's :data:`FULL_STATE`. :attr:`structure_id` names the robot.
     """
 
     model: mujoco.MjModel
     data: mujoco.MjData
     _writer: ModelFactorWriter
+
+    @cached_property
+    def structure_id(self) -> str:
+        """Which robot this env simulates: a short hash of its model's bodies, joints and actuators
+        (names, kinds, connections), the same whatever the causal factors are
+        (:func:`~galilai_envs.structure.mujoco_structure_id`); e.g. ``"walker2d-..."``. Computed
+        once (factors change values in the model, never its structure)."""
+        return mujoco_structure_id(self.model)
 
     def _write_factors(self, values: Mapping[str, float]) -> None:
         self._writer.write(self.model, self.data, values)

@@ -19,7 +19,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from galilai_envs.factors import CausalFactorsMixin, factor_table, intervention_table
+from galilai_envs.factors import CausalFactorsMixin, check_action, factor_table, intervention_table
+from galilai_envs.structure import hash_structure
 from galilai_envs.trifinger_factors import TRIFINGER_FACTORS
 
 _EXTRA_HINT = 'install the manipulation extra, pip install "galilai[manipulation]"'
@@ -121,6 +122,7 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         self._assets = trifinger_assets()
         self._client = _Client()
         self._build_scene()
+        self._structure_id = self._scene_structure()  # taken at nominal factors: they cannot change it
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(9,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(31,), dtype=np.float64)
@@ -137,6 +139,25 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
     def client_id(self) -> int:
         """The pybullet physics client this env owns (``-1`` once closed)."""
         return self._client.id
+
+    @property
+    def structure_id(self) -> str:
+        """Which robot this env simulates: a short hash of its bullet bodies' names, joints (names,
+        types, links, parents) and collision shape types, the same whatever the causal factors are
+        (a resized cube is another body of the same kind); ``"trifingerpro-..."``."""
+        return self._structure_id
+
+    def _scene_structure(self) -> str:
+        cid = self._client.id
+        bodies = []
+        for i in range(pb.getNumBodies(physicsClientId=cid)):
+            body = pb.getBodyUniqueId(i, physicsClientId=cid)
+            base, name = (n.decode() for n in pb.getBodyInfo(body, physicsClientId=cid))
+            joints = [(info[1].decode(), info[2], info[12].decode(), info[16]) for info in
+                      (pb.getJointInfo(body, j, physicsClientId=cid) for j in range(pb.getNumJoints(body, physicsClientId=cid)))]
+            shapes = [shape[2] for shape in pb.getCollisionShapeData(body, -1, physicsClientId=cid)]
+            bodies.append([base, name, joints, shapes])
+        return hash_structure(bodies[0][1], bodies)
 
     def _build_scene(self) -> None:
         cid = self._client.id
@@ -267,7 +288,10 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         """Fingers and a fresh cube at their starting state, drawn from ``self.np_random``."""
         rng = self.np_random
         cid = self._client.id
-        if self._cube_serial >= SCENE_REBUILD_PERIOD:
+        # A non-finite world (a NaN that reached bullet some other way than an action) survives
+        # resetting the joints and the cube: only a fresh scene clears it.
+        poisoned = not np.isfinite(self._measure()).all()
+        if poisoned or self._cube_serial >= SCENE_REBUILD_PERIOD:
             # A copy must recreate its cube as often as this env has (see _set_sim_state), and
             # bullet keeps every cube shape: a fresh scene now and then bounds both (~0.1 s).
             pb.resetSimulation(physicsClientId=cid)
@@ -288,8 +312,13 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
         return self._held.copy(), {"distance": self._goal_distance()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Hold the joint torques ``action * 0.36 N m`` for ``action_repeat`` physics steps."""
-        torque = np.clip(np.asarray(action, dtype=np.float64).reshape(9), -1.0, 1.0) * MAX_TORQUE
+        """Hold the joint torques ``action * 0.36 N m`` for ``action_repeat`` physics steps.
+
+        Raises:
+            ValueError: the action holds NaN or infinity (``np.clip`` would pass it on to bullet,
+                whose state it would poison); the env is left as it was.
+        """
+        torque = np.clip(check_action(action).reshape(9), -1.0, 1.0) * MAX_TORQUE
         cid, robot, joints = self._client.id, self._robot, self._joints
         damping = self._damping
         mass = gain = None
@@ -369,7 +398,10 @@ the rest of the simulation. The fingers do not collide with each other (pybullet
 
 `Box(-1, 1, (9,), float32)`: joint torques as a fraction of the motors' 0.36 N m, fingers in the
 order 0, 120, 240 degrees, joints upper, middle, lower. Joint limits are the URDF's. Nothing
-compensates gravity: a zero action lets the fingers sink.
+compensates gravity: a zero action lets the fingers sink. An action holding NaN or infinity raises
+`ValueError` and leaves the env as it was (bullet would carry the NaN into every later state); a
+world made non-finite some other way is rebuilt at the next reset. `structure_id` names the robot
+(a hash of the bullet bodies' joints and links; no factor changes it).
 
 ## Observation space
 

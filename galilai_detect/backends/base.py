@@ -73,7 +73,8 @@ class ExperimentBackend(ABC):
     @staticmethod
     @abstractmethod
     def signature(copy: Any) -> tuple:
-        """What must agree between copies run together (spaces, sizes); compared for errors."""
+        """What must agree between copies run together (spaces, sizes, the robot's
+        :func:`~galilai_envs.structure.structure_id`); compared for errors."""
 
     @property
     @abstractmethod
@@ -130,7 +131,7 @@ class ExperimentBackend(ABC):
 def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple,
               what: str = "probe env") -> list[Any]:
     """Copies of ``envs`` for ``backend_cls``; ``ValueError`` naming the first that it cannot run or
-    whose spaces differ from ``signature`` (that of the envs they are to run with)."""
+    whose spaces or structure differ from ``signature`` (that of the envs they are to run with)."""
     copies = []
     for i, env in enumerate(envs):
         if not backend_cls.supports(env):
@@ -138,15 +139,15 @@ def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], sig
                              f"{backend_cls.name!r} backend of the training envs")
         c = backend_cls.copy_env(env)
         if backend_cls.signature(c) != signature:
-            raise ValueError(f"{what} #{i} differs from the training envs in its spaces: "
+            raise ValueError(f"{what} #{i} differs from the training envs in its spaces or robot structure: "
                              f"{backend_cls.signature(c)} vs {signature}")
         copies.append(c)
     return copies
 
 
 def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any], what: str = "environments") -> None:
-    """Raise ``ValueError`` unless all copies share one signature (spaces and sizes)."""
+    """Raise ``ValueError`` unless all copies share one signature (spaces, sizes, robot structure)."""
     signatures = [backend_cls.signature(c) for c in copies]
     for i, s in enumerate(signatures[1:], start=1):
         if s != signatures[0]:
-            raise ValueError(f"{what} differ in their spaces: #0 has {signatures[0]}, #{i} has {s}")
+            raise ValueError(f"{what} differ in their spaces or robot structure: #0 has {signatures[0]}, #{i} has {s}")

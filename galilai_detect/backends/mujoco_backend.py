@@ -15,6 +15,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from mujoco import rollout as mj_rollout
 
 from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
+from galilai_envs.structure import mujoco_structure_id
 
 __all__ = ["MujocoCopy", "MujocoBackend"]
 
@@ -96,8 +97,9 @@ class MujocoBackend(ExperimentBackend):
     @staticmethod
     def signature(copy_: MujocoCopy) -> tuple:
         m = copy_.model
+        # The robot's structure too: equal sizes and bounds do not make the same robot.
         return ("mujoco", m.nq, m.nv, m.nu, m.na, copy_.frame_skip,
-                tuple(copy_.action_low.tolist()), tuple(copy_.action_high.tolist()))
+                tuple(copy_.action_low.tolist()), tuple(copy_.action_high.tolist()), mujoco_structure_id(m))
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
