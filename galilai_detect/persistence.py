@@ -5,18 +5,40 @@ from one (``from_state(state)``); this module writes that state to a directory a
 
 | file | content |
 |---|---|
-| `detector.json` | format version, the detector's registry name, its constructor parameters, fitted scalars and lists, the backend's name |
+| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, the manifest |
 | `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
 | the backend's files | the training envs' copies, where kept and storable (MuJoCo: `train_<i>.mjb`, `train_<i>.npz`) |
 
+The manifest (``detector.json["manifest"]``) holds ``files``, the SHA-256 of every other file
+(``{name: hex digest}``), and ``arrays``, for each array its ``shape``, ``dtype`` (numpy's
+``dtype.str``) and the SHA-256 of its C-ordered bytes. Loading trusts nothing it reads:
+
+1. every file the manifest lists must exist and match its hash, every array its shape, dtype and
+   hash (a truncated, tampered or missing file is refused before it is parsed);
+2. the detector's ``from_state`` checks what the content means (shapes consistent with the
+   number of training envs, finite values, labels in range, valid parameters and thresholds), so
+   a hand-edited ``detector.json`` whose hashes were recomputed is refused too;
+3. the detector's ``check_copies()``, where it has one, replays what the fit recorded on the
+   training envs' copies (GalilAI: the learned experiment, one rollout per env) and refuses
+   copies that do not reproduce it: training envs passed to ``load`` other than the fit's (or in
+   another order), or a stored model file of another robot. ``verify=False`` skips this step.
+
+Whatever is wrong, loading raises one :class:`CorruptDetectorError` (a ``ValueError``),
+``"corrupt or incompatible detector at PATH: <what>"``, with any lower-level error as its cause.
+
 A detector whose backend cannot store its copies (the step loop, the process pool) needs the
-training envs again at load time, in the same order.
+training envs again at load time, in the same order. Format version 3 added the manifest and the
+checks; directories of earlier versions are refused (fit and save again): loading them would mean
+trusting them unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,11 +46,25 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DetectorState", "StatefulDetector", "Persistent", "save_detector", "load_detector", "FORMAT", "FORMAT_VERSION"]
+__all__ = ["DetectorState", "StatefulDetector", "Persistent", "CorruptDetectorError", "save_detector",
+           "load_detector", "array_digest", "file_digest", "state_value", "state_array", "check_number", "FORMAT",
+           "FORMAT_VERSION"]
 
 FORMAT = "galilai-detector"
-#: 2: one layout for every detector (1: GalilAI and the PNN each had their own).
-FORMAT_VERSION = 2
+#: 3: a manifest of hashes, and checked loading (2: one layout for every detector; 1: GalilAI and
+#: the PNN each had their own).
+FORMAT_VERSION = 3
+META_FILE = "detector.json"
+ARRAYS_FILE = "arrays.npz"
+
+
+class CorruptDetectorError(ValueError):
+    """A saved detector that is damaged, inconsistent, or does not match the training envs given."""
+
+    def __init__(self, path: str | Path, what: str) -> None:
+        super().__init__(f"corrupt or incompatible detector at {path}: {what}")
+        self.path = Path(path)
+        self.what = what
 
 
 @dataclass
@@ -53,7 +89,12 @@ class DetectorState:
 
 
 class StatefulDetector(Protocol):
-    """A detector that :func:`save_detector` can save."""
+    """A detector that :func:`save_detector` can save.
+
+    ``from_state`` should raise ``ValueError`` for a state that is not one ``get_state`` could
+    have given. A detector may also define ``check_copies()``, which :func:`load_detector` calls
+    (unless ``verify=False``) to check the copies against what the fit recorded.
+    """
 
     def get_state(self) -> DetectorState: ...
 
@@ -69,62 +110,214 @@ class Persistent:
         return save_detector(self, path)  # type: ignore[arg-type]
 
     @classmethod
-    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> Any:
-        """Read a detector saved by ``save`` (``train_envs``: the training envs, in the fit's order,
-        where its backend cannot store copies of them)."""
-        detector = load_detector(path, train_envs)
+    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True) -> Any:
+        """Read a detector saved by ``save``, checked (see :func:`load_detector`).
+
+        ``train_envs``: the training envs, in the fit's order, where its backend cannot store
+        copies of them; ``verify=False`` skips replaying the fit on them.
+        """
+        detector = load_detector(path, train_envs, verify=verify)
         if not isinstance(detector, cls):
             raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
         return detector
 
 
+# -- hashes ----------------------------------------------------------------------------------------
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes, as hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def array_digest(array: np.ndarray) -> dict[str, Any]:
+    """The manifest's entry of an array: shape, dtype and SHA-256 of its C-ordered bytes."""
+    a = np.asarray(array)
+    data = np.ascontiguousarray(a).tobytes()  # (ascontiguousarray makes a 0-d array 1-d: shape from a)
+    return {"shape": list(a.shape), "dtype": a.dtype.str, "sha256": hashlib.sha256(data).hexdigest()}
+
+
+# -- checked reading of a state (for from_state) ---------------------------------------------------
+def state_value(data: Any, key: str, kind: type | tuple[type, ...], what: str = "meta") -> Any:
+    """``data[key]`` if ``data`` is a dict holding a value of ``kind`` there; ``ValueError`` otherwise.
+
+    ``bool`` is not accepted as an ``int`` or ``float``, and an ``int`` is accepted as a ``float``.
+    """
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what} is not a mapping")
+    if key not in data:
+        raise ValueError(f"{what} lacks {key!r}")
+    value = data[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if float in kinds and int not in kinds:
+        kinds = (*kinds, int)
+    if (isinstance(value, bool) and bool not in kinds) or not isinstance(value, kinds):
+        names = " or ".join(k.__name__ for k in kinds)
+        raise ValueError(f"{what}[{key!r}] must be of type {names}, got {value!r}")
+    return value
+
+
+def state_array(arrays: Mapping[str, np.ndarray], key: str, shape: Sequence[int | None],
+                finite: bool = True) -> np.ndarray:
+    """``arrays[key]``, a floating-point array of ``shape`` (``None``: any size there), finite
+    unless ``finite=False``; ``ValueError`` naming what is wrong otherwise."""
+    if key not in arrays:
+        raise ValueError(f"the arrays lack {key!r}")
+    a = arrays[key]
+    if not isinstance(a, np.ndarray) or not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{key} must be a floating-point array, got {getattr(a, 'dtype', type(a).__name__)}")
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{key} has shape {a.shape}, expected {want}")
+    if finite and not np.isfinite(a).all():
+        raise ValueError(f"{key} is not finite ({int((~np.isfinite(a)).sum())} NaN or infinite values)")
+    return a
+
+
+def check_number(value: Any, what: str, finite: bool = True) -> float:
+    """``value`` as a float: a real number, finite (or, with ``finite=False``, only not NaN)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{what} must be a number, got {value!r}")
+    value = float(value)
+    if math.isnan(value) or (finite and not math.isfinite(value)):
+        raise ValueError(f"{what} must be {'finite' if finite else 'a number, not NaN'}, got {value!r}")
+    return value
+
+
+# -- saving ----------------------------------------------------------------------------------------
 def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
-    """Write ``detector.get_state()`` to the directory ``path`` (created if needed)."""
+    """Write ``detector.get_state()`` to the directory ``path`` (created if needed).
+
+    ``detector.json`` is written last, so an interrupted save into a directory that held another
+    save leaves files that no longer match its manifest: loading refuses them.
+    """
     from galilai_detect.backends import BACKENDS
 
     state = detector.get_state()
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    stored = bool(state.copies) and BACKENDS[state.backend].save_copies(state.copies, path)
-    np.savez(path / "arrays.npz", **state.arrays)
+    backend_cls = BACKENDS[state.backend] if state.copies else None
+    stored = backend_cls is not None and backend_cls.save_copies(state.copies, path)
+    arrays = {k: np.asarray(v) for k, v in state.arrays.items()}
+    np.savez(path / ARRAYS_FILE, **arrays)
+    files = [ARRAYS_FILE, *(backend_cls.copy_files(len(state.copies)) if backend_cls is not None and stored else [])]
+    manifest = {"files": {name: file_digest(path / name) for name in files},
+                "arrays": {k: array_digest(a) for k, a in arrays.items()}}
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "detector": state.detector, "params": state.params,
-            "meta": state.meta, "backend": state.backend, "n_copies": len(state.copies), "copies_stored": stored}
-    (path / "detector.json").write_text(json.dumps(meta, indent=2))
+            "meta": state.meta, "backend": state.backend, "n_copies": len(state.copies), "copies_stored": stored,
+            "manifest": manifest}
+    (path / META_FILE).write_text(json.dumps(meta, indent=2))
     return path
 
 
-def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None) -> Any:
-    """Read a detector written by :func:`save_detector`, of whatever kind it is.
+# -- loading ---------------------------------------------------------------------------------------
+@contextmanager
+def _reading(path: Path) -> Iterator[None]:
+    """Any error while reading a save becomes one :class:`CorruptDetectorError`, its cause chained."""
+    try:
+        yield
+    except CorruptDetectorError:
+        raise
+    except ValueError as exc:  # the explicit checks: their message says what is wrong
+        raise CorruptDetectorError(path, str(exc)) from exc
+    except Exception as exc:  # the last line of defence: a check that should have been there
+        raise CorruptDetectorError(path, f"{type(exc).__name__}: {exc}") from exc
+
+
+def _check_files(path: Path, manifest: Any, required: Sequence[str]) -> dict[str, Any]:
+    """Every file of the manifest present and matching its hash; returns the arrays' entries.
+
+    The manifest must list exactly the ``required`` files (so no name in it points elsewhere)."""
+    files = state_value(manifest, "files", dict, "the manifest")
+    entries = state_value(manifest, "arrays", dict, "the manifest")
+    missing = [name for name in required if name not in files]
+    if missing:
+        raise ValueError(f"the manifest does not list {', '.join(missing)}")
+    extra = sorted(set(files) - set(required))
+    if extra:  # files of copies n_copies does not count, or of another backend
+        raise ValueError(f"the manifest lists {', '.join(extra)}, which n_copies and the backend do not account for")
+    for name, digest in files.items():
+        if not (path / name).is_file():
+            raise ValueError(f"missing {name}")
+        if file_digest(path / name) != digest:
+            raise ValueError(f"{name} does not match its hash in the manifest (changed or truncated since it was saved)")
+    return entries
+
+
+def _read_arrays(path: Path, entries: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    with np.load(path / ARRAYS_FILE, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    if set(arrays) != set(entries):
+        raise ValueError(f"{ARRAYS_FILE} holds {sorted(arrays)}, the manifest lists {sorted(entries)}")
+    for k, a in arrays.items():
+        if array_digest(a) != entries[k]:
+            raise ValueError(f"array {k!r} of {ARRAYS_FILE} does not match its shape, dtype and hash in the manifest")
+    return arrays
+
+
+def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True) -> Any:
+    """Read a detector written by :func:`save_detector`, of whatever kind it is, checked.
 
     Args:
         path: the directory.
         train_envs: the training envs, in the order of the fit, for a detector whose backend
-            could not store its copies of them.
+            could not store its copies of them (ignored where the copies are stored).
+        verify: replay what the fit recorded on the training envs' copies, stored or given
+            (GalilAI: one rollout of the learned experiment per training env, a fraction of a
+            second on MuJoCo, about one experiment's time per env on the step loop or pybullet),
+            and refuse copies that do not reproduce it. ``False`` skips only this replay; the
+            files are checked against the manifest and their content against the fit regardless.
+
+    Raises:
+        FileNotFoundError: no ``detector.json`` at ``path``.
+        ValueError: a save of another format version, or missing ``train_envs`` the save needs.
+        CorruptDetectorError: anything wrong with the files or their content, or training envs
+            whose rollouts differ from the fit's (the message names the first such env).
     """
     from galilai_detect.backends import BACKENDS
     from galilai_detect.registry import resolve_detector_class
 
     path = Path(path)
-    meta_file = path / "detector.json"
+    meta_file = path / META_FILE
     if not meta_file.is_file():
-        raise FileNotFoundError(f"no saved detector at {path} (missing detector.json)")
-    meta = json.loads(meta_file.read_text())
+        raise FileNotFoundError(f"no saved detector at {path} (missing {META_FILE})")
+    with _reading(path):
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{META_FILE} is not valid JSON ({exc})") from exc
+        if not isinstance(meta, dict):
+            raise ValueError(f"{META_FILE} does not hold an object")
     if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
         raise ValueError(f"{meta_file} is not a saved detector of format version {FORMAT_VERSION} "
                          f"(found {meta.get('format')!r} version {meta.get('version')!r}; fit and save it again)")
-    backend_cls = BACKENDS[meta["backend"]] if meta["backend"] else None
-    n = int(meta["n_copies"])
-    copies: list[Any] = []
-    if n and meta["copies_stored"]:
-        assert backend_cls is not None
-        copies = backend_cls.load_copies(path, n)
-    elif n:
-        if train_envs is None or len(train_envs) != n:
-            raise ValueError(f"this detector's backend ({meta['backend']}) does not store its training envs: "
-                             f"pass the same {n} train_envs, in the same order")
-        assert backend_cls is not None
-        copies = [backend_cls.copy_env(env) for env in train_envs]
-    with np.load(path / "arrays.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    state = DetectorState(meta["detector"], meta["params"], meta["meta"], arrays, meta["backend"], copies)
-    return resolve_detector_class(state.detector).from_state(state)
+    with _reading(path):
+        n = state_value(meta, "n_copies", int, META_FILE)
+        stored = state_value(meta, "copies_stored", bool, META_FILE)
+        backend = state_value(meta, "backend", str, META_FILE)
+        if n < 0 or (n and backend not in BACKENDS):
+            raise ValueError(f"unknown backend {backend!r} for {n} copies; known: {sorted(BACKENDS)}")
+    if n and not stored and (train_envs is None or len(train_envs) != n):
+        raise ValueError(f"this detector's backend ({backend}) does not store its training envs: "
+                         f"pass the same {n} train_envs, in the same order")
+    with _reading(path):
+        backend_cls = BACKENDS[backend] if n else None
+        required = [ARRAYS_FILE, *(backend_cls.copy_files(n) if backend_cls is not None and stored else [])]
+        entries = _check_files(path, state_value(meta, "manifest", dict, META_FILE), required)
+        copies: list[Any] = []
+        if backend_cls is not None:
+            copies = backend_cls.load_copies(path, n) if stored else [backend_cls.copy_env(e) for e in train_envs or ()]
+        arrays = _read_arrays(path, entries)
+        state = DetectorState(state_value(meta, "detector", str, META_FILE), state_value(meta, "params", dict, META_FILE),
+                              state_value(meta, "meta", dict, META_FILE), arrays, backend, copies)
+        detector = resolve_detector_class(state.detector).from_state(state)
+    check = getattr(detector, "check_copies", None)
+    if verify and callable(check):
+        with _reading(path):
+            try:
+                check()
+            except ValueError as exc:
+                raise CorruptDetectorError(path, f"{exc} (load(..., verify=False) skips this check)") from exc
+    return detector

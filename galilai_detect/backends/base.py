@@ -94,8 +94,15 @@ class ExperimentBackend(ABC):
         return False
 
     @classmethod
+    def copy_files(cls, n: int) -> list[str]:
+        """The names of the files :meth:`save_copies` writes for ``n`` copies and :meth:`load_copies`
+        reads: a saved detector's manifest hashes them, and loading checks them before parsing."""
+        return []
+
+    @classmethod
     def load_copies(cls, directory: Path, n: int) -> list[Any]:
-        """The ``n`` copies :meth:`save_copies` wrote into ``directory``."""
+        """The ``n`` copies :meth:`save_copies` wrote into ``directory``; ``ValueError`` for files
+        that are not such copies."""
         raise NotImplementedError(f"the {cls.name!r} backend does not store env copies")
 
     @property

@@ -85,12 +85,34 @@ class MujocoBackend(ExperimentBackend):
         return True
 
     @classmethod
+    def copy_files(cls, n: int) -> list[str]:
+        return [f"train_{i}.{ext}" for i in range(n) for ext in ("mjb", "npz")]
+
+    @classmethod
     def load_copies(cls, directory: Path, n: int) -> list[MujocoCopy]:
         copies = []
         for i in range(n):
-            with np.load(directory / f"train_{i}.npz", allow_pickle=False) as z:
+            name = f"train_{i}.npz"
+            with np.load(directory / name, allow_pickle=False) as z:
+                missing = {"initial_state", "frame_skip", "action_low", "action_high"} - set(z.files)
+                if missing:
+                    raise ValueError(f"{name} lacks {sorted(missing)}")
+                initial, frame_skip, low, high = z["initial_state"], z["frame_skip"], z["action_low"], z["action_high"]
+            try:
                 model = mujoco.MjModel.from_binary_path(str(directory / f"train_{i}.mjb"))
-                copies.append(MujocoCopy(model, z["initial_state"], int(z["frame_skip"]), z["action_low"], z["action_high"]))
+            except Exception as exc:  # MuJoCo's own message says little: name the file
+                raise ValueError(f"train_{i}.mjb is not a MuJoCo model ({exc})") from exc
+            size = mujoco.mj_stateSize(model, _STATE)
+            if initial.shape != (size,) or not np.isfinite(initial).all():
+                raise ValueError(f"{name}: the initial state must be {size} finite numbers, got shape {initial.shape}")
+            if frame_skip.shape != () or not np.issubdtype(frame_skip.dtype, np.integer) or int(frame_skip) < 1:
+                raise ValueError(f"{name}: frame_skip must be a positive integer, got {frame_skip!r}")
+            for bound in (low, high):
+                if bound.shape != (model.nu,) or not np.isfinite(bound).all():
+                    raise ValueError(f"{name}: action bounds must be {model.nu} finite numbers, got shape {bound.shape}")
+            if not (low <= high).all():
+                raise ValueError(f"{name}: an action's lower bound exceeds its upper bound")
+            copies.append(MujocoCopy(model, initial, int(frame_skip), low, high))
         return copies
 
     @staticmethod

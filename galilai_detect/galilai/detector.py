@@ -28,7 +28,7 @@ from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
 from galilai_detect.galilai.statistics import FIRST_STAGE, Examination, available, resolve_statistic
 from galilai_detect.galilai.verdict import is_alone, isolation_masks
-from galilai_detect.persistence import DetectorState, Persistent
+from galilai_detect.persistence import DetectorState, Persistent, check_number, state_array, state_value
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
@@ -41,6 +41,10 @@ VERDICTS = ("calibrated", "paper")
 #: Experiments the ``multi_experiment`` statistic compares under: the search's first plans (a
 #: 20-plan search's first two iterations).
 VIEWS = 40
+#: How closely a replay of the learned experiment must reproduce the fit's trajectories
+#: (:meth:`GalilAIDetector.check_copies`); the same simulator gives them bit for bit.
+REPLAY_RTOL = 1e-6
+REPLAY_ATOL = 1e-6
 #: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
 DEFAULT_STATISTIC = "multi_experiment"
 
@@ -511,6 +515,7 @@ class GalilAIDetector(Persistent):
         exp = fitted.experiment
         meta = {"seed": fitted.seed, "hold": exp.hold, "reward": exp.reward, "labels": exp.labels.tolist(),
                 "calibration": self._calibration.to_dict() if self._calibration is not None else None,
+                "calibration_size": len(self._calibration.probe_statistics) if self._calibration is not None else None,
                 "search": {"best_reward": exp.search.best_reward, "best_rewards": exp.search.best_rewards,
                            "mean_rewards": exp.search.mean_rewards}}
         arrays = {"plan": exp.plan, "trajectories": exp.trajectories}
@@ -520,22 +525,125 @@ class GalilAIDetector(Persistent):
 
     @classmethod
     def from_state(cls, state: DetectorState) -> "GalilAIDetector":
-        """A fitted detector from :meth:`get_state`'s output (the copies must be of ``state.backend``)."""
+        """A fitted detector from :meth:`get_state`'s output (the copies must be of ``state.backend``).
+
+        Raises:
+            ValueError: a state :meth:`get_state` could not have given (unknown backend or
+                parameters, arrays whose shapes disagree with the number of copies or the search,
+                non-finite trajectories or plans, labels other than 0 and 1, a calibration with
+                NaN or a count other than the one stored); nothing is rolled out (see
+                :meth:`check_copies` for that).
+        """
         from galilai_detect.backends import BACKENDS
 
-        if not state.copies:
-            raise ValueError("a GalilAI state needs the copies of its training envs")
-        detector = cls(**state.params)
-        m, plan = state.meta, state.arrays["plan"]
-        s = m["search"]
-        exp = Experiment(plan, int(m["hold"]), float(m["reward"]), np.asarray(m["labels"], dtype=np.int8),
-                         state.arrays["trajectories"], CEMResult(plan, s["best_reward"], s["best_rewards"], s["mean_rewards"]))
-        views = (Views(state.arrays["view_plans"], state.arrays["view_trajectories"])
-                 if "view_plans" in state.arrays else None)
-        detector._fitted = FittedGalilAI(BACKENDS[state.backend], tuple(state.copies), exp, int(m["seed"]), views)
-        if m.get("calibration") is not None:
-            detector._calibration = Calibration.from_dict(m["calibration"])
+        if state.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {state.backend!r}; known: {sorted(BACKENDS)}")
+        n = len(state.copies)
+        if n < 2:
+            raise ValueError(f"a GalilAI state needs the copies of its training envs (at least two), got {n}")
+        try:
+            detector = cls(**state.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"invalid parameters: {exc}") from exc
+        backend_cls = BACKENDS[state.backend]
+        with backend_cls(list(state.copies), detector.n_threads) as backend:  # the copies agree in kind
+            low, high = backend.action_bounds
+        m = state.meta
+        seed, hold = state_value(m, "seed", int), state_value(m, "hold", int)
+        if seed < 0 or hold < 1:
+            raise ValueError(f"seed must be non-negative and hold positive, got {seed} and {hold}")
+        if detector.search.hold is not None and hold != detector.search.hold:
+            raise ValueError(f"hold is {hold}, the search's parameters say {detector.search.hold}")
+        reward = check_number(state_value(m, "reward", float), "the experiment's reward")
+        labels = state_value(m, "labels", list)
+        n_traj = len(state.arrays["trajectories"]) if "trajectories" in state.arrays else n
+        if len(labels) != n or n_traj != n:
+            raise ValueError(f"the copies are of {n} training envs, the labels of {len(labels)} and the "
+                             f"trajectories of {n_traj}")
+        if any(isinstance(v, bool) or v not in (0, 1) for v in labels):
+            raise ValueError(f"labels must be 0 or 1 (the cluster of each training env), got {labels!r}")
+        s = state_value(m, "search", dict)
+        iterations = detector.search.n_iterations
+        curves = {k: state_value(s, k, list, "meta['search']") for k in ("best_rewards", "mean_rewards")}
+        for k, values in curves.items():
+            if len(values) != iterations:
+                raise ValueError(f"search {k} has {len(values)} values, the search ran {iterations} iterations")
+            for v in values:
+                check_number(v, f"search {k}", finite=False)
+        best_reward = check_number(state_value(s, "best_reward", float, "meta['search']"), "search best_reward",
+                                   finite=False)
+        plan = state_array(state.arrays, "plan", (detector.search.n_actions, len(low)))
+        if not ((plan >= low) & (plan <= high)).all():
+            raise ValueError("plan leaves the action bounds of the training envs")
+        frames = detector.search.n_actions * hold
+        trajectories = state_array(state.arrays, "trajectories", (n, frames, None))
+        views = None
+        if ("view_plans" in state.arrays) != ("view_trajectories" in state.arrays):
+            raise ValueError("view_plans and view_trajectories come together")
+        if "view_plans" in state.arrays:
+            view_plans = state_array(state.arrays, "view_plans", (None, *plan.shape))
+            if not ((view_plans >= low) & (view_plans <= high)).all():
+                raise ValueError("view_plans leave the action bounds of the training envs")
+            views = Views(view_plans, state_array(state.arrays, "view_trajectories",
+                                                  (len(view_plans), *trajectories.shape)))
+        unexpected = set(state.arrays) - {"plan", "trajectories", "view_plans", "view_trajectories"}
+        if unexpected:
+            raise ValueError(f"unexpected arrays {sorted(unexpected)}")
+        exp = Experiment(plan, hold, reward, np.asarray(labels, dtype=np.int8), trajectories,
+                         CEMResult(plan, best_reward, [float(v) for v in curves["best_rewards"]],
+                                   [float(v) for v in curves["mean_rewards"]]))
+        detector._fitted = FittedGalilAI(backend_cls, tuple(state.copies), exp, seed, views)
+        calibration = m.get("calibration")
+        if calibration is not None:
+            size = state_value(m, "calibration_size", int)
+            detector._calibration = cls._calibration_from_state(detector, calibration, size, n)
         return detector
+
+    @staticmethod
+    def _calibration_from_state(detector: "GalilAIDetector", data: Any, size: int, n_train: int) -> Calibration:
+        """The stored calibration, checked against the detector and the count stored beside it."""
+        try:
+            calibration = Calibration.from_dict(data)
+            resolve_statistic(calibration.statistic)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"invalid calibration ({type(exc).__name__}: {exc})") from exc
+        count = len(calibration.probe_statistics)
+        if count != size:
+            raise ValueError(f"the calibration holds {count} probe statistics, {size} were stored")
+        if calibration.source == "leave-one-out" and count != n_train:
+            raise ValueError(f"a leave-one-out calibration holds one statistic per training env ({n_train}), got {count}")
+        if calibration.alpha != detector.alpha:
+            raise ValueError(f"the calibration's alpha ({calibration.alpha}) is not the detector's ({detector.alpha})")
+        return calibration
+
+    def check_copies(self) -> None:
+        """Replay the learned experiment on the fitted copies of the training envs and compare the
+        trajectories with those the fit recorded (to ``rtol=REPLAY_RTOL``, ``atol=REPLAY_ATOL``).
+
+        :func:`~galilai_detect.persistence.load_detector` calls it, so a detector loaded with
+        training envs other than its fit's (or in another order), or with stored copies of another
+        model, is refused instead of changing its verdicts. It costs one rollout of the experiment
+        per training env.
+
+        Raises:
+            ValueError: naming the first training env whose trajectory differs.
+        """
+        fitted = self.fitted
+        exp = fitted.experiment
+        with fitted.backend(list(fitted.copies), self.n_threads) as backend:
+            replay = backend.rollout(expand_plan(exp.plan[None], exp.hold))
+        for i, recorded in enumerate(exp.trajectories):
+            obs = replay.obs[0, i]
+            if not replay.valid[0, i]:
+                why = "its simulation diverges under the learned experiment"
+            elif obs.shape != recorded.shape:
+                why = f"its trajectory has shape {obs.shape}, the fit's {recorded.shape}"
+            elif not np.allclose(obs, recorded, rtol=REPLAY_RTOL, atol=REPLAY_ATOL):
+                why = f"its trajectory differs from the fit's by up to {float(np.max(np.abs(obs - recorded))):.3g}"
+            else:
+                continue
+            raise ValueError(f"training env #{i} is not the one the detector was fitted on: {why} (pass the fit's "
+                             f"training envs, in its order)")
 
     def get_params(self) -> dict[str, Any]:
         """The constructor arguments, JSON-ready (a callable distance is given by its name)."""

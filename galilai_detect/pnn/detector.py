@@ -30,7 +30,7 @@ from galilai_detect.conformal import Calibration, check_alpha, check_probe_count
 from galilai_detect.detection import Detection
 from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
-from galilai_detect.persistence import DetectorState, Persistent
+from galilai_detect.persistence import DetectorState, Persistent, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
@@ -282,26 +282,87 @@ class PNNDetector(Persistent):
         model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
                 "calibration": self.calibration.to_dict() if self.calibration is not None else None,
-                "calibration_scores": self.calibration_scores,
+                "calibration_scores": self.calibration_scores, "calibration_size": len(self.calibration_scores),
                 "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
 
     @classmethod
     def from_state(cls, state: DetectorState) -> "PNNDetector":
-        """A fitted detector from :meth:`get_state`'s output."""
+        """A fitted detector from :meth:`get_state`'s output.
+
+        Raises:
+            ValueError: a state :meth:`get_state` could not have given (unknown backend or
+                parameters, plans whose count or width disagrees with the search or the model,
+                model tensors of other shapes or not finite, a threshold that is NaN, infinite,
+                missing for the paper's verdict or not the mean of its calibration scores).
+        """
+        if state.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {state.backend!r}; known: {sorted(BACKENDS)}")
+        try:
+            det = cls(**state.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"invalid parameters: {exc}") from exc
         m = state.meta
-        det = cls(**state.params)
-        det.model = ProbabilisticEnsemble(**m["model"]["hyperparameters"])
-        det.model.load_state_dict({k[len(_MODEL):]: torch.from_numpy(np.array(v)) for k, v in state.arrays.items()
-                                   if k.startswith(_MODEL)})
-        det.model.fit_info = dict(m["model"]["fit_info"])
-        det.plans = state.arrays["plans"]
-        det.hold, det._seed = int(m["hold"]), int(m["seed"])
-        det._backend_cls = BACKENDS[state.backend]
-        det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in m["signature"])
-        det.calibration_scores = list(m["calibration_scores"])
+        hold, seed = state_value(m, "hold", int), state_value(m, "seed", int)
+        if seed < 0 or hold < 1:
+            raise ValueError(f"seed must be non-negative and hold positive, got {seed} and {hold}")
+        model_meta = state_value(m, "model", dict)
+        hyper = state_value(model_meta, "hyperparameters", dict, "meta['model']")
+        try:
+            model = ProbabilisticEnsemble(**hyper)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"invalid model hyperparameters: {exc}") from exc
+        if hyper.get("ensemble_size") != det.model_params["ensemble_size"] or \
+                list(hyper.get("hidden_sizes", ())) != det.model_params["hidden_sizes"]:
+            raise ValueError(f"the model's hyperparameters {hyper} disagree with the detector's {det.model_params}")
+        tensors = {k[len(_MODEL):]: v for k, v in state.arrays.items() if k.startswith(_MODEL)}
+        expected = model.state_dict()
+        if set(tensors) != set(expected):
+            raise ValueError(f"the model's tensors are {sorted(tensors)}, expected {sorted(expected)}")
+        for k, v in expected.items():
+            a = tensors[k]
+            if a.shape != tuple(v.shape) or a.dtype != v.numpy().dtype:
+                raise ValueError(f"model tensor {k!r} has shape {a.shape} and dtype {a.dtype}, expected "
+                                 f"{tuple(v.shape)} and {v.numpy().dtype}")
+            if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+                raise ValueError(f"model tensor {k!r} is not finite")
+        model.load_state_dict({k: torch.from_numpy(np.array(a)) for k, a in tensors.items()})
+        if not model.is_fitted:
+            raise ValueError("the model is marked unfitted")
+        model.fit_info = dict(state_value(model_meta, "fit_info", dict, "meta['model']"))
+        search = det.search
+        plans = state_array(state.arrays, "plans", (search.n_plans * search.n_iterations, search.n_actions,
+                                                    model.action_dim))
+        unexpected = set(state.arrays) - {"plans"} - {_MODEL + k for k in expected}
+        if unexpected:
+            raise ValueError(f"unexpected arrays {sorted(unexpected)}")
+        scores = [check_number(v, "calibration_scores") for v in state_value(m, "calibration_scores", list)]
+        if len(scores) != state_value(m, "calibration_size", int):
+            raise ValueError(f"calibration_scores holds {len(scores)} scores, {m['calibration_size']} were stored")
+        if det.threshold is not None:
+            check_number(det.threshold, "the threshold")
+        if det.verdict == "paper":
+            if det.threshold is None:
+                raise ValueError("the paper verdict needs a threshold, and the state has none")
+            if scores and not np.isclose(det.threshold, np.mean(scores), rtol=1e-12, atol=0.0):
+                raise ValueError(f"the threshold {det.threshold} is not the mean of its calibration_scores "
+                                 f"({np.mean(scores)})")
+        calibration = None
         if m.get("calibration") is not None:
-            det.calibration = Calibration.from_dict(m["calibration"])
+            try:
+                calibration = Calibration.from_dict(m["calibration"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"invalid calibration ({type(exc).__name__}: {exc})") from exc
+            if calibration.statistic != "kl" or calibration.alpha != det.alpha or \
+                    list(calibration.probe_statistics) != scores:
+                raise ValueError("the calibration disagrees with the detector (its statistic, alpha or "
+                                 "calibration_scores)")
+        signature = state_value(m, "signature", list)
+        det.model, det.plans, det.hold, det._seed = model, plans, hold, seed
+        det._backend_cls = BACKENDS[state.backend]
+        det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in signature)
+        det.calibration_scores = scores
+        det.calibration = calibration
         return det
 
     def __repr__(self) -> str:

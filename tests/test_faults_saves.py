@@ -1,0 +1,321 @@
+"""Fault injection on saved detectors: every corrupt, inconsistent or mismatched save is refused.
+
+Each test copies a save made once per module, breaks it one way (tampered, truncated or missing
+files; arrays of another count; NaN; labels out of range; bad thresholds; another model file;
+other training envs) and expects one clear ``ValueError`` instead of an answer or a stray
+KeyError. A "hand edit" rewrites a file *and* recomputes its hashes in the manifest, so only the
+semantic checks of the detector can catch it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import galilai_envs  # noqa: F401
+from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
+from galilai_detect.backends import MujocoBackend
+from galilai_detect.persistence import CorruptDetectorError, load_detector
+
+TINY = CEMConfig(n_plans=4, n_iterations=1)
+MASSES = (0.5, 1.0, 1.5)
+CORRUPT = "corrupt or incompatible detector at"
+
+
+def hopper(**do: float) -> gym.Env:
+    return gym.make("GalilAI/Hopper-v0", do=do)
+
+
+def train_envs(masses: tuple[float, ...] = MASSES) -> list[gym.Env]:
+    return [hopper(mass=m) for m in masses]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def galilai_save(tmp_path_factory) -> Path:
+    """GalilAI on the MuJoCo backend (copies stored), calibrated by leave-one-out (alpha 0.5)."""
+    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5).fit(train_envs(), seed=0)
+    assert det.calibration is not None and det.calibration.source == "leave-one-out"
+    return det.save(tmp_path_factory.mktemp("saves") / "galilai")
+
+
+@pytest.fixture(scope="module")
+def step_loop_save(tmp_path_factory) -> Path:
+    """GalilAI on the step loop: its copies are not stored, the training envs come back at load."""
+    det = GalilAIDetector(search=TINY, backend="step_loop", progress=False, verdict="paper").fit(train_envs(), seed=0)
+    return det.save(tmp_path_factory.mktemp("saves") / "step_loop")
+
+
+@pytest.fixture(scope="module")
+def pnn_save(tmp_path_factory) -> Path:
+    det = PNNDetector(search=TINY, ensemble_size=2, hidden_sizes=(8,), epochs=1, calibration_seeds=1,
+                      calibration_envs=1, progress=False, verdict="paper").fit(train_envs(), seed=0)
+    return det.save(tmp_path_factory.mktemp("saves") / "pnn")
+
+
+@pytest.fixture
+def copy_of(tmp_path) -> Callable[[Path], Path]:
+    """A fresh copy of a saved detector's directory, for this test to break."""
+    copies = iter(range(100))
+    return lambda saved: Path(shutil.copytree(saved, tmp_path / f"{saved.name}-{next(copies)}"))
+
+
+# -- hand edits ------------------------------------------------------------------------------------
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def read_json(d: Path) -> dict[str, Any]:
+    return json.loads((d / "detector.json").read_text())
+
+
+def write_json(d: Path, meta: dict[str, Any]) -> None:
+    (d / "detector.json").write_text(json.dumps(meta))
+
+
+def rehash(d: Path, name: str) -> None:
+    """Recompute the manifest's hash of file ``name`` (as a careful forger would)."""
+    meta = read_json(d)
+    meta["manifest"]["files"][name] = sha256(d / name)
+    write_json(d, meta)
+
+
+def edit_arrays(d: Path, recompute: bool = True, **changes: Callable[[np.ndarray], np.ndarray]) -> None:
+    """Rewrite arrays.npz with ``changes`` applied; with ``recompute``, fix the manifest to match."""
+    with np.load(d / "arrays.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update({k: fn(arrays[k]) for k, fn in changes.items()})
+    np.savez(d / "arrays.npz", **arrays)
+    if recompute:
+        meta = read_json(d)
+        meta["manifest"]["arrays"] = {k: {"shape": list(a.shape), "dtype": a.dtype.str,
+                                          "sha256": hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()}
+                                      for k, a in arrays.items()}
+        write_json(d, meta)
+        rehash(d, "arrays.npz")
+
+
+def edit_json(d: Path, fn: Callable[[dict[str, Any]], None]) -> None:
+    meta = read_json(d)
+    fn(meta)
+    write_json(d, meta)
+
+
+def refused(d: Path, match: str = "", envs: list[gym.Env] | None = None) -> CorruptDetectorError:
+    with pytest.raises(ValueError, match=CORRUPT) as info:
+        load_detector(d, envs)
+    assert isinstance(info.value, CorruptDetectorError) and str(d) in str(info.value)
+    assert match.lower() in str(info.value).lower(), str(info.value)
+    return info.value
+
+
+def first_model_tensor(d: Path) -> str:
+    with np.load(d / "arrays.npz") as z:
+        return next(k for k in z.files if k.startswith("model.weights"))
+
+
+# -- the manifest ----------------------------------------------------------------------------------
+def test_a_save_lists_every_file_and_array_with_its_hash(galilai_save, pnn_save):
+    meta = read_json(galilai_save)
+    assert meta["version"] == 3
+    files = meta["manifest"]["files"]
+    assert set(files) == {"arrays.npz"} | {f"train_{i}.{ext}" for i in range(3) for ext in ("mjb", "npz")}
+    assert all(sha256(galilai_save / name) == digest for name, digest in files.items())
+    with np.load(galilai_save / "arrays.npz") as z:
+        for k in z.files:
+            entry = meta["manifest"]["arrays"][k]
+            assert (tuple(entry["shape"]), entry["dtype"]) == (z[k].shape, z[k].dtype.str)
+            assert entry["sha256"] == hashlib.sha256(np.ascontiguousarray(z[k]).tobytes()).hexdigest()
+    assert set(read_json(pnn_save)["manifest"]["files"]) == {"arrays.npz"}
+    assert isinstance(load_detector(galilai_save), GalilAIDetector)
+    assert isinstance(load_detector(pnn_save), PNNDetector)
+
+
+def test_format_version_2_is_refused_with_the_way_out(galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, lambda m: m.update(version=2))
+    with pytest.raises(ValueError, match="version 2; fit and save it again"):
+        load_detector(d)
+
+
+# -- files changed behind the manifest's back ------------------------------------------------------
+@pytest.mark.parametrize("which", ["galilai", "pnn"])
+def test_a_tampered_array_is_refused(which, galilai_save, pnn_save, copy_of):
+    d = copy_of(galilai_save if which == "galilai" else pnn_save)
+    name = "trajectories" if which == "galilai" else first_model_tensor(d)
+    edit_arrays(d, recompute=False, **{name: lambda a: a + 1e-3})
+    refused(d, "arrays.npz")
+
+
+@pytest.mark.parametrize("name", ["arrays.npz", "train_0.mjb", "train_1.npz", "detector.json"])
+def test_a_truncated_file_is_refused(name, galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    data = (d / name).read_bytes()
+    (d / name).write_bytes(data[: len(data) // 2])
+    refused(d, "" if name == "detector.json" else name)
+
+
+def test_a_truncated_pnn_is_refused(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    data = (d / "arrays.npz").read_bytes()
+    (d / "arrays.npz").write_bytes(data[:100])
+    refused(d, "arrays.npz")
+
+
+@pytest.mark.parametrize("name", ["arrays.npz", "train_2.mjb", "train_2.npz"])
+def test_a_missing_file_is_refused(name, galilai_save, pnn_save, copy_of):
+    for saved in (galilai_save, pnn_save) if name == "arrays.npz" else (galilai_save,):
+        d = copy_of(saved)
+        (d / name).unlink()
+        refused(d, f"missing {name}")
+        shutil.rmtree(d)
+
+
+# -- consistent hashes, inconsistent content (hand edits) -----------------------------------------
+def test_trajectories_for_more_envs_than_were_fitted_are_refused(galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_arrays(d, trajectories=lambda a: np.concatenate([a, a[:2]]))
+    refused(d, "trajectories")
+
+
+def test_a_training_env_count_that_disagrees_with_the_arrays_is_refused(galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, lambda m: m.update(n_copies=2))
+    refused(d, "train_2.mjb")  # files of a third copy the count leaves out
+
+    def forget_third(m: dict[str, Any]) -> None:
+        m.update(n_copies=2)
+        for ext in ("mjb", "npz"):
+            del m["manifest"]["files"][f"train_2.{ext}"]
+
+    d = copy_of(galilai_save)
+    edit_json(d, forget_third)
+    refused(d, "trajectories of 3")
+
+
+def test_pnn_plans_of_another_count_or_width_are_refused(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    edit_arrays(d, plans=lambda a: a[:-1])
+    refused(d, "plans")
+    d2 = copy_of(pnn_save)
+    edit_arrays(d2, plans=lambda a: a[..., :-1])
+    refused(d2, "plans")
+
+
+@pytest.mark.parametrize("name", ["trajectories", "view_trajectories", "plan"])
+def test_nan_galilai_arrays_are_refused(name, galilai_save, copy_of):
+    d = copy_of(galilai_save)
+
+    def poison(a: np.ndarray) -> np.ndarray:
+        a = a.copy()
+        a.flat[a.size // 2] = np.nan
+        return a
+
+    edit_arrays(d, **{name: poison})
+    refused(d, f"{name} is not finite")
+
+
+def test_nan_pnn_arrays_are_refused(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    name = first_model_tensor(d)
+    edit_arrays(d, **{name: lambda a: np.full_like(a, np.nan)})
+    refused(d, "not finite")
+
+
+@pytest.mark.parametrize("labels", [[0, 2, 1], [0, 1], [0, -1, 1], [0, "1", 1]])
+def test_labels_out_of_range_or_of_another_count_are_refused(labels, galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, lambda m: m["meta"].update(labels=labels))
+    refused(d, "labels")
+
+
+@pytest.mark.parametrize("threshold", [float("nan"), None, float("inf")])
+def test_a_pnn_threshold_that_is_not_finite_is_refused(threshold, pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    edit_json(d, lambda m: m["params"].update(threshold=threshold))
+    refused(d, "threshold")
+
+
+def test_a_pnn_threshold_that_is_not_its_calibration_mean_is_refused(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    edit_json(d, lambda m: m["params"].update(threshold=m["params"]["threshold"] + 1.0))
+    refused(d, "threshold")
+
+
+def test_nan_or_missing_pnn_calibration_scores_are_refused(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    edit_json(d, lambda m: m["meta"].update(calibration_scores=[float("nan")]))
+    refused(d, "calibration_scores")
+    d2 = copy_of(pnn_save)
+    edit_json(d2, lambda m: m["meta"].update(calibration_scores=[]))
+    refused(d2, "calibration_scores")
+
+
+@pytest.mark.parametrize("statistics", [["nan", 1.0, 2.0], [1.0, 2.0]], ids=["nan", "one-missing"])
+def test_galilai_calibration_statistics_that_are_nan_or_too_few_are_refused(statistics, galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, lambda m: m["meta"]["calibration"].update(probe_statistics=statistics))
+    refused(d, "calibration")
+
+
+@pytest.mark.parametrize("edit", [
+    lambda m: m["meta"].pop("hold"),
+    lambda m: m["meta"].update(hold="ten"),
+    lambda m: m["meta"].update(search=None),
+    lambda m: m.update(meta=[]),
+    lambda m: m["params"].update(bogus=1),
+    lambda m: m["params"].update(k=0),
+    lambda m: m.update(backend="warp"),
+    lambda m: m["manifest"].pop("arrays"),
+], ids=["no-hold", "hold-str", "search-null", "meta-list", "unknown-param", "bad-param", "unknown-backend",
+        "no-manifest"])
+def test_a_broken_detector_json_is_one_clear_error(edit, galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, edit)
+    refused(d)
+
+
+def test_a_broken_pnn_detector_json_is_one_clear_error(pnn_save, copy_of):
+    d = copy_of(pnn_save)
+    edit_json(d, lambda m: m["meta"]["model"]["hyperparameters"].update(hidden_sizes=[9]))
+    refused(d, "model")
+
+
+# -- the training envs themselves ------------------------------------------------------------------
+def test_training_envs_other_than_the_fits_are_refused_unless_the_user_opts_out(step_loop_save):
+    loaded = GalilAIDetector.load(step_loop_save, train_envs())  # the fit's envs: accepted
+    assert loaded.is_fitted
+    other = train_envs((0.5, 1.2, 1.5))
+    with pytest.raises(ValueError, match=CORRUPT + ".*training env #1"):
+        GalilAIDetector.load(step_loop_save, other)
+    with pytest.raises(ValueError, match="training env #0"):
+        GalilAIDetector.load(step_loop_save, train_envs()[::-1])  # the right envs in another order
+    unverified = GalilAIDetector.load(step_loop_save, other, verify=False)
+    assert unverified.is_fitted and isinstance(unverified.detect(hopper(gravity=-19.6)).is_ootd, bool)
+
+
+def test_a_model_file_of_another_mass_is_refused_even_with_its_hash_recomputed(galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    heavy = MujocoBackend.copy_env(hopper(mass=3.0))
+    mujoco.mj_saveModel(heavy.model, str(d / "train_1.mjb"))
+    refused(d, "train_1.mjb")  # its hash no longer matches
+    rehash(d, "train_1.mjb")
+    err = refused(d, "training env #1")  # the replay of the learned experiment
+    assert "verify=False" in str(err)
