@@ -7,8 +7,13 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
+import numpy as np
 
-__all__ = ["Detection", "Detector", "CalibratedDetector"]
+__all__ = ["Detection", "Detector", "CalibratedDetector", "UNSTABLE_REASON", "unstable_detection", "describe_env",
+           "check_stable"]
+
+#: Why a detection flags a test env whose simulation diverged (``info["reason"]``).
+UNSTABLE_REASON = "the experiment made the test env's simulation diverge, which it did in no training env"
 
 
 @dataclass(frozen=True)
@@ -59,3 +64,50 @@ class CalibratedDetector(Detector, Protocol):
     def calibrate(self, envs: Sequence[gym.Env]) -> "CalibratedDetector":
         """Calibrate the fitted detector on in-distribution ``envs``; return ``self``."""
         ...
+
+
+def unstable_detection(statistic: str, p_value: float | None, **info: Any) -> Detection:
+    """The verdict of every detector on a test env that diverged under an experiment no training
+    env diverged under: OOTD, score ``inf`` (more extreme than any stable env's), and ``info`` with
+    ``unstable=True``, ``p_value`` (that of ``inf`` among the probes, or ``None`` uncalibrated),
+    ``statistic``, ``reason`` and whatever else the detector adds."""
+    return Detection(True, float("inf"), {**info, "unstable": True, "p_value": p_value, "statistic": statistic,
+                                          "reason": UNSTABLE_REASON})
+
+
+def describe_env(env: gym.Env, index: int, what: str = "training env") -> str:
+    """``"training env #1 (GalilAI/Hopper-v0; mass=2, gravity=-9.81)"``: an env named for an error.
+
+    Lists the causal factors in force, for the envs a user handed over as samples of the
+    distribution (training and probe envs); a detector never calls it on a test env.
+    """
+    base = env.unwrapped
+    name = env.spec.id if env.spec is not None else type(base).__name__
+    try:
+        factors = dict(getattr(base, "causal_factors", {}))
+    except Exception:  # an env whose factors cannot be read is still named by its index
+        factors = {}
+    if not factors:
+        return f"{what} #{index} ({name})"
+    return f"{what} #{index} ({name}; " + ", ".join(f"{k}={v:g}" for k, v in factors.items()) + ")"
+
+
+def check_stable(valid: np.ndarray, envs: Sequence[gym.Env], what: str, experiments: str) -> None:
+    """``ValueError`` naming the env that diverged most often unless every env ran stably.
+
+    Args:
+        valid: ``(plans, envs)``, whether each env ran stably under each experiment.
+        envs: the envs, in the order of ``valid``'s columns (named in the message).
+        what: what the envs are (``"training env"``, ``"probe env"``).
+        experiments: what the plans are, for the message (``"the learned experiments"``).
+    """
+    valid = np.asarray(valid, dtype=bool)
+    diverged = (~valid).sum(axis=0)
+    if not diverged.any():
+        return
+    i = int(np.argmax(diverged))
+    others = int(np.count_nonzero(diverged)) - 1
+    also = f" (and {others} more {what}s)" if others else ""
+    raise ValueError(f"{describe_env(envs[i], i, what)}{also} diverged numerically in {int(diverged[i])} of "
+                     f"{valid.shape[0]} rollouts of {experiments}: its simulation is unstable; fix or leave out "
+                     "that env")

@@ -102,8 +102,8 @@ def test_bad_input(fitted, tmp_path, monkeypatch):
         fitted[0].detect(gym.make("GalilAI/Walker2d-v0"))
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the divergence to MUJOCO_LOG.TXT in the cwd
     diverging = hopper()
-    diverging.unwrapped.model.opt.timestep = 0.5  # every rollout blows up
-    with pytest.raises(ValueError, match="unstable|NaN"):
-        fitted[0].detect(diverging)
+    diverging.unwrapped.model.opt.timestep = 0.5  # every rollout blows up: flagged, as GalilAI flags it
+    d = fitted[0].detect(diverging)
+    assert d.is_ootd and d.score == float("inf") and d.info["unstable"]
     with pytest.raises(ValueError, match="calibration"):
         PNNDetector(calibration_seeds=0)

@@ -18,7 +18,7 @@ from galilai_detect.backends.process_pool import PickledCopy, ProcessPoolBackend
 from galilai_detect.backends.step_loop import StepLoopBackend
 
 __all__ = ["ExperimentBackend", "Trajectories", "MujocoBackend", "MujocoCopy", "StepLoopBackend",
-           "PickledCopy", "ProcessPoolBackend", "BACKENDS", "backend_for"]
+           "PickledCopy", "ProcessPoolBackend", "BACKENDS", "backend_for", "check_backend_name"]
 
 #: By name, in order of preference.
 BACKENDS: dict[str, type[ExperimentBackend]] = {
@@ -30,12 +30,19 @@ BACKENDS: dict[str, type[ExperimentBackend]] = {
 _OLD_NAMES = {"pybullet": ProcessPoolBackend.name}
 
 
+def check_backend_name(name: object) -> str | None:
+    """The backend's current name for ``name`` (``None``: pick per env); ``ValueError`` if unknown."""
+    if name is None:
+        return None
+    if not isinstance(name, str) or _OLD_NAMES.get(name, name) not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r}; known: {sorted(BACKENDS)}")
+    return _OLD_NAMES.get(name, name)
+
+
 def backend_for(env: gym.Env, name: str | None = None) -> type[ExperimentBackend]:
     """The backend class to run ``env`` with (``name`` forces one)."""
+    name = check_backend_name(name)
     if name is not None:
-        name = _OLD_NAMES.get(name, name)
-        if name not in BACKENDS:
-            raise ValueError(f"unknown backend {name!r}; known: {sorted(BACKENDS)}")
         if not BACKENDS[name].supports(env):
             raise ValueError(f"backend {name!r} cannot run {type(env.unwrapped).__name__}")
         return BACKENDS[name]

@@ -6,6 +6,7 @@ import copy
 from collections.abc import Sequence
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
@@ -15,6 +16,20 @@ __all__ = ["StepLoopBackend"]
 
 #: Every experiment resets its copy with this seed, so all envs start alike and reproducibly.
 RESET_SEED = 0
+#: Exceptions that mean the arithmetic of a step blew up (e.g. under ``np.errstate(all="raise")``),
+#: counted as an unstable rollout; any other exception is a bug and propagates.
+DIVERGENCE_ERRORS = (FloatingPointError, OverflowError)
+#: MuJoCo's warnings of a diverging simulation (it then resets the data and carries on).
+_MUJOCO_INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                       mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+def _instability_warnings(env: gym.Env) -> int:
+    """How often MuJoCo has warned of instability in ``env``'s simulation (0 for other envs)."""
+    data = getattr(env, "data", None)
+    if not isinstance(data, mujoco.MjData):
+        return 0
+    return sum(int(data.warning[int(w)].number) for w in _MUJOCO_INSTABILITY)
 
 
 class StepLoopBackend(ExperimentBackend):
@@ -23,6 +38,11 @@ class StepLoopBackend(ExperimentBackend):
     The observation of a frame is the env's own observation, flattened. A copy that terminates
     early holds its last observation for the remaining frames (the experiment has no reward to
     chase, so an ended episode is simply an outcome).
+
+    A rollout is unstable (``valid`` False) when the simulation diverges numerically: a NaN or
+    infinite observation or reward, a MuJoCo instability warning, or one of
+    :data:`DIVERGENCE_ERRORS`. Any other exception the env raises propagates: it is a bug to see,
+    not an outcome to score.
     """
 
     name = "step_loop"
@@ -64,15 +84,22 @@ class StepLoopBackend(ExperimentBackend):
             for e, env in enumerate(self.copies):
                 first, _ = env.reset(seed=RESET_SEED)
                 initial[p, e] = spaces.flatten(env.observation_space, first)
-                try:
-                    for t in range(steps):
-                        o, _, terminated, truncated, _ = env.step(actions[p, t].astype(dtype))
-                        obs[p, e, t] = spaces.flatten(env.observation_space, o)
-                        if terminated or truncated:
-                            obs[p, e, t + 1 :] = obs[p, e, t]
-                            break
-                except Exception:  # a simulator that blows up is an unstable rollout, not a crash
-                    valid[p, e] = False
-                    continue
-                valid[p, e] = bool(np.isfinite(obs[p, e]).all())
+                valid[p, e] = self._run(env, actions[p].astype(dtype), obs[p, e])
         return Trajectories(obs=obs, valid=valid, initial=initial)
+
+    @staticmethod
+    def _run(env: gym.Env, actions: np.ndarray, out: np.ndarray) -> bool:
+        """Step the freshly reset ``env`` through ``actions`` into ``out``; False if it diverged."""
+        warned = _instability_warnings(env)
+        try:
+            for t, action in enumerate(actions):
+                o, reward, terminated, truncated, _ = env.step(action)
+                out[t] = spaces.flatten(env.observation_space, o)
+                if not (np.isfinite(out[t]).all() and np.isfinite(np.asarray(reward, dtype=np.float64)).all()):
+                    return False
+                if terminated or truncated:
+                    out[t + 1 :] = out[t]
+                    break
+        except DIVERGENCE_ERRORS:
+            return False
+        return _instability_warnings(env) == warned

@@ -18,10 +18,11 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
+from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for, check_backend_name
 from galilai_detect.backends.base import copy_like
+from galilai_detect.checks import check_bool, check_int, check_optional_int, is_real
 from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
-from galilai_detect.detection import Detection
+from galilai_detect.detection import Detection, check_stable, describe_env, unstable_detection
 from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
 from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
@@ -59,6 +60,7 @@ class Experiment:
         isolation: ``(plans, envs)`` for every evaluated plan, the reward of isolating each env
             (detection only).
         plan_labels: ``(plans, envs)`` every evaluated plan's best bipartition (detection only).
+        stable: ``(plans, envs)`` whether each env ran stably under each evaluated plan (not saved).
     """
 
     plan: np.ndarray
@@ -69,6 +71,7 @@ class Experiment:
     search: CEMResult
     isolation: np.ndarray | None = None
     plan_labels: np.ndarray | None = None
+    stable: np.ndarray | None = None
 
     @property
     def actions(self) -> np.ndarray:
@@ -118,8 +121,17 @@ class Views:
 RolloutCallback = Callable[[Trajectories], None]
 
 
-def _config(value: CEMConfig | Mapping[str, Any] | None) -> CEMConfig | None:
-    return CEMConfig(**value) if isinstance(value, Mapping) else value
+def search_config(value: CEMConfig | Mapping[str, Any] | None, name: str = "search") -> CEMConfig | None:
+    """``value`` as a :class:`CEMConfig` (``None`` kept); ``ValueError`` naming the fields otherwise."""
+    if value is None or isinstance(value, CEMConfig):
+        return value
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name} must be a CEMConfig or a dict of its fields, got {type(value).__name__}")
+    unknown = sorted(map(str, set(value) - set(CEMConfig.__dataclass_fields__)))
+    if unknown:
+        raise ValueError(f"{name} has unknown field(s) {unknown}; CEMConfig's fields: "
+                         f"{list(CEMConfig.__dataclass_fields__)}")
+    return CEMConfig(**value)
 
 
 class GalilAIDetector(Persistent):
@@ -185,28 +197,32 @@ class GalilAIDetector(Persistent):
         statistic: str = DEFAULT_STATISTIC,
         n_probes: int | None = None,
     ) -> None:
-        if verdict not in VERDICTS:
+        if not isinstance(verdict, str) or verdict not in VERDICTS:
             raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
         alpha = check_alpha(alpha)
+        if not isinstance(statistic, str):
+            raise ValueError(f"statistic must be a name, got {statistic!r}")
         resolve_statistic(statistic)
+        n_probes = check_optional_int("n_probes", n_probes)
         if n_probes is not None and n_probes < min_probes(alpha):
             raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} probes, n_probes={n_probes}")
-        if belief not in BELIEF_RULES:
+        if not isinstance(belief, str) or belief not in BELIEF_RULES:
             raise ValueError(f"unknown belief rule {belief!r}; known: {list(BELIEF_RULES)}")
-        if belief == "epsilon" and (epsilon is None or not epsilon > 0):
+        if epsilon is not None and not (is_real(epsilon) and epsilon > 0):
+            raise ValueError(f"epsilon must be a positive finite number, got {epsilon!r}")
+        if belief == "epsilon" and epsilon is None:
             raise ValueError("belief='epsilon' needs a positive epsilon")
-        if k < 1:
-            raise ValueError("k must be at least 1")
-        self.search = _config(search) or CEMConfig()
-        self.detect_search = _config(detect_search) or self.search
+        self.search = search_config(search) or CEMConfig()
+        self.detect_search = search_config(detect_search, "detect_search") or self.search
         self.distance = distance
         self._distance_fn = resolve_distance(distance)
         self.belief = belief
-        self.k = k
+        self.k = check_int("k", k)
         self.epsilon = epsilon
+        check_backend_name(backend)
         self.backend = backend
-        self.n_threads = n_threads
-        self.progress = progress
+        self.n_threads = check_optional_int("n_threads", n_threads)
+        self.progress = check_bool("progress", progress)
         self.verdict = verdict
         self.alpha = alpha
         self.statistic = statistic
@@ -270,7 +286,11 @@ class GalilAIDetector(Persistent):
 
         Raises:
             ValueError: fewer than two training envs, envs of different kinds, or probes too
-                few for ``alpha`` or of another kind; all before any rollout.
+                few for ``alpha`` or of another kind (all before any rollout); a training env
+                whose simulation diverged under every experiment the search tried (a plan that
+                makes some env diverge is only scored worst), or a probe env that diverged
+                under the learned experiments. The message names the env; the detector is
+                left as it was.
         """
         seed = resolve_seed(seed)
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
@@ -282,33 +302,62 @@ class GalilAIDetector(Persistent):
             if not backend_cls.supports(env):
                 raise ValueError(f"training env #{i} ({type(env.unwrapped).__name__}) differs in kind from #0")
         copies = [backend_cls.copy_env(env) for env in train_envs]
-        probes, source = None, None
+        probes, probe_list, source = None, None, None
         if self.verdict == "calibrated":
             if probe_envs is not None:
-                probes, source = self._probe_copies(backend_cls, copies[0], probe_envs), "user"
+                probe_list, source = list(probe_envs), "user"
             elif dist is not None:
-                drawn = dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
-                probes, source = self._probe_copies(backend_cls, copies[0], drawn), "distribution"
+                probe_list = dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE))
+                source = "distribution"
             elif len(copies) >= min_probes(self.alpha):
                 source = "leave-one-out"
+            if probe_list is not None:
+                probes = self._probe_copies(backend_cls, copies[0], probe_list)
         hold = self.search.hold or int(getattr(train_envs[0].unwrapped, "experiment_hold", DEFAULT_HOLD))
         rng = make_rng(seed, Stream.FIT)
         experiment = self._search(backend_cls, copies, hold, self.search, rng, "GalilAI fit", on_rollout=on_rollout)
-        self._fitted = FittedGalilAI(backend_cls, tuple(copies), experiment, seed,
-                                     self._views(backend_cls, copies, experiment))
-        self._calibration = None
-        if source == "leave-one-out":
-            self._calibration = self._calibrate([None] * len(copies), source, held_out=range(len(copies)))
-        elif probes is not None and source is not None:
-            self._calibration = self._calibrate(probes, source)
+        self._check_learned(experiment, train_envs)
+        views = self._views(backend_cls, copies, experiment, train_envs)
+        previous = self._fitted, self._calibration
+        self._fitted, self._calibration = FittedGalilAI(backend_cls, tuple(copies), experiment, seed, views), None
+        try:  # the calibration examines probes with the new fit; a probe that fails restores the old one
+            if source == "leave-one-out":
+                self._calibration = self._calibrate([None] * len(copies), source, held_out=range(len(copies)),
+                                                    envs=train_envs)
+            elif probes is not None and source is not None:
+                self._calibration = self._calibrate(probes, source, envs=probe_list)
+        except BaseException:
+            self._fitted, self._calibration = previous
+            raise
         return self
 
-    def _views(self, backend_cls: type[ExperimentBackend], copies: list[Any], experiment: Experiment) -> Views:
+    @staticmethod
+    def _check_learned(experiment: Experiment, train_envs: Sequence[gym.Env]) -> None:
+        """``ValueError`` naming a training env unless the learned experiment ran stably in all.
+
+        A plan under which some training env diverges scores ``-inf``, so the search moves away
+        from it; the search has failed only when every plan it tried made some env diverge.
+        """
+        if np.isfinite(experiment.reward):
+            return
+        assert experiment.stable is not None
+        check_stable(experiment.stable, train_envs, "training env",
+                     "the search's experiments, none of which kept every training env stable")
+        # Every rollout stable but the distances between them infinite: trajectories too large.
+        size = np.abs(experiment.trajectories).max(axis=(1, 2))
+        i = int(np.argmax(size))
+        raise ValueError(f"{describe_env(train_envs[i], i)} produced observations too large to compare (up to "
+                         f"{size[i]:.3g}) under every experiment the search tried: its simulation is unstable")
+
+    def _views(self, backend_cls: type[ExperimentBackend], copies: list[Any], experiment: Experiment,
+               train_envs: Sequence[gym.Env]) -> Views | None:
         """The first :data:`VIEWS` plans the search evaluated, rolled out once more in the training envs.
 
         Those are drawn (nearly) uniformly over the action range, before the search narrows on
         plans that separate the training envs: diverse experiments, and measured as better views
         than the best plan of each iteration (``benchmarks/views_study.py``, ``bench_verdict.py``).
+        Plans under which some training env diverged are left out; ``None`` when that is all of
+        them, a ``ValueError`` naming the env that diverged most if the verdict's statistic needs views.
         """
         search = experiment.search
         assert search.plans is not None
@@ -316,6 +365,12 @@ class GalilAIDetector(Persistent):
         with backend_cls(copies, self.n_threads) as backend:
             traj = backend.rollout(expand_plan(plans, experiment.hold))
         stable = traj.valid.all(axis=1)
+        if not stable.any():
+            if self.verdict == "calibrated" and self.statistic == "multi_experiment":
+                check_stable(traj.valid, train_envs, "training env",
+                             f"the search's first {len(plans)} plans, which the 'multi_experiment' statistic "
+                             "compares under and none of which kept every training env stable")
+            return None
         return Views(plans[stable], traj.obs[stable])
 
     def calibrate(self, envs: Sequence[gym.Env]) -> "GalilAIDetector":
@@ -328,10 +383,14 @@ class GalilAIDetector(Persistent):
 
         Raises:
             ValueError: fewer probes than ``alpha`` needs (``min_probes(alpha)``: 19 for 0.05),
-                or probes the fitted backend cannot run; before any rollout.
+                or probes the fitted backend cannot run (before any rollout); a probe whose
+                simulation diverged under the learned experiments (named; the calibration in
+                force is kept).
         """
         fitted = self.fitted
-        self._calibration = self._calibrate(self._probe_copies(fitted.backend, fitted.copies[0], envs), "user")
+        envs = list(envs)
+        self._calibration = self._calibrate(self._probe_copies(fitted.backend, fitted.copies[0], envs), "user",
+                                            envs=envs)
         return self
 
     def _probe_copies(self, backend_cls: type[ExperimentBackend], reference: Any, envs: Sequence[gym.Env]) -> list[Any]:
@@ -339,8 +398,10 @@ class GalilAIDetector(Persistent):
         check_probe_count(len(envs), self.alpha)
         return copy_like(backend_cls, envs, backend_cls.signature(reference))
 
-    def _calibrate(self, copies: list[Any], source: str, held_out: Sequence[int] | None = None) -> Calibration:
-        """The statistic on every probe copy (or on every held-out training env)."""
+    def _calibrate(self, copies: list[Any], source: str, held_out: Sequence[int] | None = None,
+                   envs: Sequence[gym.Env] | None = None) -> Calibration:
+        """The statistic on every probe copy (or on every held-out training env); ``envs``: the
+        envs the copies were made of, named if one diverges (an in-distribution probe must not)."""
         fn = resolve_statistic(self.statistic)
         fitted = self.fitted
         values = []
@@ -350,7 +411,12 @@ class GalilAIDetector(Persistent):
             probe = fitted.copies[i] if i is not None else copy
             ex = self._examine_copy(probe, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,
                                     second_search=self._needs_second_search)
-            values.append(float("inf") if ex is None else fn(ex))
+            if ex is None:
+                what = "probe env" if i is None else "training env"
+                name = describe_env(envs[j], j, what) if envs is not None else f"{what} #{j}"
+                raise ValueError(f"{name} diverged numerically under the learned experiments, which no training "
+                                 "env did: an in-distribution probe must run stably; fix or leave out that env")
+            values.append(fn(ex))
         return Calibration(self.statistic, self.alpha, tuple(values), source)
 
     def examine(self, test_env: gym.Env, seed: int | None = None, second_search: bool = True) -> Examination | None:
@@ -434,9 +500,7 @@ class GalilAIDetector(Persistent):
         ex = self.examine(test_env, seed, second_search=self.verdict == "paper" or name not in FIRST_STAGE)
         if ex is None:
             p = calibration.p_value(float("inf")) if calibration is not None else None
-            return Detection(True, float("inf"), {"unstable": True, "p_value": p, "statistic": name,
-                             "reason": "the experiment made the test env's simulation diverge, which it did "
-                                       "in no training env"})
+            return unstable_detection(name, p, verdict=self.verdict)
         statistics = available(ex)
         score = statistics[name]
         search_info: dict[str, Any] = {"paper_verdict": None}
@@ -477,6 +541,7 @@ class GalilAIDetector(Persistent):
         n = len(copies)
         isolation: list[np.ndarray] = []
         plan_labels: list[np.ndarray] = []
+        stable: list[np.ndarray] = []
         iso_masks = isolation_masks(n)
         with backend_cls(copies, self.n_threads) as backend:
             low, high = backend.action_bounds
@@ -488,6 +553,7 @@ class GalilAIDetector(Persistent):
 
             def evaluate(plans: np.ndarray) -> np.ndarray:
                 clustering, dist, traj = cluster(plans)
+                stable.append(traj.valid)
                 if on_rollout is not None:
                     on_rollout(traj)
                 if isolate:
@@ -500,7 +566,7 @@ class GalilAIDetector(Persistent):
             clustering, _, traj = cluster(result.best_plan[None])
         return Experiment(result.best_plan, hold, float(clustering.reward[0]), clustering.labels[0].copy(),
                           traj.obs[0].copy(), result, np.concatenate(isolation) if isolate else None,
-                          np.concatenate(plan_labels) if isolate else None)
+                          np.concatenate(plan_labels) if isolate else None, np.concatenate(stable))
 
     # -- state and persistence (no pickle: JSON, .npz and the backend's own model files) ---------
     def get_state(self) -> DetectorState:

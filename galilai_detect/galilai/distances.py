@@ -60,6 +60,6 @@ def resolve_distance(distance: str | DistanceFn) -> DistanceFn:
     """A distance function from its name, or the callable itself."""
     if callable(distance):
         return distance
-    if distance not in DISTANCES:
+    if not isinstance(distance, str) or distance not in DISTANCES:
         raise ValueError(f"unknown distance {distance!r}; known: {sorted(DISTANCES)} or a callable")
     return DISTANCES[distance]

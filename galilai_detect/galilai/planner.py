@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
+from galilai_detect.checks import is_int, is_real
+
 __all__ = ["CEMConfig", "CEMResult", "cem_search", "expand_plan"]
 
 
@@ -37,15 +39,19 @@ class CEMConfig:
     widen: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("n_plans", "n_iterations", "n_actions"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be at least 1")
-        if self.hold is not None and self.hold < 1:
-            raise ValueError("hold must be at least 1 frame")
-        if not 0.0 < self.elite_fraction <= 1.0:
-            raise ValueError("elite_fraction must be in (0, 1]")
-        if self.widen < 0:
-            raise ValueError("widen must be non-negative")
+        for name in ("n_plans", "n_iterations", "n_actions", "hold"):
+            value = getattr(self, name)
+            if name == "hold" and value is None:
+                continue
+            if not is_int(value) or value < 1:
+                raise ValueError(f"{name} must be an int of at least 1, got {value!r}")
+            object.__setattr__(self, name, int(value))  # a numpy int would not go into a saved JSON
+        if not is_real(self.elite_fraction) or not 0.0 < self.elite_fraction <= 1.0:
+            raise ValueError(f"elite_fraction must be a number in (0, 1], got {self.elite_fraction!r}")
+        if not is_real(self.widen) or self.widen < 0:
+            raise ValueError(f"widen must be a finite number >= 0 (a fraction of the action range), got {self.widen!r}")
+        object.__setattr__(self, "elite_fraction", float(self.elite_fraction))
+        object.__setattr__(self, "widen", float(self.widen))
 
     @property
     def n_elites(self) -> int:

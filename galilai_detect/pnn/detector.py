@@ -24,16 +24,18 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
+from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories, check_backend_name
 from galilai_detect.backends.base import copy_like
+from galilai_detect.checks import check_bool, check_int, check_optional_int, is_int, is_real
 from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
-from galilai_detect.detection import Detection
-from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector
+from galilai_detect.detection import Detection, check_stable, unstable_detection
+from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector, search_config
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.persistence import DetectorState, Persistent
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
+from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
 from galilai_detect.seeding import Stream, derive_seed, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
@@ -80,28 +82,35 @@ class PNNDetector(Persistent):
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
                  n_probes: int | None = None) -> None:
-        if verdict not in VERDICTS:
+        # Every argument checked here, before the search a fit starts with (which takes minutes).
+        if not isinstance(verdict, str) or verdict not in VERDICTS:
             raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
         alpha = check_alpha(alpha)
+        n_probes = check_optional_int("n_probes", n_probes)
         if n_probes is not None and n_probes < min_probes(alpha):
             raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} probes, n_probes={n_probes}")
-        if calibration_seeds < 1 and threshold is None:
-            raise ValueError("calibration_seeds must be at least 1 unless a threshold is given")
-        if calibration_envs < 1:
-            raise ValueError("calibration_envs must be at least 1")
-        self.search = CEMConfig(**search) if isinstance(search, Mapping) else (search or CEMConfig())
-        self.model_params = {"ensemble_size": int(ensemble_size), "hidden_sizes": [int(h) for h in hidden_sizes]}
+        if threshold is not None and not is_real(threshold):
+            raise ValueError(f"threshold must be a finite number or None, got {threshold!r}")
+        if not is_int(calibration_seeds) or calibration_seeds < (0 if threshold is not None else 1):
+            raise ValueError(f"calibration_seeds must be an int of at least 1 unless a threshold is given, "
+                             f"got {calibration_seeds!r}")
+        check_int("calibration_envs", calibration_envs)
+        hidden = check_hyperparameters(1, 1, ensemble_size, hidden_sizes, "silu", 0.5, -10.0, 0.0)
+        check_fit_arguments(epochs, batch_size, lr, None)
+        check_backend_name(backend)
+        self.search = search_config(search) or CEMConfig()
+        self.model_params = {"ensemble_size": int(ensemble_size), "hidden_sizes": hidden}
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
         self.calibration_seeds = int(calibration_seeds)
         self.calibration_envs = int(calibration_envs)
-        self.threshold = threshold
+        self.threshold = None if threshold is None else float(threshold)
         self.verdict = verdict
         self.alpha = alpha
         self.n_probes = n_probes
         self.calibration: Calibration | None = None
         self.backend = backend
-        self.n_threads = n_threads
-        self.progress = progress
+        self.n_threads = check_optional_int("n_threads", n_threads)
+        self.progress = check_bool("progress", progress)
         self.plans: np.ndarray | None = None  # (n, n_actions, action_dim): the experiments
         self.hold: int | None = None
         self.model: ProbabilisticEnsemble | None = None
@@ -115,34 +124,34 @@ class PNNDetector(Persistent):
         return self.model is not None
 
     # -- data ------------------------------------------------------------------------------------
-    def _transitions(self, env: gym.Env | Any, copy: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        assert self._backend_cls is not None and self.plans is not None and self.hold is not None
-        copy = self._backend_cls.copy_env(env) if copy is None else copy
+    def _test_copy(self, env: gym.Env) -> Any:
+        assert self._backend_cls is not None
+        copy = self._backend_cls.copy_env(env)
         if self._backend_cls.signature(copy) != self._signature:
             raise ValueError(f"the env's spaces differ from the training envs': {self._backend_cls.signature(copy)} "
                              f"vs {self._signature}")
-        return self._rollout_transitions([copy])
+        return copy
 
-    def _rollout_transitions(self, copies: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _rollout(self, copies: list[Any]) -> Trajectories:
+        """Every experiment of :attr:`plans` in every copy."""
         assert self._backend_cls is not None and self.plans is not None and self.hold is not None
         with self._backend_cls(copies, self.n_threads) as backend:
-            traj = backend.rollout(expand_plan(self.plans, self.hold))
-        return self._to_transitions([traj], single_env=len(copies) == 1)
+            return backend.rollout(expand_plan(self.plans, self.hold))
 
-    def _to_transitions(self, trajectories: list[Trajectories], single_env: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Transition rows of rollouts of :attr:`plans` (in order), dropping plans that blew up."""
+    def _probe_transitions(self, copies: list[Any], envs: Sequence[gym.Env]) -> list[tuple[np.ndarray, ...]]:
+        """Each probe copy's transitions; ``ValueError`` naming a probe that diverged (no training env did)."""
+        trajectories = [self._rollout([c]) for c in copies]
+        check_stable(np.concatenate([t.valid for t in trajectories], axis=1), envs, "probe env",
+                     "the experiments, which no training env diverged under")
+        return [self._to_transitions(t) for t in trajectories]
+
+    def _to_transitions(self, traj: Trajectories) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Transition rows of (stable) rollouts of :attr:`plans`, in order."""
         assert self.plans is not None and self.hold is not None
         actions = expand_plan(self.plans, self.hold)
-        valid = np.concatenate([t.valid for t in trajectories])
-        if not valid.any():
-            raise ValueError("every experiment went numerically unstable (NaN/inf observations): no data to model")
         # (plans, envs, T + 1, dim): the observation before the first action, then one per frame
-        obs = np.concatenate([np.concatenate([t.initial[:, :, None], t.obs], axis=2) for t in trajectories])
-        keep = valid.all(axis=1)  # drop plans whose rollouts blew up anywhere
-        if not keep.all() and single_env:
-            raise ValueError(f"the env produced NaN/inf observations in {int((~keep).sum())} of {len(keep)} "
-                             "experiments: its dynamics cannot be modelled")
-        return transitions_from_rollouts(obs[keep], actions[keep][:, None].astype(np.float32))
+        obs = np.concatenate([traj.initial[:, :, None], traj.obs], axis=2)
+        return transitions_from_rollouts(obs, actions[:, None].astype(np.float32))
 
     def _fit_model(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> ProbabilisticEnsemble:
         s, a, s_next = data
@@ -160,13 +169,32 @@ class PNNDetector(Persistent):
             probe_envs: Sequence[gym.Env] | None = None) -> "PNNDetector":
         """Run the first-round experiments, fit the training model, calibrate the verdict.
 
+        The experiments are the plans the search evaluated under which every training env ran
+        stably (a plan that made one diverge holds no comparable data).
+
         Args:
             train_envs: the training envs, or a :class:`~galilai_envs.TaskDistribution` (its grid of
                 9 values per seen factor; with the calibrated verdict, ``n_probes`` probe envs are
                 drawn from it off the grid).
             seed: the seed of the search, the models and the probes.
             probe_envs: in-distribution envs to calibrate on (see :meth:`calibrate`).
+
+        Raises:
+            ValueError: as :meth:`~galilai_detect.GalilAIDetector.fit` (too
+                few training envs, envs of different kinds, a training env that diverged under
+                every experiment, named), or a probe env that diverged (named); the detector is
+                left as it was.
         """
+        saved = dict(vars(self))
+        try:
+            return self._fit(train_envs, seed, probe_envs)
+        except BaseException:
+            vars(self).clear()
+            vars(self).update(saved)
+            raise
+
+    def _fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None,
+             probe_envs: Sequence[gym.Env] | None) -> "PNNDetector":
         seed = resolve_seed(seed)
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
         train_envs = list(dist.grid_envs() if dist is not None else train_envs)
@@ -183,18 +211,22 @@ class PNNDetector(Persistent):
                                                                               on_rollout=rollouts.append).fitted
         search = fitted.experiment.search
         assert search.plans is not None
+        obs, valid, initial = (np.concatenate([getattr(t, f) for t in rollouts]) for f in ("obs", "valid", "initial"))
+        # The fit made sure the learned plan kept every training env stable: one plan at least is kept.
+        keep = valid.all(axis=1)
         self._seed = seed
         self._backend_cls = fitted.backend
         self._signature = fitted.signature()
-        self.plans = search.plans.reshape(-1, *search.plans.shape[2:])
+        self.plans = search.plans.reshape(-1, *search.plans.shape[2:])[keep]
         self.hold = fitted.experiment.hold
-        self.model = self._fit_model(self._to_transitions(rollouts, single_env=False), derive_seed(seed, Stream.FIT))
+        data = self._to_transitions(Trajectories(obs[keep], valid[keep], initial[keep]))
+        self.model = self._fit_model(data, derive_seed(seed, Stream.FIT))
         self.calibration = None
         if probe_envs is not None:
             self._calibrate(probe_envs, source)
         elif self.verdict == "paper" and (self.threshold is None or self.calibration_scores):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
-            self._paper_threshold([fitted.copies[i] for i in probes])
+            self._paper_threshold([fitted.copies[i] for i in probes], [train_envs[i] for i in probes])
         return self
 
     def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> "PNNDetector":
@@ -205,7 +237,9 @@ class PNNDetector(Persistent):
         KL of ``calibration_envs`` of them over ``seeds`` (default ``calibration_seeds``) seeds.
 
         Raises:
-            ValueError: too few probes for ``alpha``, or probes of another kind (before any rollout).
+            ValueError: too few probes for ``alpha``, or probes of another kind (before any rollout);
+                a probe whose simulation diverged under the experiments (named; the calibration in
+                force is kept).
         """
         return self._calibrate(envs, "user", seeds)
 
@@ -219,21 +253,21 @@ class PNNDetector(Persistent):
         copies = copy_like(self._backend_cls, envs, self._signature)
         if self.verdict == "paper":
             spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
-            self._paper_threshold([copies[int(i)] for i in spread], seeds)
+            self._paper_threshold([copies[int(i)] for i in spread], [envs[int(i)] for i in spread], seeds)
             return self
-        data = [self._rollout_transitions([c]) for c in copies]
+        data = self._probe_transitions(copies, envs)
         scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, 0, j))
                   for j, d in enumerate(tqdm(data, desc="PNN calibrate", leave=False, disable=not self.progress))]
         self.calibration = Calibration("kl", self.alpha, tuple(scores), source)
         self.calibration_scores = scores
         return self
 
-    def _paper_threshold(self, copies: list[Any], seeds: int | None = None) -> None:
-        """The paper's threshold: the mean KL of ``copies`` over held-out seeds."""
+    def _paper_threshold(self, copies: list[Any], envs: Sequence[gym.Env], seeds: int | None = None) -> None:
+        """The paper's threshold: the mean KL of ``copies`` (of ``envs``) over held-out seeds."""
         n = self.calibration_seeds if seeds is None else int(seeds)
         if n < 1 or not copies:
             raise ValueError("calibration needs at least one env and one seed")
-        data = [self._rollout_transitions([c]) for c in copies]
+        data = self._probe_transitions(copies, envs)
         # The calibration stream: never a detection's seed (see detect).
         scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, k, j))
                   for k in range(n) for j, d in enumerate(data)]
@@ -244,24 +278,29 @@ class PNNDetector(Persistent):
         """Model the test env from the same experiments; flag it by the verdict.
 
         ``info`` holds ``p_value`` (calibrated verdict), ``threshold`` (paper verdict),
-        ``n_transitions`` and the probes' scores.
+        ``n_transitions``, the probes' scores and ``unstable``. A test env that diverges under an
+        experiment (none of which made a training env diverge) is flagged with score ``inf`` and
+        ``unstable=True``, as :class:`~galilai_detect.GalilAIDetector` flags it.
         """
         self._require_fitted()
         if self.verdict == "calibrated" and self.calibration is None:
             raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
                                f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
-        data = self._transitions(test_env)
+        traj = self._rollout([self._test_copy(test_env)])
+        info: dict[str, Any] = {"verdict": self.verdict, "calibration_scores": list(self.calibration_scores),
+                                **({"alpha": self.alpha} if self.verdict == "calibrated" else {"threshold": self.threshold})}
+        if not traj.valid.all():
+            p = self.calibration.p_value(float("inf")) if self.calibration is not None else None
+            return unstable_detection("kl", p, n_transitions=0, **info)
+        data = self._to_transitions(traj)
         score = self._score(data, derive_seed(self._seed if seed is None else seed, Stream.DETECT))
-        info: dict[str, Any] = {"verdict": self.verdict, "statistic": "kl", "n_transitions": int(len(data[0])),
-                                "calibration_scores": list(self.calibration_scores)}
+        info.update(statistic="kl", n_transitions=int(len(data[0])), unstable=False)
         if self.verdict == "calibrated":
             assert self.calibration is not None
             p = self.calibration.p_value(score)
-            info.update(p_value=p, alpha=self.alpha)
-            return Detection(bool(p <= self.alpha), score, info)
+            return Detection(bool(p <= self.alpha), score, {**info, "p_value": p})
         assert self.threshold is not None
-        info.update(threshold=self.threshold, p_value=None)
-        return Detection(bool(score > self.threshold), score, info)
+        return Detection(bool(score > self.threshold), score, {**info, "p_value": None})
 
     def _require_fitted(self) -> None:
         if self.model is None:

@@ -1,0 +1,233 @@
+"""Fault injection into both detectors: diverging physics in a training, test or probe env, user
+bugs in an env, and bad constructor arguments.
+
+No causal factor within its bounds makes a MuJoCo robot diverge, so divergence is provoked the way
+a broken model would cause it: the actuator gear of the env's compiled model is scaled (x1e6
+diverges at the first substep under any action; x1e4 makes Hopper diverge under some plans
+only). The MuJoCo backend copies the model as it is, without a reset (a reset would rewrite the
+gear from the ``actuator_strength`` factor). Searches are tiny: 4 plans, 2 iterations, 2 actions
+of 5 frames; ensembles of 2 members trained for one epoch.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+import galilai_envs  # noqa: F401
+from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
+from galilai_detect.backends import StepLoopBackend
+
+ROBOTS = ("Hopper", "Walker2d", "HalfCheetah")
+TINY = CEMConfig(n_plans=4, n_iterations=2, n_actions=2, hold=5)
+MASSES = (0.5, 1.0, 1.5)
+#: alpha 0.5 needs one probe: the calibrated verdicts at the price of a single probe.
+ONE_PROBE = {"verdict": "calibrated", "alpha": 0.5}
+
+
+def galilai(**kw) -> GalilAIDetector:
+    return GalilAIDetector(**{"search": TINY, "progress": False, "verdict": "paper", **kw})
+
+
+def pnn(**kw) -> PNNDetector:
+    return PNNDetector(**{"search": TINY, "ensemble_size": 2, "hidden_sizes": (8,), "epochs": 1, "batch_size": 64,
+                          "calibration_seeds": 1, "calibration_envs": 1, "progress": False, "verdict": "paper", **kw})
+
+
+DETECTORS = {"galilai": galilai, "pnn": pnn}
+
+
+def robot(name: str, gear: float = 1.0, **do) -> gym.Env:
+    env = gym.make(f"GalilAI/{name}-v0", do=do)
+    env.unwrapped.model.actuator_gear[:] *= gear  # the fault: see the module docstring
+    return env
+
+
+def train(name: str, diverging: int | None = None, gear: float = 1e6) -> list[gym.Env]:
+    return [robot(name, gear if i == diverging else 1.0, mass=m) for i, m in enumerate(MASSES)]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def quiet(tmp_path_factory):
+    """MuJoCo logs every divergence to MUJOCO_LOG.TXT in the cwd; small models want one torch thread."""
+    cwd, threads = Path.cwd(), torch.get_num_threads()
+    os.chdir(tmp_path_factory.mktemp("mujoco_log"))
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+    os.chdir(cwd)
+
+
+@pytest.fixture(scope="module")
+def fitted() -> dict[tuple[str, str], object]:
+    """Each detector fitted on stable Hopper envs, with the paper verdict and calibrated on one probe."""
+    out = {}
+    for kind, make in DETECTORS.items():
+        out[kind, "paper"] = make().fit(train("Hopper"), seed=0)
+        out[kind, "calibrated"] = make(**ONE_PROBE).fit(train("Hopper"), seed=0, probe_envs=[robot("Hopper", mass=0.8)])
+    return out
+
+
+# -- a diverging training env ----------------------------------------------------------------------
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_raises_naming_a_training_env_that_diverges_under_every_plan(kind, name):
+    detector = DETECTORS[kind]()
+    with pytest.raises(ValueError, match=r"training env #1 \(GalilAI/\w+-v0; mass=1, friction=1, [^)]*\) diverged numerically"):
+        detector.fit(train(name, diverging=1), seed=0)
+    assert not detector.is_fitted
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_a_failed_refit_keeps_the_fit_in_force(kind):
+    detector = DETECTORS[kind]().fit(train("Hopper"), seed=0)
+    before = detector.get_state()
+    with pytest.raises(ValueError, match="training env #2"):
+        detector.fit(train("Hopper", diverging=2), seed=1)
+    after = detector.get_state()
+    assert after.meta == before.meta and after.params == before.params
+    for key, array in before.arrays.items():
+        np.testing.assert_array_equal(after.arrays[key], array)
+
+
+def test_plans_that_diverge_now_and_then_are_scored_worst_not_fatal():
+    envs = train("Hopper", diverging=1, gear=1e4)  # diverges under some plans only (about 60%)
+    detector = galilai(search=CEMConfig(n_plans=8, n_iterations=2, n_actions=2, hold=10)).fit(envs, seed=0)
+    exp = detector.experiment
+    assert exp.stable is not None and not exp.stable.all()  # some plans did diverge
+    assert math.isfinite(exp.reward) and np.isfinite(exp.trajectories).all()
+    assert exp.search.rewards is not None and np.isneginf(exp.search.rewards).any()
+    # the PNN models only the experiments every training env ran stably
+    model = pnn(search=CEMConfig(n_plans=8, n_iterations=2, n_actions=2, hold=10)).fit(envs, seed=0)
+    assert model.plans is not None and len(model.plans) == int(exp.stable.all(axis=1).sum()) < exp.stable.shape[0]
+
+
+# -- a diverging test env --------------------------------------------------------------------------
+@pytest.mark.parametrize("verdict", ["paper", "calibrated"])
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_a_diverging_test_env_is_flagged_unstable_by_both_detectors(fitted, kind, verdict):
+    d = fitted[kind, verdict].detect(robot("Hopper", gear=1e6))
+    assert d.is_ootd is True and d.score == math.inf
+    assert d.info["unstable"] is True and d.info["verdict"] == verdict and d.info["reason"]
+    assert d.info["p_value"] == (0.5 if verdict == "calibrated" else None)  # 1 / (probes + 1)
+    stable = fitted[kind, verdict].detect(robot("Hopper", mass=1.2))
+    assert stable.info["unstable"] is False and math.isfinite(stable.score)
+
+
+# -- a diverging probe -----------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_raises_naming_a_diverging_probe_and_stays_unfitted(kind):
+    detector = DETECTORS[kind](**ONE_PROBE)
+    with pytest.raises(ValueError, match=r"probe env #0 \(GalilAI/Hopper-v0; mass=0.8, [^)]*\) diverged numerically"):
+        detector.fit(train("Hopper"), seed=0, probe_envs=[robot("Hopper", gear=1e6, mass=0.8)])
+    assert not detector.is_fitted
+
+
+@pytest.mark.parametrize("kind,verdict", [("galilai", "calibrated"), ("pnn", "calibrated"), ("pnn", "paper")])
+def test_calibrate_raises_naming_a_diverging_probe_and_keeps_the_calibration(fitted, kind, verdict):
+    detector = fitted[kind, verdict]
+    probe = robot("Hopper", mass=1.2)
+    before = detector.detect(probe)
+    with pytest.raises(ValueError, match=r"probe env #0 \(GalilAI/Hopper-v0; mass=1, [^)]*\) diverged"):
+        detector.calibrate([robot("Hopper", gear=1e6)])
+    after = detector.detect(probe)
+    assert (after.is_ootd, after.score, after.info["p_value"]) == (before.is_ootd, before.score, before.info["p_value"])
+
+
+# -- the step loop: divergence is an outcome, a bug is an error ------------------------------------
+class Faulty(gym.Env):
+    """A 1-d env whose step misbehaves from ``at`` on: raises ``error``, or returns ``obs``/``reward``."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (1,))
+    action_space = spaces.Box(-1.0, 1.0, (1,))
+
+    def __init__(self, at: int = 3, error: type[Exception] | None = None, obs: float = 0.0, reward: float = 0.0):
+        self.at, self.error, self.bad_obs, self.bad_reward, self.t = at, error, obs, reward, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        if self.t < self.at:
+            return np.full(1, self.t, np.float32), 0.0, False, False, {}
+        if self.error is not None:
+            raise self.error("boom")
+        return np.full(1, self.bad_obs, np.float32), self.bad_reward, False, False, {}
+
+
+def step_loop(env: gym.Env):
+    with StepLoopBackend([StepLoopBackend.copy_env(env)]) as backend:
+        return backend.rollout(np.zeros((1, 5, 1)))
+
+
+@pytest.mark.parametrize("error", [RuntimeError, TypeError, KeyError])
+def test_step_loop_lets_a_bug_in_the_env_propagate(error):
+    with pytest.raises(error, match="boom"):
+        step_loop(Faulty(error=error))
+
+
+@pytest.mark.parametrize("fault", [{"obs": math.nan}, {"obs": math.inf}, {"reward": math.nan},
+                                   {"reward": -math.inf}, {"error": FloatingPointError},
+                                   {"error": OverflowError}],
+                         ids=["nan-obs", "inf-obs", "nan-reward", "inf-reward", "fp-error", "overflow"])
+def test_step_loop_counts_numerical_divergence_as_unstable(fault):
+    assert not step_loop(Faulty(**fault)).valid.any()
+    assert step_loop(Faulty(at=10, **fault)).valid.all()  # the fault comes after the rollout ends
+
+
+def test_step_loop_counts_mujoco_instability_as_unstable(tmp_path):
+    # MuJoCo resets a diverging simulation and carries on with finite observations: only its
+    # warnings tell. A Gymnasium Hopper built from a model whose gear is x1e6.
+    xml = Path(gym.__file__).parent / "envs" / "mujoco" / "assets" / "hopper.xml"
+    broken = tmp_path / "hopper.xml"
+    broken.write_text(xml.read_text().replace('gear="200.0"', 'gear="2e8"'))
+    envs = [gym.make("Hopper-v5", xml_file=str(xml)), gym.make("Hopper-v5", xml_file=str(broken))]
+    with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as backend:
+        traj = backend.rollout(np.random.default_rng(0).uniform(-1, 1, (2, 5, 3)))
+    assert np.isfinite(traj.obs).all()
+    assert traj.valid[:, 0].all() and not traj.valid[:, 1].any()
+
+
+# -- bad constructor arguments: refused at construction, before any search --------------------------
+@pytest.mark.parametrize("field,value", [
+    ("widen", math.nan), ("widen", math.inf), ("widen", -0.1), ("elite_fraction", math.nan),
+    ("elite_fraction", 0.0), ("n_plans", 0), ("n_plans", 2.5), ("n_iterations", True), ("n_actions", "6"),
+    ("hold", 0), ("hold", 1.5),
+])
+def test_cem_config_refuses_bad_fields(field, value):
+    with pytest.raises(ValueError, match=field):
+        CEMConfig(**{field: value})
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"search": {"n_plans": 0}}, "n_plans"), ({"search": {"plans": 4}}, "unknown field"),
+    ({"search": "fast"}, "CEMConfig"), ({"k": 0}, "k must"), ({"k": 2.5}, "k must"),
+    ({"epsilon": math.nan}, "epsilon"), ({"belief": "epsilon"}, "epsilon"), ({"n_threads": 0}, "n_threads"),
+    ({"backend": "gpu"}, "unknown backend"), ({"progress": "yes"}, "progress"), ({"distance": 3}, "distance"),
+    ({"n_probes": 19.5}, "n_probes"), ({"statistic": None}, "statistic"),
+])
+def test_galilai_refuses_bad_arguments_at_construction(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GalilAIDetector(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"ensemble_size": 0}, "ensemble_size"), ({"hidden_sizes": (0,)}, "hidden_sizes"), ({"epochs": 0}, "epochs"),
+    ({"batch_size": 0}, "batch_size"), ({"lr": math.nan}, "lr"), ({"lr": 0.0}, "lr"),
+    ({"threshold": math.nan}, "threshold"), ({"calibration_seeds": 0}, "calibration_seeds"),
+    ({"calibration_envs": 0}, "calibration_envs"), ({"search": {"widen": math.nan}}, "widen"),
+    ({"backend": "gpu"}, "unknown backend"), ({"n_threads": -1}, "n_threads"), ({"n_probes": 5}, "probes"),
+])
+def test_pnn_refuses_bad_arguments_at_construction(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PNNDetector(**kwargs)
