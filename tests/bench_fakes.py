@@ -17,13 +17,15 @@ class FakeDetector:
     """Flags envs whose ``flag_factor`` is off ``nominal``; a seeded random score on top.
 
     ``sleep`` seconds per detect; ``fail_at``: raise for that seen value; ``crash_at``: kill the
-    process (``os._exit``) for that seen value, as a segfaulting simulator would.
+    process (``os._exit``) for that seen value, as a segfaulting simulator would; ``log``: a file
+    to which each detection appends ``pid fitted_seed cell_seed`` as it starts (one line per
+    computation, so tests can count cells computed twice).
     """
 
     def __init__(self, flag_factor: str = "gravity_x", nominal: float = 0.0, sleep: float = 0.0,
-                 fail_at: float | None = None, crash_at: float | None = None) -> None:
+                 fail_at: float | None = None, crash_at: float | None = None, log: str | None = None) -> None:
         self.flag_factor, self.nominal, self.sleep = flag_factor, nominal, sleep
-        self.fail_at, self.crash_at = fail_at, crash_at
+        self.fail_at, self.crash_at, self.log = fail_at, crash_at, log
         self.fitted_seed = None
         self.detections = 0
 
@@ -34,6 +36,13 @@ class FakeDetector:
 
     def detect(self, test_env, seed=None):
         factors = test_env.unwrapped.causal_factors
+        if self.log is not None:
+            # one short O_APPEND write per line: lines of concurrent processes do not interleave
+            fd = os.open(self.log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            try:
+                os.write(fd, f"{os.getpid()} {self.fitted_seed} {seed}\n".encode())
+            finally:
+                os.close(fd)
         if self.crash_at is not None and factors["mass"] == self.crash_at:
             os._exit(3)
         if self.fail_at is not None and factors["mass"] == self.fail_at:

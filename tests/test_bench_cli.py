@@ -56,6 +56,8 @@ def test_run_errors_and_usage(tmp_path, capsys):
     assert main(["bench", "run", str(path), "--out", str(tmp_path), "--executor", "inline", "--no-progress"]) == 1
     assert "2 cells are recorded as errors" in capsys.readouterr().err
     assert main(["bench", "run", "no-such-sweep", "--out", str(tmp_path)]) == 2
+    assert main(["bench", "run", str(path), "--out", str(tmp_path / "lease"), "--lease-seconds", "0"]) == 2
+    assert not (tmp_path / "lease").exists()
     assert main(["bench", "run", str(path), "--out", str(tmp_path), "--detector", "pnn"]) == 2
     assert main(["bench", "report", str(tmp_path / "empty")]) == 2
 

@@ -188,3 +188,81 @@ def test_to_jsonable_makes_plain_data():
     with pytest.raises(ValueError, match="plain data"):
         to_jsonable({"f": object()})
     assert to_jsonable({"f": len}, default=repr) == {"f": "<built-in function len>"}
+
+
+# -- claims: several drivers on one store ----------------------------------------------------------
+def _keys(sweep):
+    spec = sweep.detectors[0]
+    return [(sweep.task_identity(), spec.key, spec.config_id(), seed, u, s) for seed in sweep.seeds
+            for u, s in sweep.cells]
+
+
+def _gone_pid():
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_claims_are_exclusive_until_released_or_expired(tmp_path):
+    import time
+
+    from galilai_detect.bench.lease import LeaseOwner, machine_id
+
+    sweep = tiny_sweep()
+    keys = _keys(sweep)
+    here = LeaseOwner.this_process()
+    far = LeaseOwner("other-host", _gone_pid(), "t0", "another-machine")  # its pid means nothing here
+    with ResultStore(tmp_path / DB_NAME) as store:
+        assert store.claim(here, keys[:4], 60).granted == keys[:4]
+        got = store.claim(far, keys, 0.3)
+        assert (got.granted, got.elsewhere, got.done) == (keys[4:], keys[:4], [])
+        assert store.claim(here, keys[4:], 60).elsewhere == keys[4:]  # far's lease runs
+        with pytest.raises(ValueError, match="positive number of seconds"):
+            store.claim(here, keys[4:], 0)
+        time.sleep(0.4)
+        assert store.claim(here, keys[4:], 60).granted == keys[4:]  # expired: taken over
+        assert {c["owner"] for c in store.claims()} == {here.id}
+        # a finished row releases its claim with it, and its cell is done for everyone
+        row = dataclasses.replace(_ok_row(), task_id=keys[0][0], detector=keys[0][1], detector_config=keys[0][2],
+                                  seed=keys[0][3], unseen_value=keys[0][4], seen_value=keys[0][5])
+        assert store.write(row, owner=here)
+        assert len(store.claims()) == 7 and store.claim(far, keys[:1], 60).done == keys[:1]
+        # an error row is to do once, for a run that planned it with its attempts; then done
+        error = dataclasses.replace(row, status=RowStatus.ERROR, is_ootd=None, traceback="tb", seed=9)
+        assert store.write(error)
+        assert store.claim(far, [error.key], 60, retry={error.key: 1}).granted == [error.key]
+        assert store.claim(far, [error.key], 60, retry={error.key: 1}).granted == [error.key]  # its own claim
+        assert store.claim(here, [error.key], 60).done == [error.key]
+        assert store.renew(here, 60) == 7 and store.release(here) == 7
+        # a driver of this machine whose process is gone loses its claims at once; another
+        # machine's only when its lease runs out
+        dead_here = LeaseOwner("h", _gone_pid(), "t1", machine_id())
+        store.claim(dead_here, keys[1:3], 60)
+        store.claim(far, keys[3:5], 60)
+        got = store.claim(here, keys[1:5], 60)  # (keys[0] has its row)
+        assert (got.granted, got.elsewhere) == ((keys[1:3], keys[3:5]) if machine_id() else ([], keys[1:5]))
+
+
+def test_a_driver_takes_over_expired_claims_or_leaves_them(tmp_path):
+    from galilai_detect.bench.lease import LeaseOwner
+
+    sweep = tiny_sweep()
+    seed0 = [k for k in _keys(sweep) if k[3] == 0]
+    far = LeaseOwner("other-host", 1, "t0", "another-machine")
+    with ResultStore(tmp_path / DB_NAME) as store:
+        store.claim(far, seed0, 1.0)
+    left = run_sweep(sweep, tmp_path, executor="inline", progress=False, wait_for_others=False, lease_seconds=1.0)
+    assert (left.planned, left.ok, left.in_progress_elsewhere) == (8, 4, 4)
+    assert "4 still running in other drivers" in str(left)
+    with ResultStore(tmp_path / DB_NAME) as store:
+        store.claim(far, seed0, 1.0)
+    waited = run_sweep(sweep, tmp_path, executor="inline", progress=False, lease_seconds=1.0)
+    assert (waited.planned, waited.ok, waited.in_progress_elsewhere) == (4, 4, 0)  # after far's lease ran out
+    assert waited.seconds > 0.9 and len(_rows(tmp_path, sweep)) == 8
+    with ResultStore(tmp_path / DB_NAME) as store:
+        assert store.claims() == []
+    with pytest.raises(ValueError, match="lease"):
+        run_sweep(sweep, tmp_path, executor="inline", progress=False, lease_seconds=float("nan"))

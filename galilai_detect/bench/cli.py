@@ -13,6 +13,9 @@ import os
 import sys
 import warnings
 
+from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS
+from galilai_detect.bench.store import JOURNAL_MODES
+
 __all__ = ["add_bench_parser"]
 
 
@@ -55,7 +58,9 @@ def _run(args: argparse.Namespace) -> int:
             warnings.showwarning = _show_warning  # restored by catch_warnings
             summary = run_sweep(sweep, args.out, detectors=args.detector, executor=args.executor,
                                 workers=args.workers, address=args.address, keep_errors=args.keep_errors,
-                                cells_per_unit=args.cells_per_unit, progress=not args.no_progress)
+                                cells_per_unit=args.cells_per_unit, progress=not args.no_progress,
+                                lease_seconds=args.lease_seconds, wait_for_others=not args.no_wait,
+                                journal_mode=args.journal_mode)
     except ValueError as e:
         print(f"galilai bench run: {e}", file=sys.stderr)
         return 2
@@ -63,6 +68,9 @@ def _run(args: argparse.Namespace) -> int:
         print("\ninterrupted: finished rows are stored; run the same command again to continue", file=sys.stderr)
         return 130
     print(summary)
+    if summary.in_progress_elsewhere:
+        print(f"{summary.in_progress_elsewhere} rows are still being computed by other drivers on this store",
+              file=sys.stderr)
     if summary.errors:
         print(f"{summary.errors} cells are recorded as errors (tracebacks in the store); "
               "run the same command again to retry them", file=sys.stderr)
@@ -113,6 +121,14 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cells-per-unit", type=int, metavar="N",
                    help="cells per work unit (default: a whole seed, split only to keep workers busy)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--lease-seconds", type=float, default=DEFAULT_LEASE_SECONDS, metavar="S",
+                   help="how long this driver's claims on cells last without a heartbeat: how soon other "
+                        f"drivers on the store take over if it dies elsewhere or freezes (default {DEFAULT_LEASE_SECONDS:g})")
+    p.add_argument("--no-wait", action="store_true",
+                   help="exit when nothing is left to claim, instead of waiting for the cells other drivers hold")
+    p.add_argument("--journal-mode", choices=JOURNAL_MODES, default="wal",
+                   help="SQLite journal mode of the store: wal (default), or delete for a directory several "
+                        "machines share (every driver on the store must use the same)")
     p.set_defaults(run=_run)
 
     p = bsub.add_parser("report", help="metrics table, CSVs and PNG heatmaps of a run directory")

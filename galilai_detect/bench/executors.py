@@ -12,7 +12,8 @@ store: the driver does.
   see :mod:`galilai_detect.backends.process_pool`, whose workers never run torch and may fork),
   each with one BLAS/OpenMP thread; one pipe per
   worker, so a worker killed mid-message cannot corrupt another's channel. A worker that dies
-  is replaced. Workers exit when the driver goes away.
+  is replaced. A worker exits, with the processes it started, within a second of the driver's
+  death, even in the middle of a cell (:func:`watch_driver`).
 * ``ray``: a streaming generator task per unit (``num_cpus=1``) on an existing cluster
   (``address``) or a local one started for the run. Needs the ``ray`` extra, and the package
   installed wherever the tasks run.
@@ -26,6 +27,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import threading
 import traceback
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -36,7 +38,7 @@ from galilai_detect.bench.row import ResultRow
 from galilai_detect.bench.work import WorkUnit, run_unit
 
 __all__ = ["Executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor",
-           "CellResult", "UnitDone", "UnitFailed", "EXECUTORS"]
+           "CellResult", "UnitDone", "UnitFailed", "EXECUTORS", "watch_driver", "ORPHAN_CHECK_SECONDS"]
 
 EXECUTORS = ("local", "ray", "inline")
 
@@ -136,13 +138,60 @@ class InlineExecutor(Executor):
 
 
 # -- local process pool ----------------------------------------------------------------------------
-def _local_worker(conn: multiprocessing.connection.Connection) -> None:
+#: How often (seconds) a local worker checks that its driver is still there, besides the
+#: lifeline's end-of-file, which it notices at once.
+ORPHAN_CHECK_SECONDS = 0.5
+
+
+def watch_driver(lifeline: multiprocessing.connection.Connection,
+                 interval: float = ORPHAN_CHECK_SECONDS) -> threading.Thread:
+    """Start a daemon thread that ends this worker, and its process group if it leads one, as soon
+    as the driver is gone; return the thread.
+
+    Workers lead process groups of their own (so that stopping one stops what its detector
+    started), so a signal to the driver's group does not reach them, and the main thread, inside
+    a cell, would only see the closed pipe when it sends the cell's row, minutes later on full
+    sweeps. Two signs of the driver's death, either enough:
+
+    * ``lifeline``, the read end of a pipe whose write end only the driver holds: when the driver
+      dies, the kernel closes it and this end reads end-of-file, at once, on every platform
+      multiprocessing supports. A child the driver forked (and so holding the write end) could
+      keep it open; hence
+    * the parent pid, checked every ``interval`` seconds against the one at the start (the driver,
+      or the forkserver, which ends with it): a worker whose parent died is adopted by another
+      process (POSIX). ``prctl(PR_SET_PDEATHSIG)`` is not used: Linux-only, it fires
+      when the thread that started the worker ends, not the driver, and would kill the workers
+      of a driver that starts its executor from a short-lived thread.
+    """
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            try:
+                if lifeline.poll(interval):  # the driver never writes: readable means end-of-file
+                    break
+            except (EOFError, OSError):
+                break
+            if os.name == "posix" and os.getppid() != parent:
+                break
+        if hasattr(os, "killpg") and os.getpgrp() == os.getpid():
+            os.killpg(os.getpid(), signal.SIGKILL)  # this worker and the processes it started
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="galilai-bench-driver-watch", daemon=True)
+    thread.start()
+    return thread
+
+
+def _local_worker(conn: multiprocessing.connection.Connection, lifeline: multiprocessing.connection.Connection) -> None:
     """Worker loop: receive a unit, stream its rows, repeat; exit when the driver is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
     if hasattr(os, "setpgrp"):
         # Its own process group, so that stopping the worker also stops the processes a detector
         # starts (a pybullet rollout pool, say): see _stop.
         os.setpgrp()
+    watch_driver(lifeline)
     try:
         conn.send(("ready", None, os.getpid()))
     except (BrokenPipeError, ConnectionError, OSError):
@@ -230,14 +279,18 @@ class LocalExecutor(Executor):
         self._pool: list[_Worker] = []
         self._closed = False
         self._failed_starts = 0
+        # The workers' lifeline: they hold the read end, only this process the write end, which
+        # closes when this process dies, however it dies (see watch_driver).
+        self._lifeline_in, self._lifeline = self._ctx.Pipe(duplex=False)
         for _ in range(self.workers):
             self._pool.append(self._start())
 
     def _start(self) -> _Worker:
         parent, child = self._ctx.Pipe(duplex=True)
         # Not daemonic: a daemonic process may not start children, and detectors may (the pybullet
-        # backend's rollout pool). Workers still end with the driver: they exit on the pipe's EOF.
-        process = self._ctx.Process(target=_local_worker, args=(child,), daemon=False, name="galilai-bench-worker")
+        # backend's rollout pool). Workers still end with the driver: see watch_driver.
+        process = self._ctx.Process(target=_local_worker, args=(child, self._lifeline_in),
+                                    daemon=False, name="galilai-bench-worker")
         with _environ(_THREAD_ENV):
             process.start()
         child.close()  # only the worker holds its end: its death is then an EOF here
@@ -328,6 +381,8 @@ class LocalExecutor(Executor):
                 _stop(w.process)
                 w.process.join(timeout=5)
             w.conn.close()
+        self._lifeline.close()
+        self._lifeline_in.close()
 
 
 # -- Ray -------------------------------------------------------------------------------------------

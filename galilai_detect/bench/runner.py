@@ -6,14 +6,19 @@ semantics) in canonical order, as one work unit, or split into several when ther
 extra fit (and calibration, if the sweep has probes) per piece and never changes a result (see
 :mod:`galilai_detect.bench.work`).
 
-Running: units go to an executor; each cell's row is committed as soon as it arrives. A cell
-that raises is an ``error`` row with its traceback. When the process running a unit dies (or
-the unit fails outside any cell), the cell it was computing becomes an ``error`` row saying so,
-and the unit's remaining cells are resubmitted as a new unit.
+Running: a unit goes to an executor when one of its workers is free, after its cells are
+claimed in the store (:mod:`galilai_detect.bench.lease`): only the cells no other driver holds or
+has finished are run, so several drivers on one store split the work. Each cell's row is
+committed as soon as it arrives, releasing its claim. A cell that raises is an ``error`` row
+with its traceback. When the process running a unit dies (or the unit fails outside any cell),
+the cell it was computing becomes an ``error`` row saying so, and the unit's remaining cells are
+resubmitted as a new unit. When nothing is left to claim but other drivers still hold cells, the
+driver waits for them (taking over the cells whose lease expires) unless told not to.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import os
@@ -22,12 +27,14 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from tqdm.auto import tqdm
 
 from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, make_executor
+from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
-from galilai_detect.bench.store import ResultStore
+from galilai_detect.bench.store import ResultStore, RowKey
 from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
 from galilai_detect.registry import resolve_detector_class
@@ -40,22 +47,36 @@ DB_NAME = "results.db"
 
 @dataclass
 class RunSummary:
-    """What a run did."""
+    """What a run did. ``ok`` and ``errors`` count the rows this driver computed and stored;
+    with other drivers on the store, ``ok + errors + by_others + in_progress_elsewhere == planned``."""
 
     sweep: Sweep
     sweep_id: str
     database: Path
     planned: int = 0
+    """Rows the sweep lacked when the run started."""
     already_done: int = 0
     ok: int = 0
     errors: int = 0
     units: int = 0
+    """Work units this driver ran."""
     seconds: float = 0.0
     skipped_detectors: dict[str, str] = field(default_factory=dict)
+    by_others: int = 0
+    """Planned rows that other drivers on the store computed during the run."""
+    in_progress_elsewhere: int = 0
+    """Planned rows still held by other drivers when this one left (``wait_for_others=False``)."""
+    discarded: int = 0
+    """Cells computed here whose row another driver had stored first (after a lease this driver
+    failed to renew in time was taken over); counted in none of the above."""
 
     def __str__(self) -> str:
+        shared = "".join(f"; {n} {what}" for n, what in (
+            (self.by_others, "left to other drivers"), (self.in_progress_elsewhere, "still running in other drivers"),
+            (self.discarded, "computed here but stored first by another driver")) if n)
         text = (f"{self.sweep.name}: {self.ok} ok, {self.errors} errors of {self.planned} rows to compute "
-                f"({self.already_done} already in {self.database}), {self.units} work units, {self.seconds:.1f} s")
+                f"({self.already_done} already in {self.database}{shared}), {self.units} work units, "
+                f"{self.seconds:.1f} s")
         for label, why in self.skipped_detectors.items():
             text += f"\n  skipped detector {label!r}: {why}"
         return text
@@ -121,8 +142,14 @@ def _lost_cell_row(unit: WorkUnit, cell: Cell, reason: str, elapsed: float, star
 
 def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None = None,
               executor: str | Executor = "local", workers: int | None = None, address: str | None = None,
-              keep_errors: bool = False, cells_per_unit: int | None = None, progress: bool = True) -> RunSummary:
+              keep_errors: bool = False, cells_per_unit: int | None = None, progress: bool = True,
+              lease_seconds: float = DEFAULT_LEASE_SECONDS, wait_for_others: bool = True,
+              journal_mode: str = "wal") -> RunSummary:
     """Run what ``sweep`` still lacks in ``out``/results.db and return a summary.
+
+    Several drivers may run on one output directory at once (on one machine, or on several that
+    share it with ``journal_mode="delete"``): they claim the cells they run, and each cell is
+    computed by one of them.
 
     Args:
         sweep: The sweep.
@@ -135,8 +162,17 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
         keep_errors: Do not retry cells whose row is an error.
         cells_per_unit: Cells per work unit (default: a whole seed, split only to use idle workers).
         progress: Show a progress bar.
+        lease_seconds: How long the cells this driver claims stay claimed without a heartbeat
+            (renewed every sixth of it): how soon another driver takes over if this one is killed
+            or freezes on another machine (on this one, a dead driver's cells are taken over at once).
+        wait_for_others: When nothing is left to claim but other drivers hold cells, wait for
+            them and take over those whose lease expires (default); else return, counting them in
+            :attr:`RunSummary.in_progress_elsewhere`.
+        journal_mode: The store's SQLite journal mode (:data:`~galilai_detect.bench.store.JOURNAL_MODES`):
+            ``"wal"``, or ``"delete"`` for a directory that several machines share.
     """
     t0 = time.perf_counter()
+    lease_seconds = check_lease_seconds(lease_seconds)
     try:
         check_against_env(sweep)
     except (ImportError, gym_error()) as e:
@@ -158,65 +194,129 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
             n_workers = pool.workers
         else:
             n_workers = 1 if executor == "inline" else max(1, workers or os.cpu_count() or 1)
-        store = owned.enter_context(ResultStore(out / DB_NAME))
+        store = owned.enter_context(ResultStore(out / DB_NAME, journal_mode))
         sweep_id = store.register_sweep(sweep)
         summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
+        # the error rows this run retries, as they are now: one retried or written since (by
+        # another driver) is done for this run, so drivers never retry each other's errors in turn
+        retry = {} if keep_errors else store.error_attempts(sweep)
         units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
         summary.planned = sum(len(u.cells) for u in units)
         summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
-        summary.units = len(units)
         if units:
             if pool is None:
                 # no more local workers than units (each would only pay its start-up)
                 n = min(n_workers, len(units)) if executor == "local" else workers
                 pool = owned.enter_context(make_executor(executor, n, address))
-            _drive(pool, units, store, summary, progress)
+            owner = LeaseOwner.this_process()
+            heartbeat = Heartbeat(store.path, owner, lease_seconds, journal_mode)
+            heartbeat.start()
+            try:
+                _Driver(pool, store, summary, owner, lease_seconds, retry, wait_for_others).run(units, progress)
+            finally:
+                heartbeat.stop()
+                store.release(owner)  # what is left (an interrupted run): back to the other drivers at once
     summary.seconds = time.perf_counter() - t0
     return summary
 
 
-def _drive(pool: Executor, units: list[WorkUnit], store: ResultStore, summary: RunSummary, progress: bool) -> None:
-    """Submit ``units``, commit every row as it arrives, resubmit what a dead worker left."""
-    remaining = {u.unit_id: list(u.cells) for u in units}
-    by_id = {u.unit_id: u for u in units}
-    last = {u.unit_id: (time.perf_counter(), utc_now()) for u in units}
-    next_id = len(units)
-    for u in units:
-        pool.submit(u)
-    bar = tqdm(total=summary.planned, desc=summary.sweep.name, unit="cell", disable=not progress,
-               dynamic_ncols=True, smoothing=0.05)
-    with bar:
-        while remaining:
-            for event in pool.poll(timeout=1.0):
-                uid = event.unit_id
-                if isinstance(event, CellResult):
-                    row = event.row
-                    cell = (row.unseen_value, row.seen_value)
-                    if uid in remaining and cell in remaining[uid]:
-                        remaining[uid].remove(cell)
-                        store.write(row)
-                        summary.ok += row.status is RowStatus.OK
-                        summary.errors += row.status is RowStatus.ERROR
-                        bar.update(1)
-                        bar.set_postfix(errors=summary.errors, refresh=False)
-                    last[uid] = (time.perf_counter(), utc_now())
+def _keys(unit: WorkUnit, cells: Sequence[Cell]) -> list[RowKey]:
+    spec = unit.detector
+    return [(unit.task_id, spec.key, spec.config_id(), unit.seed, u, s) for u, s in cells]
+
+
+class _Driver:
+    """Claims units as workers free up, commits every row as it arrives, resubmits what a dead
+    worker left, and waits for the cells other drivers hold."""
+
+    def __init__(self, pool: Executor, store: ResultStore, summary: RunSummary, owner: LeaseOwner, lease: float,
+                 retry: dict[RowKey, int], wait_for_others: bool) -> None:
+        self.pool, self.store, self.summary, self.owner, self.lease = pool, store, summary, owner, lease
+        self.retry, self.wait_for_others = retry, wait_for_others
+        # how often cells held elsewhere are asked for again: a lease that expires is taken over
+        # within this, and a driver waiting on others notices their end within this
+        self.recheck = min(5.0, lease / 4)
+        self.pending: collections.deque[WorkUnit] = collections.deque()  # not yet asked for
+        self.elsewhere: list[WorkUnit] = []  # held by other drivers when last asked
+        self.remaining: dict[int, list[Cell]] = {}  # in flight here: cells still to come
+        self.by_id: dict[int, WorkUnit] = {}
+        self.last: dict[int, tuple[float, str]] = {}
+        self.next_id = 0
+        self.bar: Any = None
+
+    def run(self, units: list[WorkUnit], progress: bool) -> None:
+        self.pending.extend(units)
+        self.bar = tqdm(total=self.summary.planned, desc=self.summary.sweep.name, unit="cell",
+                        disable=not progress, dynamic_ncols=True, smoothing=0.05)
+        asked = time.monotonic()
+        with self.bar:
+            while True:
+                self._claim()
+                if not self.remaining:
+                    if not self.elsewhere:
+                        return
+                    if not self.wait_for_others:
+                        self.summary.in_progress_elsewhere = sum(len(u.cells) for u in self.elsewhere)
+                        return
+                    time.sleep(max(0.0, asked + self.recheck - time.monotonic()))
+                if self.elsewhere and not self.pending and time.monotonic() - asked >= self.recheck:
+                    self.pending.extend(self.elsewhere)
+                    self.elsewhere.clear()
+                    asked = time.monotonic()
                     continue
-                cells = remaining.pop(uid, [])
-                if not cells:
-                    continue
-                # the unit ended without its remaining cells: the first was in flight when its
-                # process died (or the unit failed outside a cell); the others go to a new unit
-                reason = (event.reason if isinstance(event, UnitFailed)
-                          else "the worker ended the unit before computing this cell")
-                unit = by_id[uid]
-                since, started = last[uid]
-                store.write(_lost_cell_row(unit, cells[0], reason, time.perf_counter() - since, started))
-                summary.errors += 1
-                bar.update(1)
-                if len(cells) > 1:
-                    retry = unit.with_cells(tuple(cells[1:]), next_id)
-                    by_id[next_id], remaining[next_id] = retry, list(retry.cells)
-                    last[next_id] = (time.perf_counter(), utc_now())
-                    next_id += 1
-                    summary.units += 1
-                    pool.submit(retry)
+                if self.remaining:
+                    for event in self.pool.poll(timeout=min(1.0, self.recheck)):
+                        self._handle(event)
+
+    def _claim(self) -> None:
+        """Claim and submit pending units while the executor has free workers."""
+        while self.pending and len(self.remaining) < self.pool.workers:
+            unit = self.pending.popleft()
+            claims = self.store.claim(self.owner, _keys(unit, unit.cells), self.lease, self.retry)
+            if claims.done:
+                self.summary.by_others += len(claims.done)
+                self.bar.update(len(claims.done))
+            if claims.elsewhere:
+                self.elsewhere.append(unit.with_cells(tuple(k[4:] for k in claims.elsewhere), unit.unit_id))
+            if claims.granted:
+                self._submit(unit.with_cells(tuple(k[4:] for k in claims.granted), self.next_id))
+
+    def _submit(self, unit: WorkUnit) -> None:
+        uid = unit.unit_id
+        self.next_id = uid + 1
+        self.by_id[uid], self.remaining[uid] = unit, list(unit.cells)
+        self.last[uid] = (time.perf_counter(), utc_now())
+        self.summary.units += 1
+        self.pool.submit(unit)
+
+    def _write(self, row: ResultRow) -> None:
+        if self.store.write(row, owner=self.owner):
+            self.summary.ok += row.status is RowStatus.OK
+            self.summary.errors += row.status is RowStatus.ERROR
+        else:  # another driver stored this cell first (it took over a lease that ran out here)
+            self.summary.discarded += 1
+        self.bar.update(1)
+        self.bar.set_postfix(errors=self.summary.errors, refresh=False)
+
+    def _handle(self, event: Any) -> None:
+        uid = event.unit_id
+        if isinstance(event, CellResult):
+            row = event.row
+            cell = (row.unseen_value, row.seen_value)
+            if uid in self.remaining and cell in self.remaining[uid]:
+                self.remaining[uid].remove(cell)
+                self._write(row)
+            self.last[uid] = (time.perf_counter(), utc_now())
+            return
+        cells = self.remaining.pop(uid, [])
+        if not cells:
+            return
+        # the unit ended without its remaining cells: the first was in flight when its process
+        # died (or the unit failed outside a cell); the others (still claimed) go to a new unit
+        reason = (event.reason if isinstance(event, UnitFailed)
+                  else "the worker ended the unit before computing this cell")
+        unit = self.by_id[uid]
+        since, started = self.last[uid]
+        self._write(_lost_cell_row(unit, cells[0], reason, time.perf_counter() - since, started))
+        if len(cells) > 1:
+            self._submit(unit.with_cells(tuple(cells[1:]), self.next_id))

@@ -18,6 +18,13 @@ columns of those types, booleans 0/1 integers, the other fields (``params``, ``v
 ``info``) JSON text. A field that may be ``None`` is a nullable column; a NaN in a nullable
 float column (a score) is stored as NULL.
 
+Claims: drivers that share a store claim the cells they are about to compute in a ``claims``
+table (one row per cell, keyed like its result row, with the owner, its heartbeat and the
+lease's expiry; :mod:`galilai_detect.bench.lease`): :meth:`ResultStore.claim` grants, in one
+``BEGIN IMMEDIATE`` transaction, the cells that have no finished row and no live claim of another
+driver, and :meth:`ResultStore.write` releases a cell's claim in the transaction that commits its
+row. Claims are coordination, not results: the table is not part of the schema version.
+
 Versions: a store records its :data:`SCHEMA_VERSION`. Version 3 rows have a
 ``calibration_time`` column (sweeps may calibrate their detectors on probe envs); version 2
 rows were computed under the ``SeedSequence`` seeding (:mod:`galilai_detect.seeding`) before
@@ -32,16 +39,26 @@ import dataclasses
 import json
 import math
 import sqlite3
+import time
 import typing
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from galilai_detect.bench.lease import LeaseOwner, check_lease_seconds
 from galilai_detect.bench.row import KEY_FIELDS, ResultRow, RowStatus, utc_now
 from galilai_detect.bench.sweep import Sweep, canonical_json
 from galilai_detect.jsonable import to_jsonable
 
-__all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "utc_now"]
+__all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "JOURNAL_MODES", "RowKey", "Claims", "row_key",
+           "utc_now"]
+
+#: ``(task_id, detector, detector_config, seed, unseen_value, seen_value)``: a row's key (:data:`KEY_FIELDS`).
+RowKey = tuple[str, str, str, int, float, float]
+
+#: SQLite journal modes a store may use: ``wal`` (default: one machine) or ``delete`` (a store
+#: on a network file system shared by several machines, where WAL's shared memory cannot work).
+JOURNAL_MODES = ("wal", "delete")
 
 #: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning;
 #: 3: and a ``calibration_time`` column).
@@ -137,8 +154,45 @@ CREATE TABLE IF NOT EXISTS results (
     CHECK (status = '{RowStatus.OK.value}' OR traceback IS NOT NULL),
     UNIQUE ({', '.join(KEY_FIELDS)})
 );
+CREATE TABLE IF NOT EXISTS claims (
+    unit_key TEXT PRIMARY KEY,
+    owner TEXT NOT NULL,
+    machine TEXT,
+    pid INTEGER NOT NULL,
+    claimed_at REAL NOT NULL,
+    heartbeat REAL NOT NULL,
+    expires REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS claims_owner ON claims (owner);
 INSERT OR IGNORE INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');
 """
+
+_FIND_ROW = f"SELECT status, attempts FROM results WHERE {' AND '.join(f'{k} = ?' for k in KEY_FIELDS)}"
+
+
+def row_key(row: ResultRow | Mapping[str, Any] | sqlite3.Row) -> RowKey:
+    """The key of a row (a :class:`ResultRow`, or a dict or database row of its fields)."""
+    if isinstance(row, ResultRow):
+        return row.key  # type: ignore[return-value]
+    return tuple(row[k] for k in KEY_FIELDS)  # type: ignore[return-value]
+
+
+def unit_key(key: RowKey) -> str:
+    """How the claims table names the cell of row key ``key``."""
+    task, detector, config, seed, unseen, seen = key
+    return json.dumps([task, detector, config, int(seed), float(unseen), float(seen)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Claims:
+    """What :meth:`ResultStore.claim` found for the keys asked about (each in one list, in order)."""
+
+    granted: list[RowKey]
+    """Now held by the caller."""
+    elsewhere: list[RowKey]
+    """Held by another driver whose lease runs."""
+    done: list[RowKey]
+    """Finished: an ``ok`` row, or an ``error`` row the caller does not retry."""
 
 # A new row is inserted; an error row with the same key is replaced and its attempts counted.
 _UPSERT = (
@@ -154,20 +208,28 @@ class ResultStore:
 
     Args:
         path: The SQLite file.
+        journal_mode: ``"wal"`` (default) or ``"delete"`` (:data:`JOURNAL_MODES`): every process
+            that opens the file must use the same.
 
     Raises:
-        ValueError: The file was written by a newer galilai (a higher schema version).
+        ValueError: The file was written by a newer galilai (a higher schema version), or an
+            unknown ``journal_mode``.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, journal_mode: str = "wal") -> None:
+        if journal_mode not in JOURNAL_MODES:
+            raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
         self.path = Path(path)
+        self.journal_mode = journal_mode
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Autocommit mode: transactions are explicit, one per written row.
         self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
         self._conn.row_factory = sqlite3.Row
-        mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-        if mode.lower() != "wal":
-            raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
+        mode = self._conn.execute(f"PRAGMA journal_mode={journal_mode.upper()}").fetchone()[0]
+        if mode.lower() != journal_mode:
+            self._conn.close()
+            raise RuntimeError(f"{self.path}: SQLite refused journal mode {journal_mode!r} (got {mode!r}; "
+                               "is the file open elsewhere in another mode?)")
         self._conn.execute("PRAGMA synchronous=FULL")
         # One transaction: a new file gets its tables and its version together (an old one neither)
         self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
@@ -207,7 +269,7 @@ class ResultStore:
         return [Sweep.from_dict(json.loads(r["spec"])) for r in rows]
 
     # -- rows ------------------------------------------------------------------------------------
-    def write(self, row: ResultRow | Mapping[str, Any]) -> bool:
+    def write(self, row: ResultRow | Mapping[str, Any], owner: LeaseOwner | None = None) -> bool:
         """Commit one finished row in its own transaction.
 
         A new row is inserted; an ``error`` row with the same key is replaced (``attempts``
@@ -215,6 +277,8 @@ class ResultStore:
 
         Args:
             row: The row, or a dict of its fields (:meth:`ResultRow.from_dict`).
+            owner: Release this driver's claim on the row's cell in the same transaction (so a
+                kill between the two cannot leave a finished cell claimed, nor a released one unwritten).
 
         Raises:
             ValueError: A dict that is not a valid row, or a store of an older schema version.
@@ -225,7 +289,77 @@ class ResultStore:
         values = [c.to_sql(getattr(row, c.name)) for c in _COLUMNS]
         with self._transaction():
             cur = self._conn.execute(_UPSERT, values)
-        return cur.rowcount > 0
+            written = cur.rowcount > 0
+            if owner is not None:
+                self._conn.execute("DELETE FROM claims WHERE unit_key = ? AND owner = ?",
+                                   (unit_key(row_key(row)), owner.id))
+        return written
+
+    # -- claims ----------------------------------------------------------------------------------
+    def claim(self, owner: LeaseOwner, keys: Sequence[RowKey], lease: float,
+              retry: Mapping[RowKey, int] | None = None) -> Claims:
+        """Claim for ``owner``, for ``lease`` seconds, those of the cells ``keys`` that are to do
+        and not held by another driver, in one ``BEGIN IMMEDIATE`` transaction (so two drivers
+        never both get a cell).
+
+        A cell is to do when it has no row, or an ``error`` row whose ``attempts`` equal
+        ``retry[key]`` (the count the caller saw when it planned: an error row written or retried
+        since is done for it). Another driver's claim is taken over when its lease has expired,
+        or at once when that driver ran on this machine and its process is gone.
+
+        Raises:
+            ValueError: A lease that is not a positive number of seconds, or a store of an older
+                schema version.
+        """
+        self._check_writable()
+        lease = check_lease_seconds(lease)
+        retry = retry or {}
+        granted, elsewhere, done = [], [], []
+        with self._transaction():
+            now = time.time()
+            for key in keys:
+                found = self._conn.execute(_FIND_ROW, key).fetchone()
+                if found is not None and not (found["status"] == RowStatus.ERROR.value
+                                              and retry.get(key) == found["attempts"]):
+                    done.append(key)
+                    continue
+                name = unit_key(key)
+                held = self._conn.execute("SELECT owner, machine, pid, expires FROM claims WHERE unit_key = ?",
+                                          (name,)).fetchone()
+                if (held is not None and held["owner"] != owner.id and held["expires"] > now
+                        and not owner.is_dead(held["machine"], held["pid"])):
+                    elsewhere.append(key)
+                    continue
+                self._conn.execute("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?, ?, ?, ?)",
+                                   (name, owner.id, owner.machine, owner.pid, now, now, now + lease))
+                granted.append(key)
+        return Claims(granted, elsewhere, done)
+
+    def renew(self, owner: LeaseOwner, lease: float) -> int:
+        """Extend every claim of ``owner`` to ``lease`` seconds from now; return how many it holds."""
+        lease = check_lease_seconds(lease)
+        with self._transaction():
+            now = time.time()
+            cur = self._conn.execute("UPDATE claims SET heartbeat = ?, expires = ? WHERE owner = ?",
+                                     (now, now + lease, owner.id))
+        return cur.rowcount
+
+    def release(self, owner: LeaseOwner) -> int:
+        """Drop every claim of ``owner`` (a driver leaving); return how many there were."""
+        with self._transaction():
+            cur = self._conn.execute("DELETE FROM claims WHERE owner = ?", (owner.id,))
+        return cur.rowcount
+
+    def claims(self) -> list[dict[str, Any]]:
+        """The claims held, as dicts: ``key`` (a :data:`RowKey`), ``owner``, ``machine``, ``pid``
+        and the ``claimed_at``, ``heartbeat`` and ``expires`` times (Unix seconds)."""
+        rows = self._conn.execute("SELECT * FROM claims ORDER BY claimed_at, unit_key").fetchall()
+        return [{"key": tuple(json.loads(r["unit_key"])), **{k: r[k] for k in r.keys() if k != "unit_key"}}
+                for r in rows]
+
+    def error_attempts(self, sweep: Sweep) -> dict[RowKey, int]:
+        """``attempts`` of each of the sweep's ``error`` rows, by key (what :meth:`claim` retries)."""
+        return {row_key(r): r["attempts"] for r in self._rows_of(sweep, (RowStatus.ERROR,))}
 
     def done_keys(self, sweep: Sweep, include_errors: bool = False) -> set[tuple[str, int, float, float]]:
         """``(detector label, seed, unseen value, seen value)`` of the sweep's rows that a run skips:
