@@ -266,3 +266,18 @@ def test_a_driver_takes_over_expired_claims_or_leaves_them(tmp_path):
         assert store.claims() == []
     with pytest.raises(ValueError, match="lease"):
         run_sweep(sweep, tmp_path, executor="inline", progress=False, lease_seconds=float("nan"))
+
+
+def test_rollback_journal_for_a_shared_file_system(tmp_path):
+    sweep = tiny_sweep(seeds=1)
+    summary = run_sweep(sweep, tmp_path, executor="inline", progress=False, journal_mode="delete")
+    assert summary.ok == 4
+    with ResultStore(tmp_path / DB_NAME) as store:  # the store keeps its mode
+        assert store._conn.execute("PRAGMA journal_mode").fetchone()[0] == "delete" == store.journal_mode
+        # a driver that forgot the mode is refused, rather than turning the file to WAL under the others
+        with pytest.raises(ValueError, match="uses journal mode 'delete', not 'wal'"):
+            run_sweep(sweep.select(n_seeds=2), tmp_path, executor="inline", progress=False, journal_mode="wal")
+        assert store.count() == 4
+    with pytest.raises(ValueError, match="unknown journal mode"):
+        run_sweep(sweep, tmp_path / "x", executor="inline", progress=False, journal_mode="memory")
+    assert not (tmp_path / "x").exists()

@@ -5,6 +5,7 @@
 * :mod:`~galilai_detect.bench.row`: :class:`ResultRow`, what one cell gives, and :class:`RowStatus`;
 * :mod:`~galilai_detect.bench.executors`: inline, local process pool, Ray;
 * :mod:`~galilai_detect.bench.runner`: :func:`run_sweep`, the driver;
+* :mod:`~galilai_detect.bench.lease`: the claims that let several drivers share one store;
 * :mod:`~galilai_detect.bench.store`: :class:`ResultStore`, one row per (sweep, cell, detector, seed);
 * :mod:`~galilai_detect.bench.metrics`, :mod:`~galilai_detect.bench.plots`,
   :mod:`~galilai_detect.bench.report`: counts, rates, AUROC/AP/FPR@95TPR, heatmaps, CSV.

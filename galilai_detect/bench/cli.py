@@ -126,9 +126,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                         f"drivers on the store take over if it dies elsewhere or freezes (default {DEFAULT_LEASE_SECONDS:g})")
     p.add_argument("--no-wait", action="store_true",
                    help="exit when nothing is left to claim, instead of waiting for the cells other drivers hold")
-    p.add_argument("--journal-mode", choices=JOURNAL_MODES, default="wal",
-                   help="SQLite journal mode of the store: wal (default), or delete for a directory several "
-                        "machines share (every driver on the store must use the same)")
+    p.add_argument("--journal-mode", choices=JOURNAL_MODES,
+                   help="SQLite journal mode of a new store: wal (default), or delete for a directory several "
+                        "machines share (an existing store keeps the one it was created with)")
     p.set_defaults(run=_run)
 
     p = bsub.add_parser("report", help="metrics table, CSVs and PNG heatmaps of a run directory")

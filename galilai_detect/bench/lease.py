@@ -96,7 +96,7 @@ class Heartbeat(threading.Thread):
     connection of its own, until :meth:`stop`. A thread rather than the driver's loop: the inline
     executor computes a whole cell inside that loop, which may take longer than a lease."""
 
-    def __init__(self, path: Path, owner: LeaseOwner, lease: float, journal_mode: str = "wal") -> None:
+    def __init__(self, path: Path, owner: LeaseOwner, lease: float, journal_mode: str | None = None) -> None:
         super().__init__(name="galilai-bench-heartbeat", daemon=True)
         self.path, self.owner, self.lease, self.journal_mode = path, owner, lease, journal_mode
         self._stopped = threading.Event()

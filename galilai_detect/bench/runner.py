@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, make_executor
 from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
-from galilai_detect.bench.store import ResultStore, RowKey
+from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
 from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
 from galilai_detect.registry import resolve_detector_class
@@ -144,7 +144,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
               executor: str | Executor = "local", workers: int | None = None, address: str | None = None,
               keep_errors: bool = False, cells_per_unit: int | None = None, progress: bool = True,
               lease_seconds: float = DEFAULT_LEASE_SECONDS, wait_for_others: bool = True,
-              journal_mode: str = "wal") -> RunSummary:
+              journal_mode: str | None = None) -> RunSummary:
     """Run what ``sweep`` still lacks in ``out``/results.db and return a summary.
 
     Several drivers may run on one output directory at once (on one machine, or on several that
@@ -168,11 +168,14 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
         wait_for_others: When nothing is left to claim but other drivers hold cells, wait for
             them and take over those whose lease expires (default); else return, counting them in
             :attr:`RunSummary.in_progress_elsewhere`.
-        journal_mode: The store's SQLite journal mode (:data:`~galilai_detect.bench.store.JOURNAL_MODES`):
-            ``"wal"``, or ``"delete"`` for a directory that several machines share.
+        journal_mode: The SQLite journal mode of a new store (:data:`~galilai_detect.bench.store.JOURNAL_MODES`):
+            ``"wal"`` (default), or ``"delete"`` for a directory that several machines share; an
+            existing store keeps its own (None: whichever it has; another: ``ValueError``).
     """
     t0 = time.perf_counter()
     lease_seconds = check_lease_seconds(lease_seconds)
+    if journal_mode is not None and journal_mode not in JOURNAL_MODES:
+        raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
     try:
         check_against_env(sweep)
     except (ImportError, gym_error()) as e:
@@ -209,7 +212,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
                 n = min(n_workers, len(units)) if executor == "local" else workers
                 pool = owned.enter_context(make_executor(executor, n, address))
             owner = LeaseOwner.this_process()
-            heartbeat = Heartbeat(store.path, owner, lease_seconds, journal_mode)
+            heartbeat = Heartbeat(store.path, owner, lease_seconds, store.journal_mode)
             heartbeat.start()
             try:
                 _Driver(pool, store, summary, owner, lease_seconds, retry, wait_for_others).run(units, progress)

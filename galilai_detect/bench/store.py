@@ -208,31 +208,42 @@ class ResultStore:
 
     Args:
         path: The SQLite file.
-        journal_mode: ``"wal"`` (default) or ``"delete"`` (:data:`JOURNAL_MODES`): every process
-            that opens the file must use the same.
+        journal_mode: ``"wal"`` or ``"delete"`` (:data:`JOURNAL_MODES`), or None (default): the
+            one the store was created with (``"wal"`` for a new store). A store keeps the mode it
+            was created with: every process that opens it uses that one.
 
     Raises:
-        ValueError: The file was written by a newer galilai (a higher schema version), or an
-            unknown ``journal_mode``.
+        ValueError: The file was written by a newer galilai (a higher schema version), or
+            ``journal_mode`` is unknown or not the store's.
     """
 
-    def __init__(self, path: str | Path, journal_mode: str = "wal") -> None:
-        if journal_mode not in JOURNAL_MODES:
+    def __init__(self, path: str | Path, journal_mode: str | None = None) -> None:
+        if journal_mode is not None and journal_mode not in JOURNAL_MODES:
             raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
         self.path = Path(path)
-        self.journal_mode = journal_mode
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Autocommit mode: transactions are explicit, one per written row.
         self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
         self._conn.row_factory = sqlite3.Row
-        mode = self._conn.execute(f"PRAGMA journal_mode={journal_mode.upper()}").fetchone()[0]
-        if mode.lower() != journal_mode:
+        recorded = self._recorded_journal_mode()
+        if journal_mode is not None and recorded is not None and journal_mode != recorded:
             self._conn.close()
-            raise RuntimeError(f"{self.path}: SQLite refused journal mode {journal_mode!r} (got {mode!r}; "
-                               "is the file open elsewhere in another mode?)")
+            raise ValueError(f"{self.path} uses journal mode {recorded!r}, not {journal_mode!r}: every driver "
+                             "of a store uses the mode the store was created with")
+        #: The SQLite journal mode in use (one of :data:`JOURNAL_MODES`).
+        self.journal_mode = journal_mode or recorded or "wal"
+        try:
+            mode = self._conn.execute(f"PRAGMA journal_mode={self.journal_mode.upper()}").fetchone()[0]
+        except sqlite3.OperationalError as e:  # another process has the file open in the other mode
+            mode = str(e)
+        if mode.lower() != self.journal_mode:
+            self._conn.close()
+            raise RuntimeError(f"{self.path}: SQLite refused journal mode {self.journal_mode!r} ({mode}; is the "
+                               "file open elsewhere in another journal mode?)")
         self._conn.execute("PRAGMA synchronous=FULL")
         # One transaction: a new file gets its tables and its version together (an old one neither)
-        self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
+        self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta VALUES "
+                                 f"('journal_mode', '{self.journal_mode}'); COMMIT;")
         row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
         #: The schema version of the file (lower than :data:`SCHEMA_VERSION`: read-only).
         self.schema_version = int(row[0])
@@ -240,6 +251,15 @@ class ResultStore:
             self._conn.close()
             raise ValueError(f"{self.path} has schema version {self.schema_version}; "
                              f"this galilai reads up to {SCHEMA_VERSION}")
+
+    def _recorded_journal_mode(self) -> str | None:
+        """The journal mode the store was created with (None: a new file, or one from before
+        stores recorded it, which used WAL)."""
+        try:
+            row = self._conn.execute("SELECT value FROM meta WHERE key = 'journal_mode'").fetchone()
+        except sqlite3.OperationalError:  # no meta table: a new file
+            return None
+        return None if row is None else str(row[0])
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:
