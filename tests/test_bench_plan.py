@@ -16,7 +16,7 @@ def test_counts_match_the_run_and_stored_rows_give_the_seconds(tmp_path):
     cost = plan_sweep(sweep, workers=1)
     (d,) = cost.detectors
     assert (d.units, d.fits, d.detections, d.probe_detections) == (2, 2, 8, 0)
-    assert d.seconds.source == "measured, full settings"
+    assert d.seconds.source == "measured"
     assert 0.05 <= d.seconds.cell < 1.0  # the sleep, plus making the test env
     assert cost.wall_seconds == pytest.approx(d.core_seconds)  # one worker runs everything
 
@@ -34,6 +34,7 @@ def test_counts_match_the_run_and_stored_rows_give_the_seconds(tmp_path):
 def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
     # the fake's seconds have the PNN's form, so the PNN's probe design must recover them
     monkeypatch.setitem(plan_mod.DESIGNS, BUDGET, plan_mod.DESIGNS["pnn"])
+    monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 0.0)  # as for a sweep too dear to probe at full settings
     params = {"search": {"n_plans": 4, "n_iterations": 12}, "epochs": 12}
     sweep = tiny_sweep(name="budget", seeds=1, unseen=(0.0, 5.0), seen=(0.4,), detectors=[DetectorSpec(BUDGET, params)])
     (d,) = plan_sweep(sweep, workers=1).detectors
@@ -42,6 +43,10 @@ def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
     # probes at (1, 1), (3, 1), (3, 3) sleep at most 0.27 s; the full fit sleeps 1.68 s
     assert d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=0.25, abs=0.15)
     assert d.seconds.cell == pytest.approx(full.detect_per_epoch * 144, rel=0.25, abs=0.15)
+    # a unit that cheap is measured at its full settings by default
+    monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 30.0)
+    (d,) = plan_sweep(sweep, workers=1).detectors
+    assert d.seconds.source == "measured" and d.seconds.fit >= full.full_fit_seconds()
 
 
 def test_cli(tmp_path, capsys):

@@ -11,7 +11,9 @@ Two sources:
   iterations; the PNN: the search's iterations and the training epochs). The full-budget seconds
   are then extrapolated along those budgets (two or three probe points per detector). A detector
   this module knows nothing about is probed once at its full settings (one fit, one calibration,
-  two detections).
+  two detections), and so is any detector whose probe unit the extrapolation puts under
+  :data:`FULL_PROBE_SECONDS` (measuring it costs little, extrapolating from sub-second probes
+  magnifies their timing noise).
 * **stored rows** of an earlier run (``--from DIR``): the median fit and calibration seconds and
   the mean seconds per cell of rows with the same task and detector configuration.
 
@@ -45,12 +47,15 @@ __all__ = ["PhaseSeconds", "DetectorCost", "SweepCost", "plan_sweep", "measure_p
 
 @dataclass(frozen=True)
 class PhaseSeconds:
-    """Seconds of one fit, one calibration (all of a unit's probes) and one cell of a detector."""
+    """Seconds of one fit, one calibration (all of a unit's probes) and one cell of a detector,
+    and ``startup``: what a worker pays once, the first time it runs the detector (imports,
+    first-use costs such as torch's)."""
 
     fit: float
     calibration: float
     cell: float
     source: str = "measured"
+    startup: float = 0.0
 
     def unit(self, n_cells: int) -> float:
         """Seconds of a work unit of ``n_cells`` cells: its fit, its calibration, its cells."""
@@ -68,11 +73,13 @@ class DetectorCost:
     detections: int
     seconds: PhaseSeconds
     unit_cells: tuple[int, ...]
+    workers: int = 1
 
     @property
     def core_seconds(self) -> float:
-        """Seconds of one worker the detector's units take together."""
-        return sum(self.seconds.unit(n) for n in self.unit_cells)
+        """Seconds of one worker the detector's units take together, with each worker's start-up."""
+        return (sum(self.seconds.unit(n) for n in self.unit_cells)
+                + self.seconds.startup * min(self.workers, self.units))
 
 
 @dataclass(frozen=True)
@@ -95,11 +102,11 @@ class SweepCost:
         lines = [f"{s.name} ({s.env_id}): {len(s.cells)} cells x {len(s.seeds)} seeds, "
                  f"{s.probes} calibration probes per unit; {self.workers} workers",
                  f"{'detector':16s} {'units':>5s} {'fits':>5s} {'probe det.':>10s} {'detections':>10s} "
-                 f"{'fit s':>8s} {'calib. s':>8s} {'s/cell':>8s} {'core-hours':>10s}  source"]
+                 f"{'start s':>7s} {'fit s':>8s} {'calib. s':>8s} {'s/cell':>8s} {'core-hours':>10s}  source"]
         for d in self.detectors:
             t = d.seconds
             lines.append(f"{d.label:16s} {d.units:5d} {d.fits:5d} {d.probe_detections:10d} {d.detections:10d} "
-                         f"{t.fit:8.1f} {t.calibration:8.1f} {t.cell:8.2f} {d.core_seconds / 3600:10.2f}  {t.source}")
+                         f"{t.startup:7.1f} {t.fit:8.1f} {t.calibration:8.1f} {t.cell:8.2f} {d.core_seconds / 3600:10.2f}  {t.source}")
         lines.append(f"total {self.core_seconds / 3600:.2f} core-hours; about {_duration(self.wall_seconds)} "
                      f"on {self.workers} workers (estimated in {self.probe_seconds:.0f} s; load average "
                      f"{self.load_average[0]:.2f} {self.load_average[1]:.2f} {self.load_average[2]:.2f})")
@@ -217,6 +224,9 @@ def _pnn_design(det: Any) -> _Design:
     return _Design(points, solve, {("search", "n_iterations"): 1, ("search", "n_plans"): 2, ("epochs",): 1})
 
 
+#: A probe unit estimated to take at most this many seconds at full settings is run at them.
+FULL_PROBE_SECONDS = 30.0
+
 #: Detectors whose cost grows linearly with budgets the probe can shrink, by registry name.
 DESIGNS: dict[str, Callable[[Any], _Design]] = {"galilai": _galilai_design, "pnn": _pnn_design}
 
@@ -261,13 +271,21 @@ def measure_phases(sweep: Sweep, spec: DetectorSpec, template: WorkUnit, pool: A
     design_fn = next((f for name, f in DESIGNS.items() if cls is resolve_detector_class(name)), None)
     cells = _probe_cells(sweep)
     if design_fn is None:  # unknown cost structure: one unit at full settings
-        return dataclasses.replace(_run_probe(pool, template, spec, cells, 0, sweep.probes), source="measured, full settings")
+        return dataclasses.replace(_run_probe(pool, template, spec, cells, 0, sweep.probes), source="measured")
     design = design_fn(det)
+    startup = 0.0
     if design.warm_up is not None:  # imports and first-use costs, paid once per worker, kept out of the fit
-        _run_probe(pool, template, _with_overrides(spec, det, design.warm_up), cells[:1], 0, 0, check=False)
+        startup = _run_probe(pool, template, _with_overrides(spec, det, design.warm_up), cells[:1], 0, 0,
+                             check=False).fit
     measured = [_run_probe(pool, template, _with_overrides(spec, det, p), cells, i + 1, sweep.probes)
                 for i, p in enumerate(design.points)]
-    return design.solve(measured)
+    estimate = design.solve(measured)
+    if len(design.points) > 1 and estimate.unit(len(cells)) <= FULL_PROBE_SECONDS:
+        # cheap at full settings: measure them directly rather than trust an extrapolation from
+        # sub-second probes, whose timing noise it magnifies
+        full = _run_probe(pool, template, spec, cells, len(design.points) + 1, sweep.probes)
+        return dataclasses.replace(full, source="measured", startup=startup)
+    return dataclasses.replace(estimate, startup=startup)
 
 
 def stored_phases(sweep: Sweep, spec: DetectorSpec, directory: str | Path) -> PhaseSeconds | None:
@@ -288,12 +306,15 @@ def stored_phases(sweep: Sweep, spec: DetectorSpec, directory: str | Path) -> Ph
 
 
 # -- planning --------------------------------------------------------------------------------------
-def _makespan(durations: Sequence[float], workers: int) -> float:
-    """The driver's schedule: each unit, in order, to the first free worker."""
+def _makespan(units: Sequence[tuple[str, float]], startup: Mapping[str, float], workers: int) -> float:
+    """The driver's schedule: each ``(detector, seconds)`` unit, in order, to the first free
+    worker, which pays the detector's start-up the first time it runs it."""
     free = [0.0] * workers
-    for d in durations:
+    seen: list[set[str]] = [set() for _ in range(workers)]
+    for key, seconds in units:
         i = min(range(workers), key=free.__getitem__)
-        free[i] += d
+        free[i] += seconds + (startup[key] if key not in seen[i] else 0.0)
+        seen[i].add(key)
     return max(free, default=0.0)
 
 
@@ -330,11 +351,12 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
                 seconds = measure_phases(sweep, spec, mine[0], pool)
             n_cells = tuple(len(u.cells) for u in mine)
             costs.append(DetectorCost(spec.key, len(mine), len(mine), len(mine) * sweep.probes, sum(n_cells),
-                                      seconds, n_cells))
+                                      seconds, n_cells, workers))
     finally:
         if pool is not None:
             pool.close()
     by_key = {c.label: c for c in costs}
-    durations = [by_key[u.detector.key].seconds.unit(len(u.cells)) for u in units]
-    return SweepCost(sweep, workers, tuple(costs), _makespan(durations, workers), time.perf_counter() - t0,
+    schedule = [(u.detector.key, by_key[u.detector.key].seconds.unit(len(u.cells))) for u in units]
+    startup = {c.label: c.seconds.startup for c in costs}
+    return SweepCost(sweep, workers, tuple(costs), _makespan(schedule, startup, workers), time.perf_counter() - t0,
                      os.getloadavg())
