@@ -76,6 +76,7 @@ nav:
   - Deployment with SB3: deployment.md
   - Benchmarking: benchmarking.md
   - Results: results.md
+  - Reliability: reliability.md
   - Performance: performance.md
   - API reference:
       - galilai_envs: api/envs.md
