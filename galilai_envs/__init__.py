@@ -15,10 +15,11 @@ import gymnasium as gym
 from galilai_envs.distribution import TaskDistribution
 from galilai_envs.factors import CausalFactorsMixin, FactorSpec, factor_table
 from galilai_envs.locomotion import CausalHalfCheetahEnv, CausalHopperEnv, CausalWalker2dEnv
+from galilai_envs.wrappers import ScheduledIntervention
 
 __all__ = [
     "CausalFactorsMixin", "FactorSpec", "factor_table", "ENV_IDS", "TaskDistribution",
-    "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv",
+    "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv", "ScheduledIntervention",
 ]
 __version__ = "0.1.0"
 

@@ -142,6 +142,7 @@ def intervention_table(env_id: str, construct: str, reset: str, randomize: str) 
         (f"`gym.make(..., randomize={{{randomize}}})`", "draw uniformly at every reset from the env's seeded generator"),
         ("`env.unwrapped.causal_factors`", "values in force (a fresh dict)"),
         ('`info["causal_factors"]` on reset', "values read back from the simulator"),
+        (f"`env.unwrapped.intervene({{{reset}}})`", "set now, mid-episode; in force until the next reset or `intervene(undo=True)`, reported in `info[\"intervention\"]`"),
     ]
     return "\n".join(f"| {a} | {b} |" for a, b in rows)
 
@@ -159,6 +160,9 @@ class CausalFactorsMixin:
       given in the same call);
     * factors named in ``randomize`` are drawn uniformly from their ranges at every reset, from
       the env's own generator, so ``reset(seed=s)`` reproduces the draws;
+    * :meth:`intervene` changes factors in the middle of an episode, validated as ``reset``'s
+      ``do`` is; they stay in force until the next reset or ``intervene(undo=True)``, and every
+      step's ``info["intervention"]`` reports them while they are;
     * bad input raises ``ValueError`` before anything changes;
     * ``step`` refuses an action holding NaN or infinity (:func:`check_action`) before the base
       env's ``step`` sees it; an env with a ``step`` of its own calls :func:`check_action` itself.
@@ -170,6 +174,9 @@ class CausalFactorsMixin:
     _sticky: dict[str, float]
     _in_force: dict[str, float]
     _randomize: dict[str, tuple[float, float]]
+    #: Factors changed mid-episode (:meth:`intervene`), and the values the episode started with.
+    _intervention: dict[str, float]
+    _episode_factors: dict[str, float]
 
     # -- hooks for the simulator-specific class ------------------------------------------------
     def _write_factors(self, values: Mapping[str, float]) -> None:
@@ -179,6 +186,15 @@ class CausalFactorsMixin:
     def _read_factors(self) -> dict[str, float]:
         """Read the values in force back from the simulator."""
         raise NotImplementedError
+
+    def _write_factors_mid_episode(self, values: Mapping[str, float]) -> None:
+        """Write ``values`` without disturbing the episode's state. The default keeps the
+        simulator's state around the write (MuJoCo's ``mj_setConst`` uses the data as scratch);
+        an env whose writes leave its state alone may write directly."""
+        state = self._get_sim_state()
+        self._write_factors(values)
+        if state is not None:
+            self._set_sim_state(state)
 
     def _reset_episode(self) -> tuple[Any, dict[str, Any]]:
         """Start a new episode once the factors are written; return its first observation and info.
@@ -266,6 +282,8 @@ class CausalFactorsMixin:
     def _set_in_force(self, values: dict[str, float]) -> None:
         self._write_factors(values)
         self._in_force = values
+        self._episode_factors = dict(values)
+        self._intervention = {}
 
     @property
     def causal_factors(self) -> dict[str, float]:
@@ -299,9 +317,50 @@ class CausalFactorsMixin:
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """The base env's step, after :func:`check_action`: a NaN or infinite action raises
-        ``ValueError`` and leaves the env as it was."""
+        ``ValueError`` and leaves the env as it was. ``info["intervention"]`` holds the factors
+        :meth:`intervene` changed, while any are in force."""
         check_action(action)
-        return super().step(action)  # type: ignore[misc]
+        obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
+        return obs, reward, terminated, truncated, self._report_intervention(info)
+
+    def _report_intervention(self, info: dict[str, Any]) -> dict[str, Any]:
+        if self._intervention:
+            info["intervention"] = dict(self._intervention)
+        return info
+
+    # -- mid-episode interventions --------------------------------------------------------------
+    def check_intervention(self, do: object) -> dict[str, float]:
+        """``do`` validated as :meth:`intervene` (and ``reset(options={"do": ...})``) validate it:
+        the values as floats, or the same ``ValueError``. Changes nothing."""
+        return self._check_options({"do": do})[1]
+
+    def intervene(self, do: Mapping[str, float] | None = None, *, undo: bool = False) -> dict[str, float]:
+        """Change causal factors now, in the middle of an episode; return the values in force.
+
+        The episode goes on from its current state under the new values: the next ``step`` is
+        the first to feel them. They stay in force until the next ``reset`` (which applies the
+        interventions of ``reset`` as always) or ``intervene(undo=True)``, which restores the
+        values the episode started with (before a ``do`` given in the same call). Every ``step``
+        reports them in ``info["intervention"]`` while any are in force.
+
+        Args:
+            do: factor name -> value, checked exactly as ``reset(options={"do": ...})`` checks it.
+            undo: first restore the values the episode started with.
+
+        Raises:
+            ValueError: ``do`` or ``undo`` is malformed, a value is out of bounds, or a factor is
+                randomized at every reset; nothing has changed then.
+        """
+        if not isinstance(undo, bool):
+            raise ValueError(f"'undo' must be True or False, got {undo!r}")
+        checked = self.check_intervention(do)  # raises before any change
+        intervention = {} if undo else dict(self._intervention)
+        intervention.update(checked)
+        values = {**self._episode_factors, **intervention}
+        self._write_factors_mid_episode(values)
+        self._in_force = values
+        self._intervention = intervention
+        return dict(values)
 
     def _intervene_at_reset(self, seed: int | None, options: object) -> None:
         """Validate ``options``, seed the generator, draw and write the factors of this episode."""
@@ -332,6 +391,8 @@ class CausalFactorsMixin:
             "in_force": dict(self._in_force),
             "rng": None if rng is None else rng.bit_generator.state,
             "sim": self._get_sim_state(),
+            "episode": dict(self._episode_factors),
+            "intervention": dict(self._intervention),
         }
         return state
 
@@ -340,6 +401,7 @@ class CausalFactorsMixin:
         gym.utils.EzPickle.__setstate__(self, state)  # type: ignore[arg-type]
         self._sticky = extra["sticky"]
         self._set_in_force(extra["in_force"])
+        self._episode_factors, self._intervention = extra["episode"], extra["intervention"]
         if extra["rng"] is not None:
             gym.Env.reset(self, seed=0)  # type: ignore[arg-type]  # creates the generator
             self.np_random.bit_generator.state = extra["rng"]  # type: ignore[attr-defined]

@@ -335,7 +335,12 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
             self._phase = max(0.0, self._phase - 1.0)
             self._held = self._measure()
         distance = self._goal_distance()
-        return self._held.copy(), -distance, False, False, {"distance": distance}
+        return self._held.copy(), -distance, False, False, self._report_intervention({"distance": distance})
+
+    def _write_factors_mid_episode(self, values: Mapping[str, float]) -> None:
+        # pybullet's dynamics writes leave the world's state alone (a resized cube keeps its pose
+        # and velocity): no snapshot of the world needed
+        self._write_factors(values)
 
     def render(self) -> np.ndarray | None:
         """An RGB image of the scene (true state, not the held observation) in ``rgb_array`` mode."""

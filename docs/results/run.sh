@@ -45,8 +45,11 @@ for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction \
   verdicts_quick "$pane"
 done
 for pane in hopper-gravity_x-mass hopper-gravity-mass hopper-mass-friction; do
-  galilai bench run "$pane" --out "$RUNS/verdicts/$pane" --detector galilai --seeds 1 --workers 2
+  galilai bench run "$pane" --out "$RUNS/verdicts/$pane" --detector galilai --detector galilai-paper --seeds 1 --workers 2
 done
 galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-3x3.toml" \
-  --out "$RUNS/verdicts/trifinger-perception_frequency-block_mass-3x3" --workers 1
+  --out "$RUNS/verdicts/trifinger-perception_frequency-block_mass-3x3" --workers 2
+for pane in trifinger-perception_frequency-block_mass trifinger-damping-block_mass trifinger-block_mass-block_size; do
+  verdicts_quick "$pane"
+done
 # collect with: python docs/results/collect.py RUNS --groups verdicts

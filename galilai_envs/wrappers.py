@@ -1,0 +1,80 @@
+"""Wrappers that act on an env's causal factors during an episode."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ScheduledIntervention"]
+
+
+def _check_step(at_step: object) -> tuple[int, int]:
+    """``at_step`` as an inclusive ``(low, high)`` range of steps."""
+    def is_step(v: object) -> bool:
+        return isinstance(v, numbers.Integral) and not isinstance(v, bool) and int(v) >= 0
+
+    if is_step(at_step):
+        return int(at_step), int(at_step)  # type: ignore[call-overload]
+    if (isinstance(at_step, (tuple, list)) and len(at_step) == 2 and all(is_step(v) for v in at_step)
+            and at_step[0] <= at_step[1]):
+        return int(at_step[0]), int(at_step[1])
+    raise ValueError(f"at_step must be a step number >= 0 or a (low, high) range of them, low <= high; got {at_step!r}")
+
+
+class ScheduledIntervention(gym.Wrapper):
+    """Intervene on causal factors at one step of every episode: a shift that starts mid-episode.
+
+    Before the action of step ``k`` (counted from 0 after each reset) the wrapper calls
+    ``env.unwrapped.intervene(do)``, so the observation that step returns is the first under the
+    new factors; they hold until the episode ends (the next reset restores the episode's own).
+    ``k`` is ``at_step``, or drawn uniformly from the inclusive range ``at_step = (low, high)`` at
+    every reset, from a generator of the wrapper's own (seeded by ``reset(seed=...)``), so the
+    env's own random stream, and with it its episodes, are those of the unwrapped env.
+
+    Every ``info`` (of ``reset`` and ``step``) carries ``"intervention_step"`` (``k``) and every
+    step's ``"shifted"``: whether the factors of that step's transition were the intervened ones
+    (the per-step label of a mid-episode protocol). An episode shorter than ``k`` steps has no
+    shift.
+
+    Args:
+        env: an env with causal factors (any GalilAI env).
+        do: factor name -> value, checked now as ``reset(options={"do": ...})`` checks it.
+        at_step: the step of the intervention, or a ``(low, high)`` range to draw it from.
+
+    Raises:
+        ValueError: ``do`` or ``at_step`` is malformed; no env is changed.
+    """
+
+    def __init__(self, env: gym.Env, do: Mapping[str, float], at_step: int | tuple[int, int]) -> None:
+        super().__init__(env)
+        check = getattr(env.unwrapped, "check_intervention", None)
+        if check is None:
+            raise ValueError(f"{type(env.unwrapped).__name__} has no causal factors to intervene on")
+        self.do = check(do)
+        self.at_step = _check_step(at_step)
+        self._rng = np.random.default_rng()
+        self._t = 0
+        self._k = self.at_step[0]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None:
+            self._rng = np.random.default_rng([seed, 0x5C4ED])  # apart from the env's stream
+        low, high = self.at_step
+        self._k = low if low == high else int(self._rng.integers(low, high + 1))
+        self._t = 0
+        info["intervention_step"] = self._k
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        if self._t == self._k:
+            self.env.unwrapped.intervene(self.do)  # type: ignore[attr-defined]
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["intervention_step"] = self._k
+        info["shifted"] = self._t >= self._k
+        self._t += 1
+        return obs, reward, terminated, truncated, info
