@@ -3,6 +3,11 @@
 Names: ``"galilai"``, ``"pnn"``, or ``"package.module:ClassName"`` for a user's own detector (any
 class with ``fit(train_envs, seed=None)`` and ``detect(test_env, seed=None) -> Detection``).
 
+Passive detectors (they score a policy's transitions, :mod:`galilai_detect.passive`) have a registry
+of their own, :data:`PASSIVE_DETECTORS` and :func:`make_passive_detector`: ``"pedm"``,
+``"gaussian"``, ``"knn"`` or ``"package.module:ClassName"`` (a class with ``fit(transitions)`` and
+``score(transitions)``).
+
 Execution settings are constructor arguments that change how a detector runs but not what it
 computes (``n_threads``, ``progress``): :func:`make_detector` passes those a constructor accepts
 and leaves the others out, so a caller such as the benchmark harness can ask every detector for
@@ -18,12 +23,20 @@ from typing import Any
 
 from galilai_detect.detection import Detector
 
-__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "accepted_settings", "detector_params"]
+__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "accepted_settings", "detector_params",
+           "PASSIVE_DETECTORS", "make_passive_detector", "resolve_passive_detector_class"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
 DETECTORS: dict[str, str] = {
     "galilai": "galilai_detect.galilai.detector:GalilAIDetector",
     "pnn": "galilai_detect.pnn.detector:PNNDetector",
+}
+
+#: Built-in passive detectors: name -> "module:Class" (``"pedm"`` needs torch, imported lazily).
+PASSIVE_DETECTORS: dict[str, str] = {
+    "pedm": "galilai_detect.passive.pedm:PEDMDetector",
+    "gaussian": "galilai_detect.passive.classical:GaussianDetector",
+    "knn": "galilai_detect.passive.classical:KNNDetector",
 }
 
 
@@ -113,3 +126,44 @@ def detector_params(detector: Any, fallback: Mapping[str, Any]) -> Any:
         except Exception:  # a broken get_params must not cost the row
             pass
     return dict(fallback)
+
+
+def resolve_passive_detector_class(name: str) -> type:
+    """The passive detector class called ``name``.
+
+    Args:
+        name: A built-in name (:data:`PASSIVE_DETECTORS`) or ``"package.module:ClassName"``.
+
+    Raises:
+        ValueError: The name is malformed or unknown, its module does not import, or the class
+            lacks ``fit`` or ``score``.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a passive detector name must be a non-empty string, got {name!r}")
+    target = PASSIVE_DETECTORS.get(name, name)
+    if ":" not in target:
+        raise ValueError(f"unknown passive detector {name!r}; use one of {sorted(PASSIVE_DETECTORS)} or "
+                         "'package.module:ClassName'")
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"cannot import module {module_name!r} of passive detector {name!r}: {e}") from e
+    cls = getattr(module, attr, None)
+    if cls is None:
+        raise ValueError(f"module {module_name!r} has no attribute {attr!r}")
+    if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "score", None))):
+        raise ValueError(f"{target} is not a passive detector: it needs fit(transitions) and score(transitions)")
+    return cls
+
+
+def make_passive_detector(name: str | type, params: Mapping[str, Any] | None = None, /, **kwargs: Any) -> Any:
+    """Instantiate a passive detector by name (:func:`resolve_passive_detector_class`) or class.
+
+    Example::
+
+        make_passive_detector("knn", k=10)
+        make_passive_detector("pedm", {"epochs": 20, "seed": 1})
+    """
+    cls = resolve_passive_detector_class(name) if isinstance(name, str) else name
+    return cls(**{**(params or {}), **kwargs})

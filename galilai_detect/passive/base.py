@@ -1,0 +1,81 @@
+"""The protocol every passive detector follows, and the checks they share."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from galilai_detect.passive.transitions import Transitions
+
+__all__ = ["PassiveDetector", "standardiser"]
+
+
+class PassiveDetector(ABC):
+    """A detector that watches a policy's own transitions: one score per transition.
+
+    ``fit(transitions)`` learns the training distribution's transitions and returns the detector;
+    ``score(transitions)`` gives a float64 array of one score per row, higher = more anomalous,
+    computed for all rows at once (a row's score never depends on the other rows). Subclasses
+    implement :meth:`_fit` and :meth:`_score`; the shared checks live here, so bad input raises a
+    ``ValueError`` before anything changes.
+
+    Args:
+        seed: Seed of every random choice the detector makes in ``fit`` (same seed, same scores).
+    """
+
+    #: Fewest training rows ``fit`` accepts.
+    min_transitions: int = 2
+
+    def __init__(self, *, seed: int | None = 0) -> None:
+        if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0):
+            raise ValueError(f"seed must be None or a non-negative int, got {seed!r}")
+        self.seed = seed
+        self.obs_dim: int | None = None
+        self.action_dim: int | None = None
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.obs_dim is not None
+
+    def fit(self, transitions: Transitions) -> PassiveDetector:
+        """Learn in-distribution transitions (refitting starts over); returns ``self``."""
+        if not isinstance(transitions, Transitions):
+            raise ValueError(f"fit needs Transitions, got {type(transitions).__name__}")
+        if len(transitions) < self.min_transitions:
+            raise ValueError(f"{type(self).__name__} needs at least {self.min_transitions} transitions "
+                             f"to fit, got {len(transitions)}")
+        self._fit(transitions)  # subclasses assign their fitted state only once it is all computed
+        self.obs_dim, self.action_dim = transitions.obs_dim, transitions.action_dim
+        return self
+
+    def score(self, transitions: Transitions) -> np.ndarray:
+        """Per-row anomaly scores, shape (N,), float64; higher = more anomalous."""
+        if not self.is_fitted:
+            raise ValueError(f"this {type(self).__name__} is not fitted yet: call fit(transitions) first")
+        if not isinstance(transitions, Transitions):
+            raise ValueError(f"score needs Transitions, got {type(transitions).__name__}")
+        if (transitions.obs_dim, transitions.action_dim) != (self.obs_dim, self.action_dim):
+            raise ValueError(f"transitions have obs/action widths ({transitions.obs_dim}, "
+                             f"{transitions.action_dim}); this detector was fitted on "
+                             f"({self.obs_dim}, {self.action_dim})")
+        if len(transitions) == 0:
+            return np.zeros(0)
+        return np.asarray(self._score(transitions), dtype=np.float64).reshape(len(transitions))
+
+    @abstractmethod
+    def _fit(self, transitions: Transitions) -> None: ...
+
+    @abstractmethod
+    def _score(self, transitions: Transitions) -> np.ndarray: ...
+
+    def get_params(self) -> dict[str, Any]:
+        """The constructor arguments (what a results row records)."""
+        return {"seed": self.seed}
+
+
+def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column means and standard deviations of ``x``; constant columns get std 1 (no division by 0)."""
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    return mean, np.where(std < 1e-8, 1.0, std)

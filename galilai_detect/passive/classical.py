@@ -1,0 +1,132 @@
+"""Two classical baselines on transition features ``[obs, action, next_obs - obs]``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from galilai_detect.passive.base import PassiveDetector, standardiser
+from galilai_detect.passive.transitions import Transitions
+
+__all__ = ["GaussianDetector", "KNNDetector", "ledoit_wolf"]
+
+
+def ledoit_wolf(x: np.ndarray) -> tuple[np.ndarray, float]:
+    """The Ledoit-Wolf shrinkage covariance of centred rows ``x`` (N, p), and its shrinkage.
+
+    ``(1 - s) S + s mu I`` with ``S`` the sample covariance, ``mu = trace(S) / p`` and ``s`` the
+    closed-form estimate of the shrinkage that minimises the expected Frobenius error (Ledoit and
+    Wolf 2004). It stays well conditioned where ``S`` is singular (fewer rows than features, or a
+    feature that is a function of others).
+    """
+    n, p = x.shape
+    s = x.T @ x / n
+    mu = np.trace(s) / p
+    delta = np.sum((s - mu * np.eye(p)) ** 2) / p
+    # sum_k ||x_k x_k^T - S||_F^2 = sum_k ||x_k||^4 - n ||S||_F^2: no (N, p, p) array needed
+    beta = max((np.sum(np.sum(x ** 2, axis=1) ** 2) / n - np.sum(s ** 2)) / (n * p), 0.0)
+    shrinkage = 1.0 if delta == 0 else min(beta, delta) / delta
+    return (1 - shrinkage) * s + shrinkage * mu * np.eye(p), float(shrinkage)
+
+
+class GaussianDetector(PassiveDetector):
+    """Mahalanobis distance of a transition's standardised features to the training Gaussian.
+
+    One Gaussian over ``[obs, action, next_obs - obs]`` (each column standardised with the training
+    statistics). Its covariance couples the change of state with the state and action, so the
+    distance also measures how far the change is from a linear model's prediction of it. The
+    covariance is shrunk towards a multiple of the identity (``shrinkage="ledoit-wolf"``, the
+    default, or a fixed number in [0, 1]) so that it can be inverted however collinear the
+    features are. Deterministic: ``seed`` is accepted for the shared protocol and unused.
+
+    Args:
+        shrinkage: ``"ledoit-wolf"`` or a number in [0, 1].
+        seed: Unused (the fit has no randomness).
+    """
+
+    def __init__(self, *, shrinkage: float | str = "ledoit-wolf", seed: int | None = 0) -> None:
+        super().__init__(seed=seed)
+        if shrinkage != "ledoit-wolf" and not (isinstance(shrinkage, (int, float)) and not isinstance(shrinkage, bool)
+                                               and 0.0 <= shrinkage <= 1.0):
+            raise ValueError(f"shrinkage must be 'ledoit-wolf' or a number in [0, 1], got {shrinkage!r}")
+        self.shrinkage = shrinkage
+        self.shrinkage_: float | None = None
+
+    def _fit(self, transitions: Transitions) -> None:
+        f = transitions.features()
+        mean, std = standardiser(f)
+        z = (f - mean) / std
+        z = z - z.mean(axis=0)
+        if self.shrinkage == "ledoit-wolf":
+            cov, s = ledoit_wolf(z)
+        else:
+            p = z.shape[1]
+            s = float(self.shrinkage)
+            sample = z.T @ z / len(z)
+            cov = (1 - s) * sample + s * np.trace(sample) / p * np.eye(p)
+        # A fully degenerate case (every row equal) has a zero covariance: fall back to identity.
+        chol = np.linalg.cholesky(cov + 1e-9 * np.eye(len(cov)))
+        self.mean_, self.std_, self.cholesky_, self.shrinkage_ = mean, std, chol, s
+
+    def _score(self, transitions: Transitions) -> np.ndarray:
+        z = (transitions.features() - self.mean_) / self.std_
+        # ||L^-1 z||: the Mahalanobis distance without forming the inverse
+        w = np.linalg.solve(self.cholesky_, z.T)
+        return np.sqrt(np.sum(w ** 2, axis=0))
+
+    def get_params(self) -> dict[str, Any]:
+        return {**super().get_params(), "shrinkage": self.shrinkage}
+
+
+class KNNDetector(PassiveDetector):
+    """Mean Euclidean distance to the ``k`` nearest training transitions, in standardised features.
+
+    Features are ``[obs, action, next_obs - obs]`` with each column standardised by the training
+    statistics. Scoring is batched: squared distances of a chunk of query rows to every stored row
+    in one matrix product (``|q|^2 + |x|^2 - 2 q.x``), then a partial sort, so memory stays at
+    ``chunk_size x n_stored``. At most ``max_train`` training rows are stored, a seeded random
+    subset of larger training sets (the cost of a score is proportional to that number).
+
+    Args:
+        k: Neighbours averaged (>= 1).
+        max_train: Most training rows kept (>= k).
+        chunk_size: Query rows per distance matrix.
+        seed: Seed of the subset drawn when there are more than ``max_train`` rows.
+    """
+
+    def __init__(self, *, k: int = 5, max_train: int = 20_000, chunk_size: int = 1024,
+                 seed: int | None = 0) -> None:
+        super().__init__(seed=seed)
+        for name, value in (("k", k), ("max_train", max_train), ("chunk_size", chunk_size)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if max_train < k:
+            raise ValueError(f"max_train ({max_train}) must be at least k ({k})")
+        self.k, self.max_train, self.chunk_size = int(k), int(max_train), int(chunk_size)
+
+    @property
+    def min_transitions(self) -> int:  # type: ignore[override]
+        return max(self.k, 2)
+
+    def _fit(self, transitions: Transitions) -> None:
+        f = transitions.features()
+        if len(f) > self.max_train:
+            rows = np.random.default_rng(self.seed).choice(len(f), self.max_train, replace=False)
+            f = f[np.sort(rows)]
+        mean, std = standardiser(f)
+        x = ((f - mean) / std).astype(np.float32)  # float32: twice the matrix-product speed
+        self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, np.sum(x.astype(np.float64) ** 2, axis=1)
+
+    def _score(self, transitions: Transitions) -> np.ndarray:
+        q = ((transitions.features() - self.mean_) / self.std_).astype(np.float32)
+        out = np.empty(len(q))
+        for start in range(0, len(q), self.chunk_size):
+            c = q[start:start + self.chunk_size]
+            d2 = np.sum(c.astype(np.float64) ** 2, axis=1)[:, None] + self.train_sq_[None, :] - 2.0 * (c @ self.train_.T)
+            near = np.partition(d2, self.k - 1, axis=1)[:, :self.k]
+            out[start:start + len(c)] = np.sqrt(np.maximum(near, 0.0)).mean(axis=1)
+        return out
+
+    def get_params(self) -> dict[str, Any]:
+        return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size}

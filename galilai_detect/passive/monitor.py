@@ -1,0 +1,99 @@
+"""``OODMonitorWrapper``: score every transition while the policy acts, alarm through a threshold."""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from galilai_detect.passive.aggregates import Aggregate, Raw
+from galilai_detect.passive.base import PassiveDetector
+from galilai_detect.passive.calibration import Calibration
+from galilai_detect.passive.transitions import Transitions
+
+__all__ = ["OODMonitorWrapper"]
+
+
+class OODMonitorWrapper(gym.Wrapper):
+    """Watch an env's transitions with a fitted passive detector; raise a sticky alarm.
+
+    Every ``step`` scores the transition it just made, ``(previous obs, action, new obs)``, feeds the
+    score to the aggregate's running state and compares the statistic with the threshold. The
+    step's ``info`` gets:
+
+    * ``"ood_score"``: the detector's score of this transition;
+    * ``"ood_statistic"``: the aggregate's value after it;
+    * ``"ood_alarm"``: True from the first step whose statistic exceeded the threshold to the end
+      of the episode (sticky);
+    * ``"ood_alarm_step"``: that step's index in the episode (from 0, as
+      :class:`galilai_envs.ScheduledIntervention` counts), or None before any alarm.
+
+    ``reset`` clears the aggregate, the alarm and the step count. The wrapper only observes: the
+    env's observations, rewards and episodes are unchanged. Scoring one row costs one small batch
+    through the detector (no model is rebuilt).
+
+    Args:
+        env: An env with flat vector observations and actions of the shapes the detector was fitted on.
+        detector: A fitted :class:`~galilai_detect.passive.PassiveDetector`.
+        calibration: A :class:`~galilai_detect.passive.Calibration` (its threshold and aggregate are
+            used) or a threshold as a number.
+        aggregate: The aggregate for a numeric threshold (default :class:`Raw`); with a
+            calibration it must be None or the calibration's own.
+
+    Raises:
+        ValueError: The detector is not fitted, the threshold is not a finite number, or the
+            aggregate disagrees with the calibration's.
+    """
+
+    def __init__(self, env: gym.Env, detector: PassiveDetector, calibration: Calibration | float,
+                 aggregate: Aggregate | None = None) -> None:
+        if not getattr(detector, "is_fitted", False):
+            raise ValueError("the detector must be fitted before it monitors an env")
+        if isinstance(calibration, Calibration):
+            if aggregate is not None and aggregate != calibration.aggregate:
+                raise ValueError(f"aggregate {aggregate!r} differs from the calibration's "
+                                 f"{calibration.aggregate!r}: the threshold holds only for the latter")
+            threshold, aggregate = calibration.threshold, calibration.aggregate
+        elif isinstance(calibration, numbers.Real) and not isinstance(calibration, bool) and np.isfinite(calibration):
+            threshold, aggregate = float(calibration), Raw() if aggregate is None else aggregate
+        else:
+            raise ValueError(f"calibration must be a Calibration or a finite threshold, got {calibration!r}")
+        if not callable(getattr(aggregate, "online", None)):
+            raise ValueError(f"aggregate must have online(), got {aggregate!r}")
+        super().__init__(env)
+        self.detector, self.threshold, self.aggregate = detector, threshold, aggregate
+        self._state = aggregate.online()
+        self._obs: np.ndarray | None = None
+        self._t = 0
+        self._alarm_step: int | None = None
+
+    @property
+    def alarm_step(self) -> int | None:
+        """The step of this episode's alarm, or None."""
+        return self._alarm_step
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._state.reset()
+        self._obs = np.asarray(obs, dtype=np.float64).reshape(1, -1)
+        self._t, self._alarm_step = 0, None
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        next_obs = np.asarray(obs, dtype=np.float64).reshape(1, -1)
+        row = Transitions(self._obs, np.asarray(action, dtype=np.float64).reshape(1, -1), next_obs)
+        score = float(self.detector.score(row)[0])
+        statistic = self._state.update(score)
+        if self._alarm_step is None and statistic > self.threshold:
+            self._alarm_step = self._t
+        info["ood_score"] = score
+        info["ood_statistic"] = statistic
+        info["ood_alarm"] = self._alarm_step is not None
+        info["ood_alarm_step"] = self._alarm_step
+        self._obs, self._t = next_obs, self._t + 1
+        return obs, reward, terminated, truncated, info
