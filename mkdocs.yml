@@ -72,6 +72,7 @@ nav:
   - Detectors:
       - GalilAI: detectors/galilai.md
       - PNN baseline: detectors/pnn.md
+      - Passive detectors: detectors/passive.md
       - Your own detector: detectors/custom.md
   - Deployment with SB3: deployment.md
   - Benchmarking: benchmarking.md
@@ -83,6 +84,7 @@ nav:
       - galilai_detect: api/detect.md
       - Backends: api/backends.md
       - PNN: api/pnn.md
+      - Passive detectors: api/passive.md
       - Benchmark harness: api/bench.md
       - SB3 integration: api/sb3.md
   - Changelog: changelog.md
