@@ -84,7 +84,7 @@ class KNNDetector(PassiveDetector):
 
     Features are ``[obs, action, next_obs - obs]`` with each column standardised by the training
     statistics. Scoring is batched: squared distances of a chunk of query rows to every stored row
-    in one matrix product (``|q|^2 + |x|^2 - 2 q.x``), then a partial sort, so memory stays at
+    in one matrix product (``|q|^2 + |x|^2 - 2 q.x``, in torch), then a top-k, so memory stays at
     ``chunk_size x n_stored``. At most ``max_train`` training rows are stored, a seeded random
     subset of larger training sets (the cost of a score is proportional to that number).
 
@@ -114,18 +114,25 @@ class KNNDetector(PassiveDetector):
         if len(f) > self.max_train:
             rows = np.random.default_rng(self.seed).choice(len(f), self.max_train, replace=False)
             f = f[np.sort(rows)]
+        import torch  # here, not at the top: the Gaussian detector alone needs no torch
+
         mean, std = standardiser(f)
-        x = ((f - mean) / std).astype(np.float32)  # float32: twice the matrix-product speed
-        self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, np.sum(x.astype(np.float64) ** 2, axis=1)
+        x = torch.from_numpy((f - mean) / std)
+        self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, x.square().sum(dim=1)
 
     def _score(self, transitions: Transitions) -> np.ndarray:
-        q = ((transitions.features() - self.mean_) / self.std_).astype(np.float32)
+        # torch rather than numpy: one matrix product and a top-k per chunk, on torch's own threads
+        # (float64, so that the |q|^2 + |x|^2 - 2 q.x form keeps small distances exact enough)
+        import torch
+
+        q = torch.from_numpy((transitions.features() - self.mean_) / self.std_)
         out = np.empty(len(q))
-        for start in range(0, len(q), self.chunk_size):
-            c = q[start:start + self.chunk_size]
-            d2 = np.sum(c.astype(np.float64) ** 2, axis=1)[:, None] + self.train_sq_[None, :] - 2.0 * (c @ self.train_.T)
-            near = np.partition(d2, self.k - 1, axis=1)[:, :self.k]
-            out[start:start + len(c)] = np.sqrt(np.maximum(near, 0.0)).mean(axis=1)
+        with torch.inference_mode():
+            for start in range(0, len(q), self.chunk_size):
+                c = q[start:start + self.chunk_size]
+                d2 = torch.addmm(c.square().sum(dim=1, keepdim=True) + self.train_sq_, c, self.train_.T, alpha=-2.0)
+                near = torch.topk(d2, self.k, dim=1, largest=False).values
+                out[start:start + len(c)] = near.clamp_min(0.0).sqrt().mean(dim=1).numpy()
         return out
 
     def get_params(self) -> dict[str, Any]:
