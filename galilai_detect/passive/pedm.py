@@ -43,7 +43,9 @@ class PEDMDetector(PassiveDetector):
     Args:
         ensemble_size: Members M.
         hidden_sizes: Hidden widths of every member.
-        epochs, batch_size, lr: Training of the ensemble (:meth:`ProbabilisticEnsemble.fit`).
+        epochs: Training passes over the data (:meth:`ProbabilisticEnsemble.fit`).
+        batch_size: Minibatch size of the training.
+        lr: Adam's learning rate of the training.
         chunk_size: Rows per forward when scoring.
         seed: Seed of the ensemble's weights, bootstrap resamples and minibatch orders.
     """
