@@ -2,7 +2,8 @@
 
 Every executor has the same small interface (:class:`Executor`): ``submit`` a unit, ``poll`` for
 events (:class:`CellResult` per finished cell, then :class:`UnitDone`; :class:`UnitFailed` when
-the process running a unit dies or the unit fails outside a cell). Results stream back one cell
+the process running a unit dies or the unit fails outside a cell; :class:`UnitLost` when the
+machine running it is lost, which is no cell's fault). Results stream back one cell
 at a time, so the driver commits each row as soon as it exists. Executors never write to the
 store: the driver does.
 
@@ -16,7 +17,10 @@ store: the driver does.
   death, even in the middle of a cell (:func:`watch_driver`).
 * ``ray``: a streaming generator task per unit (``num_cpus=1``) on an existing cluster
   (``address``) or a local one started for the run. Needs the ``ray`` extra, and the package
-  installed wherever the tasks run.
+  installed wherever the tasks run. A task lost with its node (the node died, or a row still in
+  its object store went with it) is a :class:`UnitLost`: the driver runs its remaining cells
+  again elsewhere. Ray's own task retries stay off: a retried generator would start the unit
+  from its first cell, computing again the cells whose rows are already stored.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from galilai_detect.bench.row import ResultRow
 from galilai_detect.bench.work import WorkUnit, run_unit
 
 __all__ = ["Executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor",
-           "CellResult", "UnitDone", "UnitFailed", "EXECUTORS", "watch_driver", "ORPHAN_CHECK_SECONDS"]
+           "CellResult", "UnitDone", "UnitFailed", "UnitLost", "EXECUTORS", "watch_driver", "ORPHAN_CHECK_SECONDS"]
 
 EXECUTORS = ("local", "ray", "inline")
 
@@ -70,7 +74,16 @@ class UnitFailed:
     reason: str
 
 
-Event = CellResult | UnitDone | UnitFailed
+@dataclass(frozen=True)
+class UnitLost:
+    """Unit ``unit_id`` was lost with the machine running it (a Ray node that died), which is no
+    cell's fault: its remaining cells, the one in flight included, may run again elsewhere."""
+
+    unit_id: int
+    reason: str
+
+
+Event = CellResult | UnitDone | UnitFailed | UnitLost
 
 
 class Executor(ABC):
@@ -416,7 +429,11 @@ class RayExecutor(Executor):
             self._owns = True
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = max(1, int(workers or cpus))
+        # no retries by Ray: see the module docstring (a lost task is resubmitted by the driver)
         self._task = ray.remote(num_cpus=1, max_retries=0)(_ray_unit)
+        # a task failed because of its node, not its cell (small rows travel inside Ray's replies,
+        # so a dead node loses only the rows it had not yet sent, and the cell in flight)
+        self._lost = (ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError)
         self._backlog: collections.deque[WorkUnit] = collections.deque()
         self._running: dict[Any, int] = {}
 
@@ -442,6 +459,11 @@ class RayExecutor(Executor):
                 except StopIteration:
                     events.append(UnitDone(unit_id))
                     del self._running[gen]
+                except self._lost as e:
+                    events.append(UnitLost(unit_id, f"the Ray node running it was lost: {type(e).__name__}: {e}"))
+                    del self._running[gen]
+                    with contextlib.suppress(Exception):  # a lost row on a live node: stop the task
+                        self._ray.cancel(gen, force=True)
                 except Exception as e:
                     events.append(UnitFailed(unit_id, f"the Ray task failed: {type(e).__name__}: {e}"))
                     del self._running[gen]

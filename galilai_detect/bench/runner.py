@@ -12,7 +12,10 @@ has finished are run, so several drivers on one store split the work. Each cell'
 committed as soon as it arrives, releasing its claim. A cell that raises is an ``error`` row
 with its traceback. When the process running a unit dies (or the unit fails outside any cell),
 the cell it was computing becomes an ``error`` row saying so, and the unit's remaining cells are
-resubmitted as a new unit. When nothing is left to claim but other drivers still hold cells, the
+resubmitted as a new unit. When a unit is lost with the machine running it (a Ray node that
+died), no cell is at fault: all its remaining cells, the one in flight included, are resubmitted,
+up to :data:`LOST_RETRIES` times per cell (a cell lost more often may be what kills its nodes,
+and becomes an ``error`` row). When nothing is left to claim but other drivers still hold cells, the
 driver waits for them (taking over the cells whose lease expires) unless told not to.
 """
 
@@ -31,7 +34,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, make_executor
+from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, UnitLost, make_executor
 from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
 from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
@@ -39,10 +42,14 @@ from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
 from galilai_detect.registry import resolve_detector_class
 
-__all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME"]
+__all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES"]
 
 #: The database file inside a run's output directory.
 DB_NAME = "results.db"
+
+#: How many times a cell lost with the machine running it is run again; lost once more, it is
+#: recorded as an ``error`` row.
+LOST_RETRIES = 2
 
 
 @dataclass
@@ -69,11 +76,15 @@ class RunSummary:
     discarded: int = 0
     """Cells computed here whose row another driver had stored first (after a lease this driver
     failed to renew in time was taken over); counted in none of the above."""
+    units_lost: int = 0
+    """Work units lost with the machine running them (a Ray node that died): their remaining
+    cells ran again elsewhere."""
 
     def __str__(self) -> str:
         shared = "".join(f"; {n} {what}" for n, what in (
             (self.by_others, "left to other drivers"), (self.in_progress_elsewhere, "still running in other drivers"),
-            (self.discarded, "computed here but stored first by another driver")) if n)
+            (self.discarded, "computed here but stored first by another driver"),
+            (self.units_lost, "units lost with their node and run again")) if n)
         text = (f"{self.sweep.name}: {self.ok} ok, {self.errors} errors of {self.planned} rows to compute "
                 f"({self.already_done} already in {self.database}{shared}), {self.units} work units, "
                 f"{self.seconds:.1f} s")
@@ -244,6 +255,7 @@ class _Driver:
         self.remaining: dict[int, list[Cell]] = {}  # in flight here: cells still to come
         self.by_id: dict[int, WorkUnit] = {}
         self.last: dict[int, tuple[float, str]] = {}
+        self.losses: collections.Counter[RowKey] = collections.Counter()  # cell -> times lost with a node
         self.next_id = 0
         self.bar: Any = None
 
@@ -314,11 +326,23 @@ class _Driver:
         cells = self.remaining.pop(uid, [])
         if not cells:
             return
+        unit = self.by_id[uid]
+        if isinstance(event, UnitLost):
+            # the machine went, not the cell: run them all again (still claimed by this driver)
+            self.summary.units_lost += 1
+            key = _keys(unit, cells[:1])[0]
+            self.losses[key] += 1
+            if self.losses[key] <= LOST_RETRIES:
+                self._submit(unit.with_cells(tuple(cells), self.next_id))
+                return
         # the unit ended without its remaining cells: the first was in flight when its process
         # died (or the unit failed outside a cell); the others (still claimed) go to a new unit
-        reason = (event.reason if isinstance(event, UnitFailed)
-                  else "the worker ended the unit before computing this cell")
-        unit = self.by_id[uid]
+        if isinstance(event, UnitLost):
+            reason = f"{event.reason}\n(lost with its node {LOST_RETRIES + 1} times: it may be what kills them)"
+        elif isinstance(event, UnitFailed):
+            reason = event.reason
+        else:
+            reason = "the worker ended the unit before computing this cell"
         since, started = self.last[uid]
         self._write(_lost_cell_row(unit, cells[0], reason, time.perf_counter() - since, started))
         if len(cells) > 1:
