@@ -12,8 +12,10 @@ directory, on 127.0.0.1), driven by ``galilai bench run --executor ray --address
    kill lost or changed, the cell in flight on the dead node computed again on the other node,
    and no other cell computed twice (every detection appends a line to a log).
 
-The cluster's processes are stopped by their session ids (never ``ray stop``, which would stop
-every Ray on the machine), and its temp directory removed, however the script ends. Linux only.
+The cluster's processes are stopped by their process group ids (never ``ray stop``, which would
+stop every Ray on the machine), and its temp directories removed, however the script ends. The
+nodes and the drivers all run in this script's session, so that they share the CPUs alike where
+the kernel schedules sessions as groups (autogroup). Linux only.
 
     python benchmarks/bench_ray_cluster.py [--kills 2] [--repeats 1] [--cell-seconds 1.0] [--skip-overhead]
 """
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -192,6 +195,13 @@ def main() -> int:
     print(f"Ray {ray.__version__}, {os.cpu_count()} CPUs, load average {load()} at the start")
     work = Path(tempfile.mkdtemp(prefix="galilai-ray-bench-"))
     t0 = time.perf_counter()
+    try:
+        return run(args, work, t0)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def run(args: argparse.Namespace, work: Path, t0: float) -> int:
     with LocalRayCluster(head_cpus=0, env={"PYTHONPATH": PYTHONPATH}) as cluster:
         try:
             cluster.start_head()
@@ -207,16 +217,11 @@ def main() -> int:
                 for attempt in range(args.kills):
                     kill_a_node(cluster, work, args.cell_seconds, attempt)
         finally:
-            sessions = [node.sid for node in cluster.nodes]
-    deadline = time.monotonic() + 5  # killed processes may take a moment to go
-    while any(map(LocalRayCluster.session_alive, sessions)) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    left = [sid for sid in sessions if LocalRayCluster.session_alive(sid)]
-    print(f"\ncluster stopped: {len(sessions)} nodes started, processes left: {len(left)}; "
+            for node in cluster.nodes:
+                node.processes()  # note every process, to check below that none is left
+    left = cluster.leftovers()
+    print(f"\ncluster stopped: {len(cluster.nodes)} nodes started, processes left: {len(left)}; "
           f"temp directory removed: {not cluster.root.exists()}; total {time.perf_counter() - t0:.0f} s")
-    import shutil
-
-    shutil.rmtree(work, ignore_errors=True)
     return 0 if not left else 1
 
 

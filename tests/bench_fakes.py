@@ -58,6 +58,17 @@ class FakeDetector:
         return {"flag_factor": self.flag_factor, "nominal": self.nominal, "sleep": self.sleep}
 
 
+class ThreadsFakeDetector(FakeDetector):
+    """A FakeDetector whose ``info["threads"]`` holds the thread-count variables of the process
+    that ran the cell."""
+
+    VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+    def detect(self, test_env, seed=None):
+        d = super().detect(test_env, seed)
+        return Detection(d.is_ootd, d.score, {**d.info, "threads": {k: os.environ.get(k) for k in self.VARIABLES}})
+
+
 class GlobalRNGDetector(FakeDetector):
     """Ignores ``detect``'s seed and draws from the global numpy generator the harness seeds."""
 
@@ -122,6 +133,7 @@ class BudgetFakeDetector(FakeDetector):
 
 # -- tiny sweeps -----------------------------------------------------------------------------------
 FAKE = "bench_fakes:FakeDetector"
+THREADS = "bench_fakes:ThreadsFakeDetector"
 CALIBRATED = "bench_fakes:CalibratedFakeDetector"
 BUDGET = "bench_fakes:BudgetFakeDetector"
 

@@ -2,14 +2,18 @@
 each a separate ``ray start --block`` process with its own CPUs, object store, ports and temp
 directory, on the loopback address.
 
-Each node runs in a session of its own, so everything it starts (GCS, raylet, agents, worker
-processes) can be found, and stopped, by that session id alone: :meth:`LocalRayCluster.close`
+Each node runs in a process group of its own, so everything it starts (GCS, raylet, agents,
+worker processes) can be found, and stopped, by that group id alone: :meth:`LocalRayCluster.close`
 kills exactly the processes of the nodes it started, never another Ray on the machine (which
-``ray stop`` would). Linux only (``/proc``).
+``ray stop`` would). The nodes stay in the caller's session: where the kernel groups the
+processes of each session for CPU scheduling (autogroup), nodes in sessions of their own would
+each get a share of the CPUs as large as the caller's, and beat a local pool on a busy machine.
+Linux only (``/proc``).
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import shutil
@@ -46,9 +50,9 @@ def ray_executable() -> str:
     return str(path) if path.exists() else "ray"
 
 
-def session_processes(sid: int) -> dict[int, str]:
-    """{pid: command name} of the live processes of session ``sid``."""
-    found = {}
+def process_table() -> dict[int, tuple[int, int, int, str]]:
+    """{pid: (parent pid, process group, start time, command name)} of the live processes."""
+    table = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -56,11 +60,27 @@ def session_processes(sid: int) -> dict[int, str]:
             head, rest = (entry / "stat").read_text().rsplit(")", 1)
         except OSError:
             continue
-        fields = rest.split()
-        # fields after the name: state ppid pgrp session ...
-        if int(fields[3]) == sid and fields[0] not in ("Z", "X"):
-            found[int(entry.name)] = head.split("(", 1)[1]
-    return found
+        fields = rest.split()  # after the name: state ppid pgrp session ... (starttime is the 20th)
+        if fields[0] not in ("Z", "X"):
+            table[int(entry.name)] = (int(fields[1]), int(fields[2]), int(fields[19]), head.split("(", 1)[1])
+    return table
+
+
+def group_processes(pgid: int, table: dict[int, tuple[int, int, int, str]] | None = None) -> dict[int, tuple[int, str]]:
+    """{pid: (start time, command name)} of the live processes of process group ``pgid`` and of
+    their descendants (Ray's worker processes lead process groups of their own)."""
+    table = process_table() if table is None else table
+    found = {pid for pid, (_, group, _, _) in table.items() if group == pgid}
+    children = collections.defaultdict(list)
+    for pid, (parent, *_) in table.items():
+        children[parent].append(pid)
+    todo = list(found)
+    while todo:
+        for child in children[todo.pop()]:
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return {pid: (table[pid][2], table[pid][3]) for pid in found}
 
 
 #: The cluster monitor: a driver that reads "PORT,PORT,... TIMEOUT" lines and answers
@@ -80,7 +100,7 @@ for line in sys.stdin:
 
 @dataclass
 class RayNode:
-    """One ``ray start --block`` process and the session it leads."""
+    """One ``ray start --block`` process and the process group it leads."""
 
     name: str
     process: subprocess.Popen
@@ -89,13 +109,19 @@ class RayNode:
     manager_port: int
     """The raylet's port: the node's identity in ``ray.nodes()``."""
     killed: bool = False
+    seen: dict[int, int] = field(default_factory=dict)
+    """{pid: start time} of every process of the node seen so far: a worker orphaned by its
+    raylet's death is no longer a descendant of the node, but is still stopped."""
 
     @property
-    def sid(self) -> int:
+    def pgid(self) -> int:
         return self.process.pid
 
     def processes(self) -> dict[int, str]:
-        return session_processes(self.sid)
+        """{pid: command name} of the node's live processes."""
+        found = group_processes(self.pgid)
+        self.seen.update({pid: start for pid, (start, _) in found.items()})
+        return {pid: name for pid, (_, name) in found.items()}
 
     def raylet_pid(self) -> int | None:
         return next((pid for pid, name in self.processes().items() if name == "raylet"), None)
@@ -114,10 +140,11 @@ class RayNode:
         return pid
 
     def stop(self) -> None:
-        """SIGKILL every process of the node's session, until none is left (at most ~10 s)."""
+        """SIGKILL every process of the node's group, until none is left (at most ~10 s)."""
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
-            alive = self.processes()
+            table = process_table()
+            alive = set(self.processes()) | {pid for pid, start in self.seen.items() if table.get(pid, (0, 0, -1))[2] == start}
             if not alive:
                 break
             for pid in alive:
@@ -165,7 +192,7 @@ class LocalRayCluster:
         log = self.root / f"{name}.log"
         with open(log, "wb") as out:
             process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       start_new_session=True, env={**os.environ, **self.env})
+                                       preexec_fn=os.setpgrp, env={**os.environ, **self.env})
         node = RayNode(name, process, temp, log, ports[0])
         self.nodes.append(node)
         return node
@@ -220,10 +247,10 @@ class LocalRayCluster:
                 return
         raise RuntimeError("the cluster monitor exited")
 
-    @staticmethod
-    def session_alive(sid: int) -> bool:
-        """Whether a process of session ``sid`` (a node's) is still running."""
-        return bool(session_processes(sid))
+    def leftovers(self) -> list[int]:
+        """The processes of the nodes started here that are still running (none after :meth:`close`)."""
+        table = process_table()
+        return [pid for node in self.nodes for pid, start in node.seen.items() if table.get(pid, (0, 0, -1))[2] == start]
 
     def close(self) -> None:
         if self._monitor is not None:

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from bench_fakes import FAKE, ok_rows, tiny_sweep
+from bench_fakes import FAKE, THREADS, ok_rows, tiny_sweep
 
 from galilai_detect.bench import DetectorSpec, run_sweep
 from galilai_detect.bench.executors import CellResult, Executor, UnitDone, UnitLost
@@ -55,8 +55,8 @@ class LosingExecutor(Executor):
         return [*events, UnitDone(unit.unit_id)]
 
 
-def _sweep(log: Path, sleep: float = 0.0, seeds: int = 1):
-    return tiny_sweep(name="lost", detectors=[DetectorSpec(FAKE, {"log": str(log), "sleep": sleep})], seeds=seeds,
+def _sweep(log: Path, sleep: float = 0.0, seeds: int = 1, detector: str = FAKE):
+    return tiny_sweep(name="lost", detectors=[DetectorSpec(detector, {"log": str(log), "sleep": sleep})], seeds=seeds,
                       unseen=(0.0, 5.0), seen=(0.4, 0.8, 1.2))
 
 
@@ -109,12 +109,13 @@ def _query(db: Path, sql: str) -> list[tuple]:
 def test_a_worker_node_killed_mid_sweep(tmp_path):
     """Head (no CPUs) and two worker nodes of one CPU; ``kill -9`` of one worker node's raylet
     while both run a unit: the sweep finishes with every row ok, the rows stored before the
-    kill untouched, the cell in flight on the dead node computed again on the other."""
+    kill untouched, the cell in flight on the dead node computed again on the other. Each task
+    runs with one BLAS/OpenMP thread, as local workers do."""
     pytest.importorskip("ray")
     from ray_cluster import LocalRayCluster
 
     log = tmp_path / "detections.log"
-    sweep = _sweep(log, sleep=0.4, seeds=2)  # 2 units of 6 cells
+    sweep = _sweep(log, sleep=0.4, seeds=2, detector=THREADS)  # 2 units of 6 cells
     path = sweep.save(tmp_path / "sweep.toml")
     pythonpath = os.pathsep.join([str(ROOT), str(TESTS)])
     db = tmp_path / "out" / "results.db"
@@ -152,4 +153,7 @@ def test_a_worker_node_killed_mid_sweep(tmp_path):
         first = next(int(pid) for pid, s, c in starts if (int(s), int(c)) == cell)
         stored_by = next(int(w.rsplit(":", 1)[1]) for *_, w, s, c in rows if (s, c) == cell)
         assert first in victim_pids and stored_by not in victim_pids
-    assert not any(LocalRayCluster.session_alive(node.sid) for node in cluster.nodes)
+    with ResultStore(db) as store:
+        threads = [r["info"]["threads"] for r in store.rows(sweep)]
+    assert threads == [dict.fromkeys(("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"), "1")] * 12
+    assert not cluster.leftovers()

@@ -15,8 +15,8 @@ store: the driver does.
   worker, so a worker killed mid-message cannot corrupt another's channel. A worker that dies
   is replaced. A worker exits, with the processes it started, within a second of the driver's
   death, even in the middle of a cell (:func:`watch_driver`).
-* ``ray``: a streaming generator task per unit (``num_cpus=1``) on an existing cluster
-  (``address``) or a local one started for the run. Needs the ``ray`` extra, and the package
+* ``ray``: a streaming generator task per unit (``num_cpus=1``, one BLAS/OpenMP thread) on an
+  existing cluster (``address``) or a local one started for the run. Needs the ``ray`` extra, and the package
   installed wherever the tasks run. A task lost with its node (the node died, or a row still in
   its object store went with it) is a :class:`UnitLost`: the driver runs its remaining cells
   again elsewhere. Ray's own task retries stay off: a retried generator would start the unit
@@ -429,8 +429,10 @@ class RayExecutor(Executor):
             self._owns = True
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = max(1, int(workers or cpus))
-        # no retries by Ray: see the module docstring (a lost task is resubmitted by the driver)
-        self._task = ray.remote(num_cpus=1, max_retries=0)(_ray_unit)
+        # No retries by Ray: see the module docstring (a lost task is resubmitted by the driver).
+        # One BLAS/OpenMP thread per task, as in local workers: Ray sets OMP_NUM_THREADS only, and
+        # OpenBLAS would start a thread per core of the node in each of the node's tasks.
+        self._task = ray.remote(num_cpus=1, max_retries=0, runtime_env={"env_vars": dict(_THREAD_ENV)})(_ray_unit)
         # a task failed because of its node, not its cell (small rows travel inside Ray's replies,
         # so a dead node loses only the rows it had not yet sent, and the cell in flight)
         self._lost = (ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError)
