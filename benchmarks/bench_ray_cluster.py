@@ -8,9 +8,10 @@ directory, on 127.0.0.1), driven by ``galilai bench run --executor ray --address
    three detectors) on the 2-node cluster and on the local pool with as many workers, run in
    turn (``--repeats`` pairs), with the load average around each run.
 3. A node dies: ``kill -9`` of a busy worker node's raylet mid-sweep (``--kills`` times, a fresh
-   node added each time). The sweep must finish with every row ``ok``, no row stored before the
-   kill lost or changed, the cell in flight on the dead node computed again on the other node,
-   and no other cell computed twice (every detection appends a line to a log).
+   node added each time; every other time a third node waits idle, so that the lost unit can
+   start again at once). The sweep must finish with every row ``ok``, no row stored before the
+   kill lost or changed, the cell in flight on the dead node computed again on another node, and
+   no other cell computed twice (every detection appends a line to a log).
 
 The cluster's processes are stopped by their process group ids (never ``ray stop``, which would
 stop every Ray on the machine), and its temp directories removed, however the script ends. The
@@ -129,26 +130,28 @@ def overhead(cluster: LocalRayCluster, work: Path, repeats: int) -> None:
 
 # -- 3. a node dies --------------------------------------------------------------------------------
 def kill_a_node(cluster: LocalRayCluster, work: Path, seconds: float, attempt: int) -> None:
+    """Two units on two busy nodes; with ``spare`` (odd attempts), a third node waits idle, so the
+    lost unit starts again at once instead of after the other node's unit."""
+    spare = attempt % 2 == 1
     log = work / f"kill-{attempt}.log"
     sweep, n = sleepy_sweep(work / f"kill-{attempt}.toml", f"ray-kill-{attempt}", seconds, seeds=2, log=log)
-    while len(cluster.workers) < 2:
+    while len(cluster.workers) < 2 + spare:
         cluster.add_worker(1)
     cluster.wait_for_nodes()
     out = work / f"kill-{attempt}"
     db = out / "results.db"
     cmd = [sys.executable, "-m", "galilai_detect.cli", "bench", "run", sweep, "--out", str(out), "--no-progress",
-           "--executor", "ray", "--address", cluster.address]
+           "--executor", "ray", "--address", cluster.address, "--workers", "2"]
     driver = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env={**os.environ, "PYTHONPATH": PYTHONPATH})
     try:
         deadline = time.monotonic() + 300
-        alive = cluster.workers
-        # a few rows in, with both nodes busy: kill the raylet of one that runs a unit
-        while stored_rows(db) < 3 or not all(node.busy() for node in alive):
+        # a few rows in, with both units running: kill the raylet of a node that runs one
+        while stored_rows(db) < 3 or sum(node.busy() for node in cluster.workers) < 2:
             if driver.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"the sweep ended before the kill: {driver.communicate()}")
             time.sleep(0.05)
-        victim = alive[attempt % 2]
+        victim = [node for node in cluster.workers if node.busy()][attempt // 2 % 2]
         victim_pids = set(victim.processes())
         before = dict(query(db, "SELECT id, finished_at FROM results"))
         killed_at = time.time()
@@ -161,8 +164,8 @@ def kill_a_node(cluster: LocalRayCluster, work: Path, seconds: float, attempt: i
     ended = time.time()
     assert driver.returncode == 0, stderr[-4000:]
     ok, errors, planned = map(int, SUMMARY.search(stdout).groups())
-    rows = query(db, "SELECT id, status, finished_at, worker, seed || ' ' || cell_seed FROM results")
-    after = {i: f for i, _, f, _, _ in rows}
+    rows = query(db, "SELECT id, status, finished_at, worker, seed || ' ' || cell_seed, started_at FROM results")
+    after = {i: f for i, _, f, *_ in rows}
     lost = [i for i in before if after.get(i) != before[i]]
     starts = [line.split() for line in log.read_text().splitlines()]  # pid fitted_seed cell_seed
     counts = Counter(f"{s} {c}" for _, s, c in starts)
@@ -171,14 +174,16 @@ def kill_a_node(cluster: LocalRayCluster, work: Path, seconds: float, attempt: i
     for pid, s, c in starts:
         first_pid.setdefault(f"{s} {c}", int(pid))
     # the cells computed twice were in flight on the dead node, and were redone on the other one
-    redone = {c: int(w.rsplit(":", 1)[1]) for _, _, _, w, c in rows}
+    redone = {c: int(w.rsplit(":", 1)[1]) for _, _, _, w, c, _ in rows}
     assert all(first_pid[cell] in victim_pids for cell in twice), (twice, victim_pids)
     assert all(redone[cell] not in victim_pids for cell in twice)
     assert max(counts.values()) <= 2 and len(twice) <= 1, counts
-    finished = {c: datetime.fromisoformat(f).timestamp() for _, _, f, _, c in rows}
-    redo = [finished[cell] - killed_at for cell in twice]
-    print(f"   {attempt:>4} {len(before):>12} {len(rows):>5}/{n} {sum(s == 'ok' for _, s, _, _, _ in rows):>4} "
-          f"{len(lost):>5} {len(twice):>12} {max(redo, default=float('nan')):>14.1f} {ended - killed_at:>10.1f}  {load()}")
+    started = {c: datetime.fromisoformat(t).timestamp() - killed_at for _, _, _, _, c, t in rows}
+    finished = {c: datetime.fromisoformat(f).timestamp() - killed_at for _, _, f, _, c, _ in rows}
+    redo = [(started[cell], finished[cell]) for cell in twice] or [(float("nan"),) * 2]
+    print(f"   {attempt:>4} {'yes' if spare else 'no':>6} {len(before):>12} {len(rows):>5}/{n} "
+          f"{sum(s == 'ok' for _, s, *_ in rows):>4} {len(lost):>5} {len(twice):>12} {redo[0][0]:>14.1f} "
+          f"{redo[0][1]:>13.1f} {ended - killed_at:>10.1f}  {load()}")
     assert (ok, errors, planned) == (n, 0, n) and len(rows) == n and not lost, stdout
     assert "units lost with their node and run again" in stdout, stdout
 
@@ -202,6 +207,7 @@ def main() -> int:
 
 
 def run(args: argparse.Namespace, work: Path, t0: float) -> int:
+    n_kill_cells = 24
     with LocalRayCluster(head_cpus=0, env={"PYTHONPATH": PYTHONPATH}) as cluster:
         try:
             cluster.start_head()
@@ -211,9 +217,10 @@ def run(args: argparse.Namespace, work: Path, t0: float) -> int:
             if not args.skip_overhead:
                 overhead(cluster, work, args.repeats)
             if args.kills:
-                print(f"\n3. kill -9 of a busy worker node's raylet mid-sweep (2 nodes of 1 CPU, {args.cell_seconds:g} s cells)")
-                print(f"   {'kill':>4} {'rows before':>12} {'rows':>7} {'ok':>4} {'lost':>5} {'cells twice':>12} "
-                      f"{'redone after s':>14} {'end after s':>10}  load")
+                print(f"\n3. kill -9 of a busy worker node's raylet mid-sweep ({n_kill_cells} cells of {args.cell_seconds:g} s "
+                      "in 2 units on 2 nodes of 1 CPU, a third node idle or not; seconds after the kill)")
+                print(f"   {'kill':>4} {'spare':>6} {'rows before':>12} {'rows':>7} {'ok':>4} {'lost':>5} {'cells twice':>12} "
+                      f"{'redo started':>14} {'redo stored':>13} {'sweep done':>10}  load")
                 for attempt in range(args.kills):
                     kill_a_node(cluster, work, args.cell_seconds, attempt)
         finally:

@@ -47,8 +47,8 @@ setup_commands:
 # The head's CPUs run cells too; keep one for the driver, which commits every row to the store.
 head_start_ray_commands:
     - ~/galilai-venv/bin/ray stop
-    - ulimit -n 65536; ~/galilai-venv/bin/ray start --head --port=6379 --num-cpus=$(($(nproc) - 1)) --autoscaling-config=~/ray_bootstrap_config.yaml --disable-usage-stats
+    - ~/galilai-venv/bin/ray start --head --port=6379 --num-cpus=$(($(nproc) - 1)) --autoscaling-config=~/ray_bootstrap_config.yaml --disable-usage-stats
 
 worker_start_ray_commands:
     - ~/galilai-venv/bin/ray stop
-    - ulimit -n 65536; ~/galilai-venv/bin/ray start --address=$RAY_HEAD_IP:6379 --disable-usage-stats
+    - ~/galilai-venv/bin/ray start --address=$RAY_HEAD_IP:6379 --disable-usage-stats

@@ -16,10 +16,10 @@ store: the driver does.
   is replaced. A worker exits, with the processes it started, within a second of the driver's
   death, even in the middle of a cell (:func:`watch_driver`).
 * ``ray``: a streaming generator task per unit (``num_cpus=1``, one BLAS/OpenMP thread) on an
-  existing cluster (``address``) or a local one started for the run. Needs the ``ray`` extra, and the package
-  installed wherever the tasks run. A task lost with its node (the node died, or a row still in
-  its object store went with it) is a :class:`UnitLost`: the driver runs its remaining cells
-  again elsewhere. Ray's own task retries stay off: a retried generator would start the unit
+  existing cluster (``address``) or a local one started for the run. Needs the ``ray`` extra,
+  and the package installed wherever the tasks run. A task lost with its node (the node died, or
+  a row still in its object store went with it) is a :class:`UnitLost`: the driver runs its
+  remaining cells again elsewhere. Ray's own task retries stay off: a retried generator would start the unit
   from its first cell, computing again the cells whose rows are already stored.
 """
 

@@ -78,7 +78,8 @@ class RunSummary:
     failed to renew in time was taken over); counted in none of the above."""
     units_lost: int = 0
     """Work units lost with the machine running them (a Ray node that died): their remaining
-    cells ran again elsewhere."""
+    cells ran again elsewhere (except a cell lost more than :data:`LOST_RETRIES` times, then an
+    ``error`` row)."""
 
     def __str__(self) -> str:
         shared = "".join(f"; {n} {what}" for n, what in (
