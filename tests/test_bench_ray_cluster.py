@@ -115,7 +115,7 @@ def test_a_worker_node_killed_mid_sweep(tmp_path):
     from ray_cluster import LocalRayCluster
 
     log = tmp_path / "detections.log"
-    sweep = _sweep(log, sleep=0.4, seeds=2, detector=THREADS)  # 2 units of 6 cells
+    sweep = _sweep(log, sleep=0.6, seeds=2, detector=THREADS)  # 2 units of 6 cells, long enough to overlap
     path = sweep.save(tmp_path / "sweep.toml")
     pythonpath = os.pathsep.join([str(ROOT), str(TESTS)])
     db = tmp_path / "out" / "results.db"
