@@ -62,12 +62,12 @@ def main() -> None:
             wall = time.perf_counter() - t
             real = core_seconds(Path(tmp))
         print(f"\n{name}, {n_seeds} seeds, {args.workers} workers (load average {os.getloadavg()[0]:.2f}):")
-        print(f"  {'':18s} {'plan':>8s} {'probes only':>12s} {'real':>8s} {'plan/real':>10s} {'probes/real':>12s}")
-        print(f"  {'wall s':18s} {plan.wall_seconds:8.1f} {extrapolated.wall_seconds:12.1f} {wall:8.1f} "
+        print(f"  {'':24s} {'plan':>8s} {'probes only':>12s} {'real':>8s} {'plan/real':>10s} {'probes/real':>12s}")
+        print(f"  {'wall s':24s} {plan.wall_seconds:8.1f} {extrapolated.wall_seconds:12.1f} {wall:8.1f} "
               f"{plan.wall_seconds / wall:10.2f} {extrapolated.wall_seconds / wall:12.2f}")
         for d, x in zip(plan.detectors, extrapolated.detectors, strict=True):
             r = real[d.label]
-            print(f"  {d.label + ' worker-s':18s} {d.core_seconds:8.1f} {x.core_seconds:12.1f} {r:8.1f} "
+            print(f"  {d.label + ' worker-s':24s} {d.core_seconds:8.1f} {x.core_seconds:12.1f} {r:8.1f} "
                   f"{d.core_seconds / r:10.2f} {x.core_seconds / r:12.2f}   ({d.seconds.source}; {x.seconds.source})")
         print(f"  the plan itself took {plan.probe_seconds:.0f} s, the probes-only plan {extrapolated.probe_seconds:.0f} s")
     print(f"\nload average after: {os.getloadavg()}")
