@@ -12,6 +12,10 @@ import dataclasses
 import os
 import sys
 import warnings
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from galilai_detect.bench.sweep import Sweep
 
 from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS
 from galilai_detect.bench.store import JOURNAL_MODES
@@ -39,20 +43,27 @@ def _list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace) -> int:
-    from galilai_detect.bench.runner import run_sweep
+def _sweep_of(args: argparse.Namespace) -> "Sweep":
+    """The sweep ``args`` name, with ``--seeds`` and ``--probes`` applied (``ValueError`` if bad)."""
     from galilai_detect.bench.sweep import resolve_sweep
 
     # Detectors named "module:Class" are imported here and in the local workers (spawned with
     # this sys.path): let a module in the working directory resolve, as under `python -m`.
     if "" not in sys.path and os.getcwd() not in sys.path:
         sys.path.insert(0, os.getcwd())
+    sweep = resolve_sweep(args.sweep)
+    if args.seeds is not None:
+        sweep = sweep.select(n_seeds=args.seeds)
+    if args.probes is not None:
+        sweep = dataclasses.replace(sweep, probes=args.probes)
+    return sweep
+
+
+def _run(args: argparse.Namespace) -> int:
+    from galilai_detect.bench.runner import run_sweep
+
     try:
-        sweep = resolve_sweep(args.sweep)
-        if args.seeds is not None:
-            sweep = sweep.select(n_seeds=args.seeds)
-        if args.probes is not None:
-            sweep = dataclasses.replace(sweep, probes=args.probes)
+        sweep = _sweep_of(args)
         with warnings.catch_warnings():
             warnings.simplefilter("always")
             warnings.showwarning = _show_warning  # restored by catch_warnings
@@ -80,16 +91,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def _plan(args: argparse.Namespace) -> int:
     from galilai_detect.bench.plan import plan_sweep
-    from galilai_detect.bench.sweep import resolve_sweep
 
-    if "" not in sys.path and os.getcwd() not in sys.path:  # as for `run`
-        sys.path.insert(0, os.getcwd())
     try:
-        sweep = resolve_sweep(args.sweep)
-        if args.seeds is not None:
-            sweep = sweep.select(n_seeds=args.seeds)
-        if args.probes is not None:
-            sweep = dataclasses.replace(sweep, probes=args.probes)
+        sweep = _sweep_of(args)
         if args.stored is None:
             print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
