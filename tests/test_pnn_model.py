@@ -13,6 +13,7 @@ from torch.distributions import Independent, Normal, kl_divergence
 from galilai_detect.pnn import (
     ProbabilisticEnsemble,
     ensemble_kl,
+    fit_ensembles,
     gaussian_kl,
     kl_score,
     moment_match,
@@ -200,6 +201,63 @@ def test_batched_training_follows_the_member_loop(data, bootstrap):
     ml, vl = loop.predict_members(s, a)
     torch.testing.assert_close(mb, ml, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(vb, vl, rtol=1e-3, atol=1e-8)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh", "elu", "gelu"])
+def test_hand_written_backward_follows_autograd_for_every_activation(data, activation):
+    """The trainer's backward is written out per activation; the reference's is autograd's."""
+    kwargs = {"ensemble_size": 2, "hidden_sizes": (16,), "activation": activation}
+    batched, loop = ProbabilisticEnsemble(2, 2, **kwargs), MemberwiseEnsemble(2, 2, **kwargs)
+    lb = batched.fit(*data, epochs=2, batch_size=100, seed=3)
+    assert lb == pytest.approx(loop.fit(*data, epochs=2, batch_size=100, seed=3), rel=1e-5)
+    torch.testing.assert_close(batched.predict_members(data[0][:50], data[1][:50])[0],
+                               loop.predict_members(data[0][:50], data[1][:50])[0], rtol=1e-4, atol=1e-5)
+
+
+def test_fit_ensembles_equals_fitting_each_model_alone(data):
+    """Stacked training gives each model what its own fit gives, data of different lengths included."""
+    sets = [data, toy_dynamics(600, noise=0.1, seed=4), toy_dynamics(350, noise=0.05, seed=5)]
+    seeds = [11, 12, 13]
+    alone = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in sets]
+    alone_losses = [m.fit(*d, epochs=2, batch_size=64, seed=k) for m, d, k in zip(alone, sets, seeds)]
+    together = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in sets]
+    losses = fit_ensembles(together, sets, epochs=2, batch_size=64, seeds=seeds)
+    for m1, m2, l1, l2 in zip(alone, together, alone_losses, losses):
+        assert l2 == pytest.approx(l1, rel=1e-5) and m2.fit_info == {**m1.fit_info, "losses": l2}
+        assert m2.is_fitted
+        for k, v in m1.state_dict().items():
+            torch.testing.assert_close(m2.state_dict()[k], v, rtol=1e-4, atol=1e-6)
+    # The models differ from one another: each trained on its own data with its own seed.
+    assert not torch.equal(together[0].weights[0], together[1].weights[0])
+
+
+def test_fit_ensembles_rejects_bad_input_and_leaves_the_models_alone(data):
+    s, a, s2 = data
+    models = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in range(2)]
+    fit_ensembles(models, [data, data], epochs=1, seeds=[0, 1])
+    before = [{k: v.clone() for k, v in m.state_dict().items()} for m in models]
+    bad = s2.copy()
+    bad[0, 0] = np.nan
+    cases = [
+        (([], [], []), "at least one model"),
+        ((models, [data], [0, 1]), "one dataset and one seed per model"),
+        ((models, [data, data], [0]), "one dataset and one seed per model"),
+        ((models, [data, (s, a, bad)], [0, 1]), "model 1: next_states contains NaN"),
+        ((models, [data, (s, a)], [0, 1]), "model 1"),
+        (([models[0], ProbabilisticEnsemble(2, 2, ensemble_size=3, hidden_sizes=(32, 32))], [data, data], [0, 1]),
+         "model 1 differs"),
+        (([models[0], models[0]], [data, data], [0, 1]), "appears twice"),
+        (([models[0], "model"], [data, data], [0, 1]), "ProbabilisticEnsemble"),
+        ((models, [data, data], [0, -1]), "seed"),
+    ]
+    for (ms, ds, seeds), message in cases:
+        with pytest.raises(ValueError, match=message):
+            fit_ensembles(ms, ds, epochs=1, seeds=seeds)
+    with pytest.raises(ValueError, match="epochs"):
+        fit_ensembles(models, [data, data], epochs=0, seeds=[0, 1])
+    for m, state in zip(models, before):
+        assert m.is_fitted and m.fit_info["epochs"] == 1
+        assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
 
 
 def test_bootstrap_gives_members_different_data(data):

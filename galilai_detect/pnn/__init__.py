@@ -13,12 +13,13 @@ the tests check the batched ensemble against the same model written member by me
 """
 
 from .data import transitions_from_rollouts
-from .ensemble import ProbabilisticEnsemble, moment_match
+from .ensemble import ProbabilisticEnsemble, fit_ensembles, moment_match
 from .kl import ensemble_kl, gaussian_kl, kl_score
 
 __all__ = [
     "ProbabilisticEnsemble",
     "ensemble_kl",
+    "fit_ensembles",
     "gaussian_kl",
     "kl_score",
     "moment_match",

@@ -16,7 +16,6 @@ kept as buffers so they travel with the weights.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Sequence
 from typing import Any, BinaryIO
@@ -25,6 +24,7 @@ import torch
 from torch import Tensor
 
 from galilai_detect.jsonable import to_jsonable
+from galilai_detect.pnn.trainer import StackedParameters, check_finite_losses, train_stacked
 from galilai_detect.pnn.training import (
     ACTIVATIONS,
     check_fit_arguments,
@@ -32,15 +32,13 @@ from galilai_detect.pnn.training import (
     check_inputs,
     check_transitions,
     epoch_orders,
-    gaussian_nll,
     init_layers,
-    make_adam,
     mean_std,
     resolve_seed,
     soft_bound_logvar,
 )
 
-__all__ = ["ProbabilisticEnsemble", "moment_match"]
+__all__ = ["ProbabilisticEnsemble", "fit_ensembles", "moment_match"]
 
 _FORMAT = "galilai_detect.pnn.ProbabilisticEnsemble"
 _FORMAT_VERSION = 1
@@ -246,13 +244,12 @@ class ProbabilisticEnsemble(torch.nn.Module):
             Per epoch, the mean training NLL per transition (nats, summed over state dimensions,
             in standardised delta units, averaged over members; without the bound penalty).
         """
-        check_fit_arguments(epochs, batch_size, lr, seed)
-        s, a, s2 = check_transitions(states, actions, next_states, self.state_dim,
-                                     self.action_dim, self._device)
-        seed = resolve_seed(seed)
-        generator = torch.Generator().manual_seed(seed)
-        n = len(s)
+        return fit_ensembles([self], [(states, actions, next_states)], epochs=epochs,
+                             batch_size=batch_size, lr=lr, seeds=[seed], progress=progress)[0]
 
+    def _prepare_fit(self, s: Tensor, a: Tensor, s2: Tensor,
+                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """Set the normalisation from the data and draw the initial weights; the standardised data."""
         x_raw = torch.cat([s, a], dim=-1)
         delta = s2 - s
         with torch.no_grad():
@@ -263,41 +260,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
         x = (x_raw - self.input_mean) / self.input_std
         y = (delta - self.delta_mean) / self.delta_std
         self.reset_parameters(generator)
-
-        optimiser = make_adam(list(self.parameters()), lr)
-        losses: list[float] = []
-        orders = epoch_orders(generator, n, self.ensemble_size, epochs, self.bootstrap)
-        if progress:
-            from tqdm.auto import tqdm
-
-            orders = tqdm(orders, total=epochs, desc="PNN ensemble", unit="epoch")
-        was_training = self.training
-        self.train()
-        try:
-            for order in orders:
-                order = order.to(self._device)
-                total = 0.0
-                for start in range(0, n, batch_size):
-                    idx = order[:, start:start + batch_size]
-                    mean, logvar = self(x[idx])
-                    nll = gaussian_nll(mean, logvar, y[idx])  # (M,)
-                    loss = nll.sum() + self.logvar_bound_penalty * (
-                        self.max_logvar.sum() - self.min_logvar.sum())
-                    optimiser.zero_grad(set_to_none=True)
-                    loss.backward()
-                    optimiser.step()
-                    total += float(nll.detach().mean()) * idx.shape[1]
-                losses.append(total / n)
-                if not math.isfinite(losses[-1]):
-                    raise RuntimeError(f"training diverged (loss {losses[-1]} in epoch "
-                                       f"{len(losses)}); try a smaller lr")
-        finally:
-            self.train(was_training)
-        with torch.no_grad():
-            self.fitted.fill_(True)
-        self.fit_info = {"seed": seed, "epochs": int(epochs), "batch_size": int(batch_size),
-                         "lr": float(lr), "n_transitions": n, "losses": list(losses)}
-        return losses
+        return x, y
 
     # --------------------------------------------------------------------------------- predict
 
@@ -379,3 +342,116 @@ class ProbabilisticEnsemble(torch.nn.Module):
         if map_location is not None:
             model.to(map_location)
         return model
+
+
+def fit_ensembles(
+    models: Sequence[ProbabilisticEnsemble],
+    data: Sequence[tuple[Any, Any, Any]],
+    *,
+    epochs: int = 40,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    seeds: Sequence[int | None],
+    progress: bool = False,
+) -> list[list[float]]:
+    """Fit several ensembles of one architecture, each on its own data with its own seed, together.
+
+    ``fit_ensembles(models, data, seeds=seeds)`` leaves every model as ``models[k].fit(*data[k],
+    seed=seeds[k])`` would (the same initial weights, bootstrap resamples, minibatches and Adam
+    updates; the weights equal to float roundoff), but the members of all models train as one
+    stacked module: one ``baddbmm`` per layer and minibatch for all of them. Models whose data
+    have the same number of rows train together; each group of lengths trains in turn.
+
+    Args:
+        models: Ensembles with the same hyperparameters, on one device.
+        data: Per model, its ``(states, actions, next_states)``.
+        epochs, batch_size, lr: As for :meth:`ProbabilisticEnsemble.fit`, the same for all.
+        seeds: Per model, the seed of its fit (``None``: fresh entropy, recorded in ``fit_info``).
+        progress: Show a progress bar over epochs.
+
+    Returns:
+        Per model, its per-epoch losses (what its ``fit`` returns).
+
+    Raises:
+        ValueError: models of different hyperparameters or devices, ``data`` or ``seeds`` not one
+            per model, bad training data (naming the model) or bad arguments; nothing is changed.
+        RuntimeError: the training of some model diverged.
+    """
+    models = list(models)
+    data, seeds = list(data), list(seeds)
+    if not models:
+        raise ValueError("fit_ensembles needs at least one model")
+    if not all(isinstance(m, ProbabilisticEnsemble) for m in models):
+        raise ValueError("fit_ensembles fits ProbabilisticEnsemble models")
+    if len(data) != len(models) or len(seeds) != len(models):
+        raise ValueError(f"need one dataset and one seed per model: {len(models)} models, {len(data)} "
+                         f"datasets, {len(seeds)} seeds")
+    spec, device = models[0].hyperparameters(), models[0]._device
+    for k, m in enumerate(models):
+        if m.hyperparameters() != spec or m._device != device:
+            raise ValueError(f"model {k} differs from model 0 in its hyperparameters or device: "
+                             f"{m.hyperparameters()} on {m._device} vs {spec} on {device}")
+    if len({id(m) for m in models}) != len(models):
+        raise ValueError("a model appears twice in fit_ensembles' models")
+    check_fit_arguments(epochs, batch_size, lr, None)
+    for seed in seeds:
+        check_fit_arguments(epochs, batch_size, lr, seed)
+    checked = []
+    for k, (m, item) in enumerate(zip(models, data)):
+        try:
+            states, actions, next_states = item
+            checked.append(check_transitions(states, actions, next_states, m.state_dim, m.action_dim, device))
+        except (TypeError, ValueError) as exc:
+            prefix = "" if len(models) == 1 else f"model {k}: "
+            raise ValueError(f"{prefix}{exc}") from None
+    seeds = [resolve_seed(seed) for seed in seeds]
+
+    losses: list[list[float]] = [[] for _ in models]
+    by_length: dict[int, list[int]] = {}
+    for k, (s, _, _) in enumerate(checked):
+        by_length.setdefault(len(s), []).append(k)
+    for n, group in by_length.items():
+        _fit_group([models[k] for k in group], [checked[k] for k in group], [seeds[k] for k in group], n,
+                   epochs, batch_size, float(lr), progress, [losses[k] for k in group])
+    for m, seed, (s, _, _), loss in zip(models, seeds, checked, losses):
+        with torch.no_grad():
+            m.fitted.fill_(True)
+        m.fit_info = {"seed": seed, "epochs": int(epochs), "batch_size": int(batch_size),
+                      "lr": float(lr), "n_transitions": len(s), "losses": list(loss)}
+    return losses
+
+
+def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Tensor, Tensor]],
+               seeds: list[int], n: int, epochs: int, batch_size: int, lr: float, progress: bool,
+               losses: list[list[float]]) -> None:
+    """Train models whose data all have ``n`` rows as one stack; append their epoch losses."""
+    generators = [torch.Generator().manual_seed(seed) for seed in seeds]
+    xs, ys = zip(*(m._prepare_fit(*d, g) for m, d, g in zip(models, data, generators)))
+    first, members = models[0], models[0].ensemble_size
+    params = StackedParameters(
+        [torch.cat([m.weights[i] for m in models]) for i in range(len(first.weights))],
+        [torch.cat([m.biases[i] for m in models]) for i in range(len(first.biases))],
+        torch.cat([m.max_logvar for m in models]), torch.cat([m.min_logvar for m in models]))
+    device = first._device
+    # Model k's rows sit at k * n ... (k + 1) * n - 1 of the stacked data.
+    offsets = torch.arange(len(models), device=device).repeat_interleave(members).unsqueeze(1) * n
+    streams = [epoch_orders(g, n, members, epochs, first.bootstrap) for g in generators]
+    orders = (torch.cat([o.to(device).expand(members, -1) for o in per_model]) + offsets
+              for per_model in zip(*streams))
+    if progress:
+        from tqdm.auto import tqdm
+
+        orders = tqdm(orders, total=epochs, desc="PNN ensemble", unit="epoch")
+
+    def record(epoch_losses: Tensor) -> None:
+        for loss, value in zip(losses, epoch_losses.tolist()):
+            loss.append(value)
+        check_finite_losses(epoch_losses, len(losses[0]))
+
+    train_stacked(params, torch.cat(xs), torch.cat(ys), orders, groups=members, batch_size=batch_size,
+                  lr=lr, penalty=first.logvar_bound_penalty, activation=first.activation, on_epoch=record)
+    with torch.no_grad():
+        for k, m in enumerate(models):
+            rows = slice(k * members, (k + 1) * members)
+            for target, source in zip([*m.weights, *m.biases, m.max_logvar, m.min_logvar], params.all()):
+                target.copy_(source[rows])
