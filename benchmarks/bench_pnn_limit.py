@@ -132,12 +132,14 @@ def main() -> None:
             return ProbabilisticEnsemble(state_dim, action_dim, ensemble_size=MEMBERS, hidden_sizes=HIDDEN)
 
         # name -> (callable, samples x members it processes)
+        # The previous trainer first in each round: it allocates per step, and runs slower right
+        # after the stacked fits' large allocations.
         work: dict[str, tuple[Callable[[], None], int]] = {
+            "previous trainer (autograd)": (lambda: autograd_fit(model(), data, 0), n * MEMBERS),
             "trainer (fit)": (lambda: model().fit(*data, epochs=1, batch_size=BATCH, seed=0), n * MEMBERS),
             f"trainer, {args.stack} fits stacked": (
                 lambda: fit_ensembles([model() for _ in stack], stack, epochs=1, batch_size=BATCH,
                                       seeds=list(range(len(stack)))), n * MEMBERS * len(stack)),
-            "previous trainer (autograd)": (lambda: autograd_fit(model(), data, 0), n * MEMBERS),
         }
         for batch in (BATCH, 1024, 4096):
             steps = max(4, steps_per_epoch * BATCH // batch // 2)

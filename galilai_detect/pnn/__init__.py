@@ -4,12 +4,14 @@ environment set, compared by the KL divergence of their predictions.
 - :class:`PNNDetector` (in ``galilai_detect.pnn.detector``, also ``from galilai_detect import PNNDetector``):
   the detector, ``make_detector("pnn")``.
 - :class:`ProbabilisticEnsemble`: M Gaussian dynamics models trained as one batched module.
+- :func:`fit_ensembles`: several ensembles, each on its own data and seed, trained as one stack.
 - :func:`moment_match`: a uniform mixture of Gaussians as one Gaussian (the paper's combination).
 - :func:`gaussian_kl`, :func:`ensemble_kl`, :func:`kl_score`: ``KL(f_test || f_train)``.
 - :func:`transitions_from_rollouts`: rollouts to transition rows.
 
-:mod:`galilai_detect.pnn.training` holds the pieces of training (checks, normalisation, loss);
-the tests check the batched ensemble against the same model written member by member.
+:mod:`galilai_detect.pnn.training` holds the pieces of training (checks, normalisation, loss),
+:mod:`galilai_detect.pnn.trainer` the training loop (a hand-written backward); the tests check
+the batched ensemble against the same model written member by member and trained by autograd.
 """
 
 from .data import transitions_from_rollouts

@@ -4,7 +4,9 @@ Each of the M members is an MLP from (state, action) to a mean and a log-varianc
 next-state *change* ``delta = s' - s``; members are reported as next-state Gaussians by adding
 ``s`` back. All members live in the same tensors (weights of shape (M, in, out)) and run in one
 batched forward (``torch.baddbmm``), so training M members costs one forward and one backward
-per minibatch instead of M of each.
+per minibatch instead of M of each; :func:`fit_ensembles` stacks the members of several
+ensembles the same way. The training loop, with its backward pass written out, is
+:mod:`galilai_detect.pnn.trainer`.
 
 The design follows the PETS line of models (Chua et al. 2018) as mbrl-lib implements it: each
 member's log-variance is soft-clamped with softplus between a learned upper and lower bound
@@ -358,8 +360,9 @@ def fit_ensembles(
 
     ``fit_ensembles(models, data, seeds=seeds)`` leaves every model as ``models[k].fit(*data[k],
     seed=seeds[k])`` would (the same initial weights, bootstrap resamples, minibatches and Adam
-    updates; the weights equal to float roundoff), but the members of all models train as one
-    stacked module: one ``baddbmm`` per layer and minibatch for all of them. Models whose data
+    updates, up to floating-point roundoff: the batched matrix products may round differently
+    for another stack size), but the members of all models train as one stacked module: one
+    ``baddbmm`` per layer and minibatch for all of them. Models whose data
     have the same number of rows train together; each group of lengths trains in turn.
 
     Args:
