@@ -30,7 +30,7 @@ _REGISTRY = {
     "GalilAI/Hopper-v0": ("galilai_envs.locomotion:CausalHopperEnv", 1000),
     "GalilAI/Walker2d-v0": ("galilai_envs.locomotion:CausalWalker2dEnv", 1000),
     "GalilAI/HalfCheetah-v0": ("galilai_envs.locomotion:CausalHalfCheetahEnv", 1000),
-    "GalilAI/TriFingerPush-v0": ("galilai_envs.trifinger:CausalTriFingerPushEnv", 250),  # 10 s at 25 Hz
+    "GalilAI/TriFingerPush-v0": ("galilai_envs.trifinger_engines:make_trifinger_push", 250),  # 10 s at 25 Hz
     "GalilAI/FetchPush-v0": ("galilai_envs.fetch:CausalFetchPushEnv", 50),  # as FetchPush-v4
 }
 ENV_IDS = tuple(_REGISTRY)

@@ -16,12 +16,16 @@ import numpy as np
 from galilai_envs.factors import CausalFactorsMixin
 from galilai_envs.structure import mujoco_structure_id
 
-__all__ = ["FULL_STATE", "ModelFactorWriter", "MujocoFactorsMixin"]
+__all__ = ["FULL_STATE", "EXPERIMENT_KEYFRAME", "ModelFactorWriter", "MujocoFactorsMixin"]
 
 #: What a copy restores: MuJoCo's whole integration state (time, positions, velocities,
 #: activations, controls, applied forces, the solver's warm start and the mocap bodies' poses,
 #: through which Fetch's gripper is driven).
 FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+#: A model's keyframe of this name is where the MuJoCo experiment backend starts every experiment
+#: (a model without one starts from ``qpos0`` at rest). A hinge's ``qpos0`` is also its reference
+#: angle, so a robot whose resting pose is not its zero pose needs the keyframe.
+EXPERIMENT_KEYFRAME = "experiment_start"
 
 
 class ModelFactorWriter(Protocol):

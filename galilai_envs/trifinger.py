@@ -7,7 +7,6 @@ located with :func:`importlib.util.find_spec` and never imported (importing it p
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import tempfile
@@ -20,45 +19,32 @@ import numpy as np
 from gymnasium import spaces
 
 from galilai_envs.factors import CausalFactorsMixin, check_action, factor_table, intervention_table
+from galilai_envs.perception import refresh
 from galilai_envs.structure import hash_structure
-from galilai_envs.trifinger_factors import TRIFINGER_FACTORS
-
-_EXTRA_HINT = 'install the manipulation extra, pip install "galilai[manipulation]"'
+from galilai_envs.trifinger_factors import (
+    EXTRA_HINT,
+    GOAL_XY,
+    MAX_TORQUE,
+    REST_POSE,
+    SIM_TIMESTEP,
+    SPAWN_RADIUS,
+    TRIFINGER_FACTORS,
+    trifinger_assets,
+    trifinger_urdf,
+)
 
 try:
     import pybullet as pb
 except ImportError as err:  # pragma: no cover - exercised in a subprocess by the tests
     raise gym.error.DependencyNotInstalled(
-        f"{err}. GalilAI/TriFingerPush-v0 needs pybullet and robot-properties-fingers: {_EXTRA_HINT}"
+        f"{err}. GalilAI/TriFingerPush-v0 needs pybullet and robot-properties-fingers: {EXTRA_HINT}"
     ) from err
 
-__all__ = ["TRIFINGER_FACTORS", "CausalTriFingerPushEnv", "trifinger_assets"]
+__all__ = ["TRIFINGER_FACTORS", "CausalTriFingerPushEnv", "trifinger_assets", "SIM_TIMESTEP", "MAX_TORQUE",
+           "REST_POSE", "SPAWN_RADIUS", "GOAL_XY"]
 
-#: Physics rate of CausalWorld's TriFinger simulation.
-SIM_TIMESTEP = 1.0 / 250.0
-#: Largest motor torque of a TriFinger joint (CausalWorld's limit; the URDF's 1000 N m is a placeholder).
-MAX_TORQUE = 0.36  # N m
-#: Joint positions of each finger at reset (upper, middle, lower): fingertips 0.13 m above the table.
-REST_POSE = (0.0, 1.0, -2.0)
-#: Cube centre at reset: uniform in a disc of this radius around the arena centre, random yaw.
-SPAWN_RADIUS = 0.02  # m
-#: Where the cube should be pushed to (x, y on the table).
-GOAL_XY = (0.1, 0.0)  # m
 #: Cube bodies an env makes (one per reset) before it rebuilds its whole scene (see ``_reset_episode``).
 SCENE_REBUILD_PERIOD = 256
-
-
-def trifinger_assets() -> Path:
-    """Directory of the ``robot-properties-fingers`` distribution (its ``urdf/`` and ``meshes/``).
-
-    Located without importing the package. Raises ``DependencyNotInstalled`` if it is missing.
-    """
-    spec = importlib.util.find_spec("robot_properties_fingers")
-    if spec is None or not spec.submodule_search_locations:
-        raise gym.error.DependencyNotInstalled(
-            f"GalilAI/TriFingerPush-v0 needs the TriFinger model from robot-properties-fingers: {_EXTRA_HINT}"
-        )
-    return Path(next(iter(spec.submodule_search_locations)))
 
 
 def _cube_quat(yaw: float) -> tuple[float, float, float, float]:
@@ -166,7 +152,7 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
                                      physicsClientId=cid)
         pb.setGravity(0.0, 0.0, TRIFINGER_FACTORS["gravity"].nominal, physicsClientId=cid)
         flags = 0 if self.render_mode else pb.URDF_IGNORE_VISUAL_SHAPES  # visuals cost ~40 ms to load
-        self._robot = pb.loadURDF(str(self._assets / "urdf" / "pro" / "trifingerpro.urdf"), useFixedBase=True,
+        self._robot = pb.loadURDF(str(trifinger_urdf(self._assets)), useFixedBase=True,
                                   flags=flags, physicsClientId=cid)
         joints, lower, upper = [], [], []
         for j in range(pb.getNumJoints(self._robot, physicsClientId=cid)):
@@ -330,9 +316,8 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
             pb.setJointMotorControlArray(robot, joints, pb.TORQUE_CONTROL, forces=applied, physicsClientId=cid)
             pb.stepSimulation(physicsClientId=cid)
         # Sensors refresh perception_frequency times per control step on average.
-        self._phase += self._perception_frequency
-        if self._phase >= 1.0 - 1e-9:
-            self._phase = max(0.0, self._phase - 1.0)
+        fresh, self._phase = refresh(self._phase, self._perception_frequency)
+        if fresh:
             self._held = self._measure()
         distance = self._goal_distance()
         return self._held.copy(), -distance, False, False, self._report_intervention({"distance": distance})

@@ -15,6 +15,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from mujoco import rollout as mj_rollout
 
 from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
+from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.structure import mujoco_structure_id
 
 __all__ = ["MujocoCopy", "MujocoBackend"]
@@ -39,7 +40,8 @@ class MujocoBackend(ExperimentBackend):
     The observation of a frame is the physical state after the env step, ``[qpos, qvel]``: the
     env's own observation plus what it hides, notably the root's absolute position, which the
     paper found decisive. Every experiment starts from the model's initial state (``qpos0``, at
-    rest), so results depend on nothing but the model and the actions.
+    rest, or its keyframe :data:`~galilai_envs.mujoco_env.EXPERIMENT_KEYFRAME` if it has one),
+    so results depend on nothing but the model and the actions.
     """
 
     name = "mujoco"
@@ -70,6 +72,8 @@ class MujocoBackend(ExperimentBackend):
             raise ValueError(f"{type(base).__name__} is not a Gymnasium MujocoEnv")
         model = copy.copy(base.model)  # an independent deep copy of the compiled model
         data = mujoco.MjData(model)  # fresh data: the model's initial state, at rest
+        if EXPERIMENT_KEYFRAME in [model.key(k).name for k in range(model.nkey)]:
+            mujoco.mj_resetDataKeyframe(model, data, model.key(EXPERIMENT_KEYFRAME).id)
         state = np.empty(mujoco.mj_stateSize(model, _STATE))
         mujoco.mj_getState(model, data, state, _STATE)
         box = base.action_space
