@@ -38,10 +38,14 @@ from galilai_envs.trifinger_factors import (
     trifinger_urdf,
 )
 
-__all__ = ["CausalTriFingerPushMujocoEnv", "TriFingerMujocoWriter", "build_trifinger_model", "CUBE", "TABLE"]
+__all__ = ["CausalTriFingerPushMujocoEnv", "TriFingerMujocoWriter", "build_trifinger_model", "CUBE", "TABLE",
+           "MIN_FRICTION"]
 
 #: Names of the bodies and geoms the build adds to the robot.
 CUBE, TABLE = "cube", "table"
+#: The smallest cube friction MuJoCo models as such; below it the cube's contacts are frictionless
+#: (a friction of 1e-3 decelerates a sliding cube by 0.01 m/s^2: nothing within an episode).
+MIN_FRICTION = 1e-3
 #: Contact bits: the fingers touch the cube and the table, never each other (pybullet's default
 #: for the links of one body).
 _FINGER_BITS = (0, 1)  # contype, conaffinity
@@ -137,6 +141,9 @@ class TriFingerMujocoWriter:
         model.geom_rbound[self.geom] = self.geom_rbound * size  # the collision bounds scale with it
         model.geom_aabb[self.geom] = self.geom_aabb * size
         model.geom_friction[self.geom, 0] = values["block_friction"]
+        # Below MIN_FRICTION the contacts are normal-only: there MuJoCo's pyramidal cone degenerates
+        # and a resting cube is thrown off the table.
+        model.geom_condim[self.geom] = 3 if values["block_friction"] >= MIN_FRICTION else 1
         model.dof_damping[self.finger_dofs] = values["damping"]
         model.opt.gravity[:] = (0.0, 0.0, values["gravity"])
         model.key_qpos[self.key, self.cube_qpos + 2] = values["block_size"] / 2.0  # experiments start resting
@@ -346,7 +353,8 @@ All but `perception_frequency` are model fields (the table's `field` column in t
 them); they are written relative to the compiled model, never compounding, and `mj_setConst`
 recomputes what depends on them. The cube's geom has contact priority, so `block_friction` is the
 friction of every contact the cube makes (cube-table exactly, as in bullet; bullet gives the
-fingers' contacts with the cube half of it). `damping` is the finger joints' `dof_damping`.
+fingers' contacts with the cube half of it). Below 0.001 the cube's contacts are frictionless
+(MuJoCo's friction cone degenerates there and would throw the cube off the table). `damping` is the finger joints' `dof_damping`.
 `block_size` resizes the box where it is, lifted so that a resting cube still rests.
 
 ## Interventions

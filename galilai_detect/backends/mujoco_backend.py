@@ -16,6 +16,7 @@ from mujoco import rollout as mj_rollout
 
 from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
 from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
+from galilai_envs.perception import held_steps
 from galilai_envs.structure import mujoco_structure_id
 
 __all__ = ["MujocoCopy", "MujocoBackend"]
@@ -32,6 +33,9 @@ class MujocoCopy:
     frame_skip: int
     action_low: np.ndarray
     action_high: np.ndarray
+    #: Sensor refreshes per env step: an env that holds its observations between refreshes
+    #: (``sensor_rate`` < 1) shows the same held frames in its experiments.
+    sensor_rate: float = 1.0
 
 
 class MujocoBackend(ExperimentBackend):
@@ -39,7 +43,9 @@ class MujocoBackend(ExperimentBackend):
 
     The observation of a frame is the physical state after the env step, ``[qpos, qvel]``: the
     env's own observation plus what it hides, notably the root's absolute position, which the
-    paper found decisive. Every experiment starts from the model's initial state (``qpos0``, at
+    paper found decisive. An env whose sensors refresh only on some steps (its ``sensor_rate``,
+    e.g. TriFinger's ``perception_frequency``) shows the state of its last refresh in between, as
+    its own observations do (:func:`~galilai_envs.perception.held_steps`). Every experiment starts from the model's initial state (``qpos0``, at
     rest, or its keyframe :data:`~galilai_envs.mujoco_env.EXPERIMENT_KEYFRAME` if it has one),
     so results depend on nothing but the model and the actions.
     """
@@ -78,7 +84,7 @@ class MujocoBackend(ExperimentBackend):
         mujoco.mj_getState(model, data, state, _STATE)
         box = base.action_space
         return MujocoCopy(model, state, int(base.frame_skip), np.asarray(box.low, np.float64).copy(),
-                          np.asarray(box.high, np.float64).copy())
+                          np.asarray(box.high, np.float64).copy(), float(getattr(base, "sensor_rate", 1.0)))
 
     @classmethod
     def save_copies(cls, copies: Sequence[MujocoCopy], directory: Path) -> bool:
@@ -86,7 +92,7 @@ class MujocoBackend(ExperimentBackend):
         for i, c in enumerate(copies):
             mujoco.mj_saveModel(c.model, str(directory / f"train_{i}.mjb"))
             np.savez(directory / f"train_{i}.npz", initial_state=c.initial_state, frame_skip=c.frame_skip,
-                     action_low=c.action_low, action_high=c.action_high)
+                     action_low=c.action_low, action_high=c.action_high, sensor_rate=c.sensor_rate)
         return True
 
     @classmethod
@@ -103,6 +109,7 @@ class MujocoBackend(ExperimentBackend):
                 if missing:
                     raise ValueError(f"{name} lacks {sorted(missing)}")
                 initial, frame_skip, low, high = z["initial_state"], z["frame_skip"], z["action_low"], z["action_high"]
+                rate = z["sensor_rate"] if "sensor_rate" in z.files else np.float64(1.0)  # older saves: every step
             try:
                 model = mujoco.MjModel.from_binary_path(str(directory / f"train_{i}.mjb"))
             except Exception as exc:  # MuJoCo's own message says little: name the file
@@ -117,7 +124,9 @@ class MujocoBackend(ExperimentBackend):
                     raise ValueError(f"{name}: action bounds must be {model.nu} finite numbers, got shape {bound.shape}")
             if not (low <= high).all():
                 raise ValueError(f"{name}: an action's lower bound exceeds its upper bound")
-            copies.append(MujocoCopy(model, initial, int(frame_skip), low, high))
+            if rate.shape != () or not 0.0 < float(rate) <= 1.0:
+                raise ValueError(f"{name}: sensor_rate must be a number in (0, 1], got {rate!r}")
+            copies.append(MujocoCopy(model, initial, int(frame_skip), low, high, float(rate)))
         return copies
 
     @staticmethod
@@ -151,6 +160,12 @@ class MujocoBackend(ExperimentBackend):
         state, _ = self._pool.rollout(models, self._datas, initial, control)
         frames = state[:, self._frame_skip - 1 :: self._frame_skip]  # state after each env step
         obs = np.ascontiguousarray(frames[..., self._qpos_qvel]).reshape(plans, self.n_envs, steps, -1)
+        start = initial[:, self._qpos_qvel].reshape(plans, self.n_envs, -1)
+        for e, c in enumerate(self.copies):
+            if c.sensor_rate < 1.0:  # the env's observation hold: frame t shows the state of its last refresh
+                held = held_steps(c.sensor_rate, steps)
+                with_start = np.concatenate([start[:, e, None], obs[:, e]], axis=1)
+                obs[:, e] = with_start[:, held]
         # MuJoCo resets a diverging simulation to its initial state and carries on, so a jump
         # back in time marks instability as surely as a NaN does.
         dt = np.tile(self._timestep, plans)[:, None] * self._frame_skip
@@ -158,7 +173,6 @@ class MujocoBackend(ExperimentBackend):
         on_time = np.isclose(frames[..., self._time.start], expected, rtol=0, atol=1e-9)
         finite = np.isfinite(frames).all(axis=2)
         valid = (on_time & finite).all(axis=1).reshape(plans, self.n_envs)
-        start = initial[:, self._qpos_qvel].reshape(plans, self.n_envs, -1)
         return Trajectories(obs=obs, valid=valid, initial=start)
 
     def close(self) -> None:
