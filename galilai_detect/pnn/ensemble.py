@@ -368,7 +368,9 @@ def fit_ensembles(
     Args:
         models: Ensembles with the same hyperparameters, on one device.
         data: Per model, its ``(states, actions, next_states)``.
-        epochs, batch_size, lr: As for :meth:`ProbabilisticEnsemble.fit`, the same for all.
+        epochs: As for :meth:`ProbabilisticEnsemble.fit`, the same for all.
+        batch_size: As for :meth:`ProbabilisticEnsemble.fit`.
+        lr: As for :meth:`ProbabilisticEnsemble.fit`.
         seeds: Per model, the seed of its fit (``None``: fresh entropy, recorded in ``fit_info``).
         progress: Show a progress bar over epochs.
 
