@@ -42,3 +42,6 @@ def make_trifinger_push(engine: str = "pybullet", **kwargs: Any) -> gym.Env:
 
 #: Read by :func:`~galilai_envs.factors.env_factor_specs` from the entry point, as from an env class.
 make_trifinger_push.factor_specs: Mapping[str, FactorSpec] = TRIFINGER_FACTORS  # type: ignore[attr-defined]
+#: The class each engine builds, for tables of the registered envs.
+make_trifinger_push.env_class_names: Mapping[str, str] = {  # type: ignore[attr-defined]
+    "pybullet": "CausalTriFingerPushEnv", "mujoco": "CausalTriFingerPushMujocoEnv"}

@@ -53,7 +53,11 @@ def env_table() -> str:
     for env_id in galilai_envs.ENV_IDS:
         spec = gym.spec(env_id)
         names = ", ".join(f"`{name}`" for name in env_factor_specs(env_id))
-        rows.append(f"| `{env_id}` | `{spec.entry_point.split(':')[-1]}` | {spec.max_episode_steps} | {names} |")
+        creator = gym.envs.registration.load_env_creator(spec.entry_point)
+        classes = getattr(creator, "env_class_names", None)  # an entry point that picks an engine
+        label = (", ".join(f"`{c}` ({engine})" for engine, c in classes.items()) if classes
+                 else f"`{spec.entry_point.split(':')[-1]}`")
+        rows.append(f"| `{env_id}` | {label} | {spec.max_episode_steps} | {names} |")
     return "\n".join(rows)
 
 
