@@ -157,7 +157,7 @@ def test_older_stores_read_but_not_extended_newer_refused(tmp_path):
     db = tmp_path / DB_NAME
     conn = sqlite3.connect(db)
     with conn:  # a version 2 store: no calibration_time column
-        conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION - 1),))
+        conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", ("2",))
         conn.execute("ALTER TABLE results DROP COLUMN calibration_time")
     conn.close()
     with ResultStore(db) as store:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-__all__ = ["RowStatus", "ResultRow", "KEY_FIELDS", "utc_now"]
+__all__ = ["RowStatus", "ResultRow", "PassiveRow", "KEY_FIELDS", "PASSIVE_KEY_FIELDS", "utc_now"]
 
 #: The fields that identify a row: a store holds at most one row per key.
 KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "unseen_value", "seen_value")
@@ -123,6 +123,11 @@ class ResultRow:
         out["status"] = self.status.value
         return out
 
+    @property
+    def cell(self) -> tuple[float, float]:
+        """``(unseen_value, seen_value)``."""
+        return (self.unseen_value, self.seen_value)
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ResultRow":
         """A row from a dict of its fields (an ``id`` key, the store's row number, is ignored).
@@ -130,13 +135,145 @@ class ResultRow:
         Raises:
             ValueError: A field is missing (one without a default) or a key is not a field.
         """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names - {"id"}
-        if unknown:
-            raise ValueError(f"a result row has no fields {sorted(unknown)}")
-        required = {f.name for f in dataclasses.fields(cls)
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-        missing = required - set(data)
-        if missing:
-            raise ValueError(f"result row lacks {sorted(missing)}")
-        return cls(**{k: v for k, v in data.items() if k in names})
+        return _from_dict(cls, data)
+
+
+def _from_dict(cls: Any, data: Mapping[str, Any]) -> Any:
+    """An instance of row class ``cls`` from a dict of its fields (``id`` ignored)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names - {"id"}
+    if unknown:
+        raise ValueError(f"a result row has no fields {sorted(unknown)}")
+    required = {f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    missing = required - set(data)
+    if missing:
+        raise ValueError(f"result row lacks {sorted(missing)}")
+    return cls(**{k: v for k, v in data.items() if k in names})
+
+
+#: The fields that identify a passive row (:class:`PassiveRow`).
+PASSIVE_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "factor", "shift", "shift_value", "aggregate")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PassiveRow:
+    """One row of the passive results table: one passive detector, fitted with one seed, watching
+    the test episodes of one (factor, shift size) through one aggregate (fields in column order).
+
+    Per-step metrics pool every step of the cell's test episodes (label: the step's transition
+    ran under the shifted factors). Alarm metrics are per episode, at the threshold calibrated on
+    held-out nominal episodes: an alarm before the episode's shift step is a false alarm, one at or
+    after it a detection, ``delay`` steps after the shift (0: on the first shifted transition).
+
+    Raises:
+        ValueError: ``status`` is not a :class:`RowStatus` value, an ``ok`` row has no
+            threshold, or an ``error`` row no traceback.
+    """
+
+    task_id: str
+    """The passive sweep's task identity (env, policy, episodes, alarm: :meth:`PassiveSweep.task_identity`)."""
+    sweep_id: str
+    """The full identity of the sweep whose run wrote the row."""
+    detector: str
+    """The detector's label."""
+    detector_config: str
+    """The hash of the detector's name and params (:meth:`DetectorSpec.config_id`)."""
+    detector_name: str
+    """The detector's passive registry name or ``"module:Class"``."""
+    seed: int
+    """The run seed (episodes and the detector's fit descend from it)."""
+    factor: str
+    """The factor shifted mid-episode."""
+    shift: str
+    """``"minor"`` or ``"severe"``."""
+    shift_value: float
+    """The factor's value after the shift (relative shifts resolved against its nominal value)."""
+    aggregate: str
+    """The streaming aggregate's label (``"raw"``, ``"window_mean(window=10)"``, ``"cusum(drift=1.0)"``)."""
+    cell_seed: int
+    """The reset seed of the cell's first test episode (:func:`~galilai_detect.bench.passive_work.test_seed`)."""
+    status: RowStatus
+    """``ok`` or ``error``."""
+    auroc: float | None = None
+    """Per-step AUROC of the aggregated statistic (NaN, stored NULL, without both labels)."""
+    average_precision: float | None = None
+    """Per-step average precision, shifted steps positive."""
+    fpr_at_95tpr: float | None = None
+    """Per-step false-positive rate at the lowest threshold that flags 95% of the shifted steps."""
+    threshold: float | None = None
+    """The alarm threshold, calibrated on the held-out nominal episodes."""
+    false_alarm_rate: float | None = None
+    """Share of test episodes that alarm before their shift (or, unshifted, at all)."""
+    detection_rate: float | None = None
+    """Share of the shifted test episodes whose first alarm comes at or after the shift."""
+    median_delay: float | None = None
+    """Median steps from the shift to the alarm over the detected episodes (NULL: none)."""
+    mean_delay: float | None = None
+    """Mean of the same delays."""
+    n_episodes: int | None = None
+    """Test episodes."""
+    n_steps: int | None = None
+    """Test steps scored."""
+    n_shifted: int | None = None
+    """Of those, steps after the shift."""
+    fit_time: float | None = None
+    """Seconds of the fit on the training episodes (shared by the cells of a unit)."""
+    calibration_time: float | None = None
+    """Seconds of scoring the calibration episodes and setting the thresholds (shared)."""
+    collect_time: float | None = None
+    """Seconds of running the policy for the cell's test episodes."""
+    score_time: float | None = None
+    """Seconds of the detector's ``score`` on the cell's test transitions."""
+    wall_time: float
+    """Seconds of the whole cell."""
+    params: dict[str, Any]
+    """The detector's parameters, JSON."""
+    versions: dict[str, str]
+    """Versions of Python and of the packages results may depend on, in the worker."""
+    info: dict[str, Any] | None = None
+    """Per-episode details, JSON: shift steps, first alarms, delays, a few score traces."""
+    error: str | None = None
+    """One line saying what failed (``error`` rows)."""
+    traceback: str | None = None
+    """The full traceback (``error`` rows)."""
+    worker: str | None = None
+    """Who computed the row, ``host:pid``."""
+    attempts: int = 1
+    """How many times the cell was computed."""
+    started_at: str
+    """When the cell (or, for a failed fit, the fit) started: UTC, ISO 8601."""
+    finished_at: str
+    """When the row was finished: UTC, ISO 8601."""
+
+    def __post_init__(self) -> None:
+        try:
+            status = RowStatus(self.status)
+        except ValueError:
+            raise ValueError(f"a row's status is 'ok' or 'error', got {self.status!r}") from None
+        object.__setattr__(self, "status", status)
+        if status is RowStatus.OK and self.threshold is None:
+            raise ValueError("an ok passive row needs its threshold")
+        if status is RowStatus.ERROR and self.traceback is None:
+            raise ValueError("an error row needs a traceback")
+
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """The row's :data:`PASSIVE_KEY_FIELDS` values."""
+        return tuple(getattr(self, name) for name in PASSIVE_KEY_FIELDS)
+
+    @property
+    def cell(self) -> tuple[str, str, float, str]:
+        """``(factor, shift, shift_value, aggregate)``."""
+        return (self.factor, self.shift, self.shift_value, self.aggregate)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a dict, ``status`` as its string."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["status"] = self.status.value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "PassiveRow":
+        """A row from a dict of its fields (an ``id`` key is ignored); ``ValueError`` if malformed."""
+        return _from_dict(cls, data)

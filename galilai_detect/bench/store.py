@@ -29,7 +29,11 @@ Versions: a store records its :data:`SCHEMA_VERSION`. Version 3 rows have a
 ``calibration_time`` column (sweeps may calibrate their detectors on probe envs); version 2
 rows were computed under the ``SeedSequence`` seeding (:mod:`galilai_detect.seeding`) before
 calibration probes existed, version 1 rows under the earlier SHA-256 seeds. An older store can be
-read (``galilai bench report``; a column it lacks reads as ``None``) but not resumed or extended.
+read (``galilai bench report``; a column it lacks reads as ``None``) but not resumed or extended,
+except a version 3 store: version 4 only adds the ``passive_results`` table (the rows of passive
+sweeps, :class:`~galilai_detect.bench.row.PassiveRow`, keyed by task, detector, seed and
+``(factor, shift, shift_value, aggregate)``), so a version 3 store is brought to version 4 on its
+first write, its rows kept as they are.
 """
 
 from __future__ import annotations
@@ -46,26 +50,34 @@ from pathlib import Path
 from typing import Any
 
 from galilai_detect.bench.lease import LeaseOwner, check_lease_seconds
-from galilai_detect.bench.row import KEY_FIELDS, ResultRow, RowStatus, utc_now
-from galilai_detect.bench.sweep import Sweep, canonical_json
+from galilai_detect.bench.row import KEY_FIELDS, PASSIVE_KEY_FIELDS, PassiveRow, ResultRow, RowStatus, utc_now
+from galilai_detect.bench.sweep import AnySweep, canonical_json, sweep_from_dict
 from galilai_detect.jsonable import to_jsonable
 
-__all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "JOURNAL_MODES", "RowKey", "Claims", "row_key",
-           "utc_now"]
+__all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "PASSIVE_COLUMNS", "JOURNAL_MODES", "RowKey", "Claims",
+           "row_key", "utc_now"]
 
-#: ``(task_id, detector, detector_config, seed, unseen_value, seen_value)``: a row's key (:data:`KEY_FIELDS`).
-RowKey = tuple[str, str, str, int, float, float]
+#: ``(task_id, detector, detector_config, seed, *cell)``: a row's key (:data:`KEY_FIELDS`: the cell is
+#: ``(unseen_value, seen_value)``; a passive row's :data:`PASSIVE_KEY_FIELDS`: ``(factor, shift,
+#: shift_value, aggregate)``).
+RowKey = tuple[Any, ...]
 
 #: SQLite journal modes a store may use: ``wal`` (default: one machine) or ``delete`` (a store
 #: on a network file system shared by several machines, where WAL's shared memory cannot work).
 JOURNAL_MODES = ("wal", "delete")
 
 #: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning;
-#: 3: and a ``calibration_time`` column).
-SCHEMA_VERSION = 3
+#: 3: and a ``calibration_time`` column; 4: and a ``passive_results`` table).
+SCHEMA_VERSION = 4
+
+#: Stores of this version are brought to :data:`SCHEMA_VERSION` on their first write: their
+#: rows mean what they meant (version 4 only adds the passive table).
+_MIGRATABLE = 3
 
 #: The columns a result row carries, in table order (``id`` excluded): the ResultRow fields.
 RESULT_COLUMNS = tuple(f.name for f in dataclasses.fields(ResultRow))
+#: The columns of the ``passive_results`` table: the :class:`PassiveRow` fields.
+PASSIVE_COLUMNS = tuple(f.name for f in dataclasses.fields(PassiveRow))
 
 
 #: Column types by a field's type; ``object`` stands for every other type, stored as JSON text.
@@ -120,10 +132,10 @@ class _Column:
         return value
 
 
-def _columns() -> tuple[_Column, ...]:
-    hints = typing.get_type_hints(ResultRow)
+def _columns(row_class: type = ResultRow) -> tuple[_Column, ...]:
+    hints = typing.get_type_hints(row_class)
     out = []
-    for f in dataclasses.fields(ResultRow):
+    for f in dataclasses.fields(row_class):
         args = typing.get_args(hints[f.name])
         nullable = type(None) in args
         base = next((a for a in args if a is not type(None)), hints[f.name]) if nullable else hints[f.name]
@@ -132,8 +144,42 @@ def _columns() -> tuple[_Column, ...]:
     return tuple(out)
 
 
-_COLUMNS = _columns()
-_COLUMNS_DDL = ",\n    ".join(c.ddl() for c in _COLUMNS)
+@dataclasses.dataclass(frozen=True)
+class _Table:
+    """A row kind's table: its row class, columns, key, and the statements that find and upsert rows."""
+
+    name: str
+    row_class: type
+    key_fields: tuple[str, ...]
+    columns: tuple[_Column, ...]
+
+    @property
+    def column_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.columns)
+
+    @property
+    def find(self) -> str:
+        return f"SELECT status, attempts FROM {self.name} WHERE {' AND '.join(f'{k} = ?' for k in self.key_fields)}"
+
+    @property
+    def upsert(self) -> str:
+        # A new row is inserted; an error row with the same key is replaced and its attempts counted.
+        names = self.column_names
+        return (f"INSERT INTO {self.name} ({', '.join(names)}) VALUES ({', '.join('?' for _ in names)}) "
+                f"ON CONFLICT ({', '.join(self.key_fields)}) DO UPDATE SET "
+                + ", ".join(f"{c} = excluded.{c}" for c in names if c not in self.key_fields and c != "attempts")
+                + f", attempts = {self.name}.attempts + 1 WHERE {self.name}.status = '{RowStatus.ERROR.value}'")
+
+    def ddl(self, checks: Sequence[str]) -> str:
+        body = ",\n    ".join([*(c.ddl() for c in self.columns), *checks, f"UNIQUE ({', '.join(self.key_fields)})"])
+        return f"CREATE TABLE IF NOT EXISTS {self.name} (\n    id INTEGER PRIMARY KEY,\n    {body}\n);"
+
+
+_ACTIVE = _Table("results", ResultRow, KEY_FIELDS, _columns(ResultRow))
+_PASSIVE = _Table("passive_results", PassiveRow, PASSIVE_KEY_FIELDS, _columns(PassiveRow))
+_TABLES = {"active": _ACTIVE, "passive": _PASSIVE}
+_COLUMNS = _ACTIVE.columns
+_ERROR_HAS_TRACEBACK = f"CHECK (status = '{RowStatus.OK.value}' OR traceback IS NOT NULL)"
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (
@@ -147,13 +193,8 @@ CREATE TABLE IF NOT EXISTS sweeps (
     spec TEXT NOT NULL,
     registered_at TEXT NOT NULL
 );
-CREATE TABLE IF NOT EXISTS results (
-    id INTEGER PRIMARY KEY,
-    {_COLUMNS_DDL},
-    CHECK (status = '{RowStatus.ERROR.value}' OR is_ootd IS NOT NULL),
-    CHECK (status = '{RowStatus.OK.value}' OR traceback IS NOT NULL),
-    UNIQUE ({', '.join(KEY_FIELDS)})
-);
+{_ACTIVE.ddl([f"CHECK (status = '{RowStatus.ERROR.value}' OR is_ootd IS NOT NULL)", _ERROR_HAS_TRACEBACK])}
+{_PASSIVE.ddl([f"CHECK (status = '{RowStatus.ERROR.value}' OR threshold IS NOT NULL)", _ERROR_HAS_TRACEBACK])}
 CREATE TABLE IF NOT EXISTS claims (
     unit_key TEXT PRIMARY KEY,
     owner TEXT NOT NULL,
@@ -167,20 +208,25 @@ CREATE INDEX IF NOT EXISTS claims_owner ON claims (owner);
 INSERT OR IGNORE INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');
 """
 
-_FIND_ROW = f"SELECT status, attempts FROM results WHERE {' AND '.join(f'{k} = ?' for k in KEY_FIELDS)}"
-
-
-def row_key(row: ResultRow | Mapping[str, Any] | sqlite3.Row) -> RowKey:
-    """The key of a row (a :class:`ResultRow`, or a dict or database row of its fields)."""
-    if isinstance(row, ResultRow):
-        return row.key  # type: ignore[return-value]
-    return tuple(row[k] for k in KEY_FIELDS)  # type: ignore[return-value]
+def row_key(row: ResultRow | PassiveRow | Mapping[str, Any] | sqlite3.Row) -> RowKey:
+    """The key of a row (a :class:`ResultRow` or :class:`PassiveRow`, or a dict or database row
+    of an active row's fields)."""
+    if isinstance(row, (ResultRow, PassiveRow)):
+        return row.key
+    return tuple(row[k] for k in KEY_FIELDS)
 
 
 def unit_key(key: RowKey) -> str:
     """How the claims table names the cell of row key ``key``."""
-    task, detector, config, seed, unseen, seen = key
-    return json.dumps([task, detector, config, int(seed), float(unseen), float(seen)])
+    if len(key) == len(KEY_FIELDS):
+        task, detector, config, seed, unseen, seen = key
+        return json.dumps([task, detector, config, int(seed), float(unseen), float(seen)])
+    task, detector, config, seed, factor, shift, value, aggregate = key
+    return json.dumps(["passive", task, detector, config, int(seed), factor, shift, float(value), aggregate])
+
+
+def _kind_of(sweep: AnySweep) -> str:
+    return "passive" if getattr(sweep, "protocol", "active") == "passive" else "active"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,13 +240,6 @@ class Claims:
     done: list[RowKey]
     """Finished: an ``ok`` row, or an ``error`` row the caller does not retry."""
 
-# A new row is inserted; an error row with the same key is replaced and its attempts counted.
-_UPSERT = (
-    f"INSERT INTO results ({', '.join(RESULT_COLUMNS)}) VALUES ({', '.join('?' for _ in RESULT_COLUMNS)}) "
-    f"ON CONFLICT ({', '.join(KEY_FIELDS)}) DO UPDATE SET "
-    + ", ".join(f"{c} = excluded.{c}" for c in RESULT_COLUMNS if c not in KEY_FIELDS and c != "attempts")
-    + f", attempts = results.attempts + 1 WHERE results.status = '{RowStatus.ERROR.value}'"
-)
 
 
 class ResultStore:
@@ -272,7 +311,7 @@ class ResultStore:
         self.close()
 
     # -- sweeps ----------------------------------------------------------------------------------
-    def register_sweep(self, sweep: Sweep) -> str:
+    def register_sweep(self, sweep: AnySweep) -> str:
         """Remember ``sweep`` (idempotent); return its identity."""
         self._check_writable()
         sweep_id = sweep.identity()
@@ -283,20 +322,21 @@ class ResultStore:
             )
         return sweep_id
 
-    def sweeps(self) -> list[Sweep]:
-        """The sweeps registered, oldest first."""
+    def sweeps(self) -> list[AnySweep]:
+        """The sweeps registered, oldest first (active :class:`Sweep` and :class:`PassiveSweep` alike)."""
         rows = self._conn.execute("SELECT spec FROM sweeps ORDER BY registered_at, rowid").fetchall()
-        return [Sweep.from_dict(json.loads(r["spec"])) for r in rows]
+        return [sweep_from_dict(json.loads(r["spec"])) for r in rows]
 
     # -- rows ------------------------------------------------------------------------------------
-    def write(self, row: ResultRow | Mapping[str, Any], owner: LeaseOwner | None = None) -> bool:
+    def write(self, row: ResultRow | PassiveRow | Mapping[str, Any], owner: LeaseOwner | None = None) -> bool:
         """Commit one finished row in its own transaction.
 
         A new row is inserted; an ``error`` row with the same key is replaced (``attempts``
         incremented); an ``ok`` row is never overwritten. Returns whether the row was written.
 
         Args:
-            row: The row, or a dict of its fields (:meth:`ResultRow.from_dict`).
+            row: The row (a :class:`PassiveRow` goes to the ``passive_results`` table), or a
+                dict of an active row's fields (:meth:`ResultRow.from_dict`).
             owner: Release this driver's claim on the row's cell in the same transaction (so a
                 kill between the two cannot leave a finished cell claimed, nor a released one unwritten).
 
@@ -304,11 +344,12 @@ class ResultStore:
             ValueError: A dict that is not a valid row, or a store of an older schema version.
         """
         self._check_writable()
-        if not isinstance(row, ResultRow):
+        if not isinstance(row, (ResultRow, PassiveRow)):
             row = ResultRow.from_dict(row)
-        values = [c.to_sql(getattr(row, c.name)) for c in _COLUMNS]
+        table = _PASSIVE if isinstance(row, PassiveRow) else _ACTIVE
+        values = [c.to_sql(getattr(row, c.name)) for c in table.columns]
         with self._transaction():
-            cur = self._conn.execute(_UPSERT, values)
+            cur = self._conn.execute(table.upsert, values)
             written = cur.rowcount > 0
             if owner is not None:
                 self._conn.execute("DELETE FROM claims WHERE unit_key = ? AND owner = ?",
@@ -317,7 +358,7 @@ class ResultStore:
 
     # -- claims ----------------------------------------------------------------------------------
     def claim(self, owner: LeaseOwner, keys: Sequence[RowKey], lease: float,
-              retry: Mapping[RowKey, int] | None = None) -> Claims:
+              retry: Mapping[RowKey, int] | None = None, kind: str = "active") -> Claims:
         """Claim for ``owner``, for ``lease`` seconds, those of the cells ``keys`` that are to do
         and not held by another driver, in one ``BEGIN IMMEDIATE`` transaction (so two drivers
         never both get a cell).
@@ -333,12 +374,13 @@ class ResultStore:
         """
         self._check_writable()
         lease = check_lease_seconds(lease)
+        find = _table(kind).find
         retry = retry or {}
         granted, elsewhere, done = [], [], []
         with self._transaction():
             now = time.time()
             for key in keys:
-                found = self._conn.execute(_FIND_ROW, key).fetchone()
+                found = self._conn.execute(find, key).fetchone()
                 if found is not None and not (found["status"] == RowStatus.ERROR.value
                                               and retry.get(key) == found["attempts"]):
                     done.append(key)
@@ -377,44 +419,59 @@ class ResultStore:
         return [{"key": tuple(json.loads(r["unit_key"])), **{k: r[k] for k in r.keys() if k != "unit_key"}}
                 for r in rows]
 
-    def error_attempts(self, sweep: Sweep) -> dict[RowKey, int]:
+    def error_attempts(self, sweep: AnySweep) -> dict[RowKey, int]:
         """``attempts`` of each of the sweep's ``error`` rows, by key (what :meth:`claim` retries)."""
-        return {row_key(r): r["attempts"] for r in self._rows_of(sweep, (RowStatus.ERROR,))}
+        fields = _TABLES[_kind_of(sweep)].key_fields
+        return {tuple(r[k] for k in fields): r["attempts"] for r in self._rows_of(sweep, (RowStatus.ERROR,))}
 
-    def done_keys(self, sweep: Sweep, include_errors: bool = False) -> set[tuple[str, int, float, float]]:
-        """``(detector label, seed, unseen value, seen value)`` of the sweep's rows that a run skips:
-        those with status ``ok`` (and ``error`` ones too if ``include_errors``)."""
+    def done_keys(self, sweep: AnySweep, include_errors: bool = False) -> set[tuple[Any, ...]]:
+        """``(detector label, seed, *cell)`` of the sweep's rows that a run skips: those with status
+        ``ok`` (and ``error`` ones too if ``include_errors``). An active cell is ``(unseen value,
+        seen value)``, a passive one ``(factor, shift, shift value, aggregate)``."""
         statuses = (RowStatus.OK, RowStatus.ERROR) if include_errors else (RowStatus.OK,)
-        return {(r["detector"], r["seed"], r["unseen_value"], r["seen_value"]) for r in self._rows_of(sweep, statuses)}
+        cell = _TABLES[_kind_of(sweep)].key_fields[4:]
+        return {(r["detector"], r["seed"], *(r[c] for c in cell)) for r in self._rows_of(sweep, statuses)}
 
-    def rows(self, sweep: Sweep | None = None, status: RowStatus | str | None = None) -> list[dict[str, Any]]:
-        """Rows as dicts: ``id`` and every :class:`ResultRow` field, JSON decoded, ``status`` a
-        string; those of ``sweep`` (its task, its detectors' labels and configurations, its
-        seeds) if given, and of one ``status`` if given."""
+    def rows(self, sweep: AnySweep | None = None, status: RowStatus | str | None = None,
+             kind: str = "active") -> list[dict[str, Any]]:
+        """Rows as dicts: ``id`` and every row field, JSON decoded, ``status`` a string; those of
+        ``sweep`` (its task, its detectors' labels and configurations, its seeds) if given, and of
+        one ``status`` if given. Without a sweep, ``kind`` chooses the table: ``"active"``
+        (:class:`ResultRow`) or ``"passive"`` (:class:`PassiveRow`); a sweep chooses its own."""
         statuses = (RowStatus(status),) if status else tuple(RowStatus)
+        table = _table(kind) if sweep is None else _TABLES[_kind_of(sweep)]
         if sweep is None:
             marks = ", ".join("?" for _ in statuses)
-            raw = self._conn.execute(f"SELECT * FROM results WHERE status IN ({marks}) ORDER BY id",
+            raw = self._conn.execute(f"SELECT * FROM {table.name} WHERE status IN ({marks}) ORDER BY id",
                                      [s.value for s in statuses]).fetchall()
         else:
             raw = self._rows_of(sweep, statuses)
-        return [_decode(r) for r in raw]
+        return [_decode(r, table) for r in raw]
 
-    def count(self) -> int:
-        """How many rows the store holds."""
-        return int(self._conn.execute("SELECT COUNT(*) FROM results").fetchone()[0])
+    def count(self, kind: str | None = None) -> int:
+        """How many rows the store holds (of one ``kind``, ``"active"`` or ``"passive"``, if given)."""
+        tables = _TABLES.values() if kind is None else [_table(kind)]
+        return sum(int(self._conn.execute(f"SELECT COUNT(*) FROM {t.name}").fetchone()[0]) for t in tables)
 
-    def _rows_of(self, sweep: Sweep, statuses: Iterable[RowStatus]) -> list[sqlite3.Row]:
+    def _rows_of(self, sweep: AnySweep, statuses: Iterable[RowStatus]) -> list[sqlite3.Row]:
         statuses = tuple(statuses)
+        table = _TABLES[_kind_of(sweep)]
         pairs = [(d.key, d.config_id()) for d in sweep.detectors]
         raw = self._conn.execute(
-            f"SELECT * FROM results WHERE task_id = ? AND status IN ({', '.join('?' for _ in statuses)}) ORDER BY id",
+            f"SELECT * FROM {table.name} WHERE task_id = ? AND status IN ({', '.join('?' for _ in statuses)}) "
+            "ORDER BY id",
             (sweep.task_identity(), *(s.value for s in statuses)),
         ).fetchall()
         seeds = set(sweep.seeds)
         return [r for r in raw if (r["detector"], r["detector_config"]) in pairs and r["seed"] in seeds]
 
     def _check_writable(self) -> None:
+        if self.schema_version == _MIGRATABLE:
+            # version 3 rows mean what version 4 rows mean; the passive table already exists (the
+            # schema script creates missing tables at every open): only the version changes
+            with self._transaction():
+                self._conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
+            self.schema_version = SCHEMA_VERSION
         if self.schema_version < SCHEMA_VERSION:
             raise ValueError(
                 f"{self.path} is a version {self.schema_version} results store, written by an earlier galilai "
@@ -432,8 +489,14 @@ class ResultStore:
         self._conn.execute("COMMIT")
 
 
-def _decode(row: sqlite3.Row) -> dict[str, Any]:
+def _table(kind: str) -> _Table:
+    if kind not in _TABLES:
+        raise ValueError(f"a row kind is 'active' or 'passive', got {kind!r}")
+    return _TABLES[kind]
+
+
+def _decode(row: sqlite3.Row, table: _Table = _ACTIVE) -> dict[str, Any]:
     present = set(row.keys())  # an older store lacks the newer columns: they read as None
     out = {"id": row["id"]}
-    out.update((c.name, c.from_sql(row[c.name]) if c.name in present else None) for c in _COLUMNS)
+    out.update((c.name, c.from_sql(row[c.name]) if c.name in present else None) for c in table.columns)
     return out

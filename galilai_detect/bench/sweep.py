@@ -43,7 +43,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Union
 
 import tomli_w
 
@@ -55,10 +55,18 @@ except ImportError:  # Python 3.10: the same parser, from PyPI
 from galilai_detect.jsonable import to_jsonable
 from galilai_envs.factors import env_factor_specs
 
-__all__ = ["DetectorSpec", "Sweep", "load_sweep", "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal",
+if TYPE_CHECKING:
+    from galilai_detect.bench.passive_sweep import PassiveSweep
+
+__all__ = ["DetectorSpec", "Sweep", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
-_SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors", "calibration"}
+_SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors", "calibration",
+               "protocol"}
+
+#: What a sweep file's ``protocol`` may say: ``"active"`` (the default, this module's :class:`Sweep`)
+#: or ``"passive"`` (:class:`~galilai_detect.bench.passive_sweep.PassiveSweep`).
+PROTOCOLS = ("active", "passive")
 _CALIBRATION_KEYS = {"probes"}
 
 
@@ -306,6 +314,9 @@ class Sweep:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "Sweep":
+        if data.get("protocol", "active") != "active":
+            raise ValueError(f"sweep {data.get('name', '?')!r}: protocol {data.get('protocol')!r} is not an active "
+                             "sweep's (read passive sweeps with sweep_from_dict or load_sweep)")
         unknown = set(data) - _SWEEP_KEYS
         if unknown:
             raise ValueError(f"sweep: unknown keys {sorted(unknown)}; known: {sorted(_SWEEP_KEYS)}")
@@ -356,6 +367,10 @@ class Sweep:
         return path
 
 
+#: An active :class:`Sweep` or a :class:`~galilai_detect.bench.passive_sweep.PassiveSweep`.
+AnySweep = Union[Sweep, "PassiveSweep"]
+
+
 def _probes(table: Any) -> int:
     """The probe count of a file's ``[calibration]`` table (the Sweep checks its value)."""
     if not isinstance(table, Mapping):
@@ -376,8 +391,27 @@ def _yaml() -> Any:
     return yaml
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read a sweep file (``.toml``, ``.yaml`` or ``.yml``)."""
+def sweep_from_dict(data: Mapping[str, Any]) -> "AnySweep":
+    """A :class:`Sweep`, or a :class:`~galilai_detect.bench.passive_sweep.PassiveSweep` when
+    ``data["protocol"]`` is ``"passive"``.
+
+    Raises:
+        ValueError: An unknown protocol, or what the sweep's own ``from_dict`` rejects.
+    """
+    if not isinstance(data, Mapping):
+        raise ValueError("a sweep is a table/mapping")
+    protocol = data.get("protocol", "active")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"sweep {data.get('name', '?')!r}: unknown protocol {protocol!r}; use one of {PROTOCOLS}")
+    if protocol == "passive":
+        from galilai_detect.bench.passive_sweep import PassiveSweep
+
+        return PassiveSweep.from_dict(data)
+    return Sweep.from_dict(data)
+
+
+def load_sweep(path: str | Path) -> "AnySweep":
+    """Read a sweep file (``.toml``, ``.yaml`` or ``.yml``), active or passive (its ``protocol``)."""
     path = Path(path)
     if path.suffix in (".yaml", ".yml"):
         data = _yaml().safe_load(path.read_text())
@@ -388,26 +422,27 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ValueError(f"{path}: a sweep file ends in .toml, .yaml or .yml")
     if not isinstance(data, Mapping):
         raise ValueError(f"{path}: a sweep file holds one table/mapping")
-    return Sweep.from_dict(data)
+    return sweep_from_dict(data)
 
 
 def _sweep_dir() -> Any:
     return resources.files("galilai_detect.bench").joinpath("sweeps")
 
 
-def shipped_sweeps() -> dict[str, Sweep]:
-    """The sweeps shipped with the package (the paper's panes and their ``-quick`` variants)."""
+def shipped_sweeps() -> dict[str, "AnySweep"]:
+    """The sweeps shipped with the package (the paper's panes, the passive sweeps, and their
+    ``-quick`` variants)."""
     out = {}
     for entry in sorted(_sweep_dir().iterdir(), key=lambda e: e.name):
         if entry.name.endswith(".toml"):
-            sweep = Sweep.from_dict(tomllib.loads(entry.read_text()))
+            sweep = sweep_from_dict(tomllib.loads(entry.read_text()))
             if sweep.name != entry.name[: -len(".toml")]:
                 raise ValueError(f"shipped sweep file {entry.name} is named {sweep.name!r} inside")
             out[sweep.name] = sweep
     return out
 
 
-def resolve_sweep(name_or_path: str | Path) -> Sweep:
+def resolve_sweep(name_or_path: str | Path) -> "AnySweep":
     """A shipped sweep by name, or a sweep file by path."""
     text = str(name_or_path)
     path = Path(text)
