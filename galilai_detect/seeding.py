@@ -17,6 +17,7 @@ same bits on every platform, process and thread count.
 | `CELL` | the harness: a cell's seed, from its two factor values | the values' float bits |
 | `GLOBALS` | the harness: Python's, NumPy's and torch's global generators before a fit | none |
 | `PROBES` | the harness: the calibration probe envs of a seed (their values; reset seed of probe *j*) | none; *j* |
+| `PASSIVE` | the harness's passive sweeps: training, calibration and test episodes, the detector's seed | 0, 1, 3; 2 and the cell |
 
 APIs that take an integer (``env.reset(seed=...)``, ``torch.Generator.manual_seed``, a
 detector's ``fit(seed=...)``) get :func:`derive_seed`, 32 bits drawn from the sequence; NumPy
@@ -43,6 +44,7 @@ class Stream(enum.IntEnum):
     CELL = 4
     GLOBALS = 5
     PROBES = 6
+    PASSIVE = 7
 
 
 def _check_seed(seed: object) -> int:

@@ -332,6 +332,10 @@ class PassiveSweep:
             value = getattr(self, what)
             if not isinstance(value, cls):
                 raise ValueError(f"sweep {self.name!r}: {what} must be a {cls.__name__}, got {value!r}")
+        need = math.ceil(1.0 / self.alarm.false_alarm_rate - 1 - 1e-9)
+        if self.alarm.per == "episode" and self.episodes.calibration < need:
+            raise ValueError(f"sweep {self.name!r}: a false-alarm rate of {self.alarm.false_alarm_rate} per episode "
+                             f"needs at least {need} calibration episodes, got {self.episodes.calibration}")
         aggregates = tuple(a if isinstance(a, AggregateSpec) else AggregateSpec.from_dict(a) for a in self.aggregates)
         labels = [a.label for a in aggregates]
         if not aggregates or len(set(labels)) != len(labels):

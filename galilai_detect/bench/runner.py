@@ -38,9 +38,11 @@ from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, Uni
 from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
 from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
-from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
+from galilai_detect.bench.passive_sweep import PassiveSweep, check_passive_against_env
+from galilai_detect.bench.passive_work import PassiveUnit
+from galilai_detect.bench.sweep import AnySweep, DetectorSpec, Sweep, check_against_env
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
-from galilai_detect.registry import resolve_detector_class
+from galilai_detect.registry import resolve_detector_class, resolve_passive_detector_class
 
 __all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES"]
 
@@ -57,7 +59,7 @@ class RunSummary:
     """What a run did. ``ok`` and ``errors`` count the rows this driver computed and stored;
     with other drivers on the store, ``ok + errors + by_others + in_progress_elsewhere == planned``."""
 
-    sweep: Sweep
+    sweep: AnySweep
     sweep_id: str
     database: Path
     planned: int = 0
@@ -99,12 +101,13 @@ def gym_error() -> type[Exception]:
     return gym.error.Error
 
 
-def _available(sweep: Sweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
+def _available(sweep: AnySweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
     specs = list(sweep.select(chosen).detectors) if chosen else list(sweep.detectors)
+    resolve = resolve_passive_detector_class if isinstance(sweep, PassiveSweep) else resolve_detector_class
     usable, skipped = [], {}
     for spec in specs:
         try:
-            resolve_detector_class(spec.name)
+            resolve(spec.name)
             usable.append(spec)
         except ValueError as e:
             if chosen:
@@ -113,16 +116,22 @@ def _available(sweep: Sweep, chosen: Sequence[str] | None) -> tuple[list[Detecto
     return usable, skipped
 
 
-def plan_units(sweep: Sweep, store: ResultStore, detectors: Sequence[DetectorSpec] | None = None,
+def _cells(sweep: AnySweep) -> tuple[tuple[Any, ...], ...]:
+    return sweep.cells() if isinstance(sweep, PassiveSweep) else sweep.cells
+
+
+def plan_units(sweep: AnySweep, store: ResultStore, detectors: Sequence[DetectorSpec] | None = None,
                keep_errors: bool = False, workers: int = 1, cells_per_unit: int | None = None,
-               sweep_id: str | None = None) -> list[WorkUnit]:
-    """The work units still to run, ids from 0."""
+               sweep_id: str | None = None) -> list[Any]:
+    """The work units still to run, ids from 0 (:class:`WorkUnit` of an active sweep,
+    :class:`~galilai_detect.bench.passive_work.PassiveUnit` of a passive one)."""
     done = store.done_keys(sweep, include_errors=keep_errors)
     specs = list(detectors) if detectors is not None else list(sweep.detectors)
+    all_cells = _cells(sweep)
     pairs = []
     for seed in sweep.seeds:
         for spec in specs:
-            cells = tuple(c for c in sweep.cells if (spec.key, seed, c[0], c[1]) not in done)
+            cells = tuple(c for c in all_cells if (spec.key, seed, *c) not in done)
             if cells:
                 pairs.append((spec, seed, cells))
     if cells_per_unit is not None and cells_per_unit < 1:
@@ -135,6 +144,13 @@ def plan_units(sweep: Sweep, store: ResultStore, detectors: Sequence[DetectorSpe
         else:
             size = cells_per_unit
         for start in range(0, len(cells), size):
+            if isinstance(sweep, PassiveSweep):
+                units.append(PassiveUnit(
+                    sweep_id=sweep_id or sweep.identity(), task_id=sweep.task_identity(), env_id=sweep.env_id,
+                    env_kwargs=dict(sweep.env_kwargs), policy=sweep.policy, episodes=sweep.episodes,
+                    alarm=sweep.alarm, aggregates=sweep.aggregates, detector=spec, seed=seed,
+                    cells=cells[start:start + size], unit_id=len(units)))
+                continue
             units.append(WorkUnit(
                 sweep_id=sweep_id or sweep.identity(), task_id=sweep.task_identity(), env_id=sweep.env_id,
                 env_kwargs=dict(sweep.env_kwargs), seen_factor=sweep.seen_factor,
@@ -145,14 +161,14 @@ def plan_units(sweep: Sweep, store: ResultStore, detectors: Sequence[DetectorSpe
     return units
 
 
-def _lost_cell_row(unit: WorkUnit, cell: Cell, reason: str, elapsed: float, started: str) -> ResultRow:
+def _lost_cell_row(unit: Any, cell: Any, reason: str, elapsed: float, started: str) -> Any:
     """The row of a cell whose worker died while computing it (or whose unit failed outside a cell)."""
     return unit.cell_row(cell, status=RowStatus.ERROR, wall_time=elapsed, params=dict(unit.detector.params),
                          versions=package_versions(), error=reason.strip().splitlines()[-1], traceback=reason,
                          started_at=started, finished_at=utc_now())
 
 
-def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None = None,
+def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | None = None,
               executor: str | Executor = "local", workers: int | None = None, address: str | None = None,
               keep_errors: bool = False, cells_per_unit: int | None = None, progress: bool = True,
               lease_seconds: float = DEFAULT_LEASE_SECONDS, wait_for_others: bool = True,
@@ -164,7 +180,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
     computed by one of them.
 
     Args:
-        sweep: The sweep.
+        sweep: The sweep: an active :class:`Sweep` or a
+            :class:`~galilai_detect.bench.passive_sweep.PassiveSweep` (rows in the store's
+            ``passive_results`` table).
         out: Output directory (created); the database is ``out/results.db``.
         detectors: Labels or names of the detectors to run (default: all the sweep's detectors
             that can be imported; the others are skipped with a warning).
@@ -189,7 +207,10 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
     if journal_mode is not None and journal_mode not in JOURNAL_MODES:
         raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
     try:
-        check_against_env(sweep)
+        if isinstance(sweep, PassiveSweep):
+            check_passive_against_env(sweep)
+        else:
+            check_against_env(sweep)
     except (ImportError, gym_error()) as e:
         if executor != "ray":  # on Ray the env may exist only on the cluster's nodes: the workers will say
             raise ValueError(f"cannot load env {sweep.env_id!r}: {type(e).__name__}: {e}") from None
@@ -217,7 +238,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
         retry = {} if keep_errors else store.error_attempts(sweep)
         units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
         summary.planned = sum(len(u.cells) for u in units)
-        summary.already_done = len(sweep.cells) * len(sweep.seeds) * len(specs) - summary.planned
+        summary.already_done = len(_cells(sweep)) * len(sweep.seeds) * len(specs) - summary.planned
         if units:
             if pool is None:
                 # no more local workers than units (each would only pay its start-up)
@@ -235,9 +256,8 @@ def run_sweep(sweep: Sweep, out: str | Path, *, detectors: Sequence[str] | None 
     return summary
 
 
-def _keys(unit: WorkUnit, cells: Sequence[Cell]) -> list[RowKey]:
-    spec = unit.detector
-    return [(unit.task_id, spec.key, spec.config_id(), unit.seed, u, s) for u, s in cells]
+def _keys(unit: Any, cells: Sequence[Any]) -> list[RowKey]:
+    return unit.keys(cells)
 
 
 class _Driver:
@@ -288,7 +308,7 @@ class _Driver:
         """Claim and submit pending units while the executor has free workers."""
         while self.pending and len(self.remaining) < self.pool.workers:
             unit = self.pending.popleft()
-            claims = self.store.claim(self.owner, _keys(unit, unit.cells), self.lease, self.retry)
+            claims = self.store.claim(self.owner, _keys(unit, unit.cells), self.lease, self.retry, kind=unit.kind)
             if claims.done:
                 self.summary.by_others += len(claims.done)
                 self.bar.update(len(claims.done))
@@ -318,7 +338,7 @@ class _Driver:
         uid = event.unit_id
         if isinstance(event, CellResult):
             row = event.row
-            cell = (row.unseen_value, row.seen_value)
+            cell = row.cell
             if uid in self.remaining and cell in self.remaining[uid]:
                 self.remaining[uid].remove(cell)
                 self._write(row)

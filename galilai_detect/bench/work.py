@@ -41,7 +41,7 @@ import time
 import traceback
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -55,7 +55,7 @@ from galilai_detect.registry import detector_params, make_detector, resolve_dete
 from galilai_detect.seeding import Stream, derive_seed, float_key
 
 __all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cell_seed", "train_env_seed",
-           "globals_seed", "probe_values", "probe_env_seed", "probe_envs", "package_versions", "EXECUTION_DEFAULTS"]
+           "globals_seed", "seed_globals", "probe_values", "probe_env_seed", "probe_envs", "package_versions", "EXECUTION_DEFAULTS"]
 
 #: Constructor arguments filled in when a sweep does not set them (results do not depend on them).
 EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "progress": False}
@@ -116,7 +116,8 @@ def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[floa
     return tuple(values)
 
 
-def _seed_globals(seed: int) -> None:
+def seed_globals(seed: int) -> None:
+    """Seed Python's, NumPy's and (if imported) torch's global generators with ``seed``."""
     random.seed(seed)
     np.random.seed(seed)
     torch = sys.modules.get("torch")
@@ -161,9 +162,17 @@ class WorkUnit:
     execution: Mapping[str, Any] = field(default_factory=lambda: dict(EXECUTION_DEFAULTS))
     probes: int = 0
 
+    #: The store's row kind (a passive sweep's units are :class:`~galilai_detect.bench.passive_work.PassiveUnit`).
+    kind: ClassVar[str] = "active"
+
     def with_cells(self, cells: tuple[Cell, ...], unit_id: int) -> "WorkUnit":
         """A copy for other cells, under another id."""
         return dataclasses.replace(self, cells=tuple(cells), unit_id=unit_id)
+
+    def keys(self, cells: Sequence[Cell]) -> list[tuple[Any, ...]]:
+        """The store keys of ``cells``."""
+        spec = self.detector
+        return [(self.task_id, spec.key, spec.config_id(), self.seed, u, s) for u, s in cells]
 
     def cell_row(self, cell: Cell, **outcome: Any) -> ResultRow:
         """The row of ``cell``: the unit's and the cell's identity, and ``outcome`` (the other fields)."""
@@ -271,7 +280,7 @@ def fit_unit(unit: WorkUnit) -> FittedUnit:
     error = tb = None
     try:
         cls = resolve_detector_class(spec.name)  # imported before the globals are seeded
-        _seed_globals(globals_seed(unit.seed))
+        seed_globals(globals_seed(unit.seed))
         detector = make_detector(cls, spec.params, execution=unit.execution)
         params = to_jsonable(detector_params(detector, spec.params), default=repr)
         for i, value in enumerate(unit.train_values):
@@ -301,7 +310,7 @@ def _detect(fitted: FittedUnit, cell: Cell) -> dict[str, Any]:
     try:
         test_env = gym.make(unit.env_id, do={unit.seen_factor: seen, unit.unseen_factor: unseen}, **unit.env_kwargs)
         test_env.reset(seed=seed)
-        _seed_globals(seed)
+        seed_globals(seed)
         cell_detector = copy.deepcopy(fitted.detector)
         t = time.perf_counter()
         detection = cell_detector.detect(test_env, seed=seed)
@@ -329,12 +338,19 @@ def detect_cell(fitted: FittedUnit, cell: Cell) -> ResultRow:
                                 wall_time=time.perf_counter() - t, started_at=started, finished_at=utc_now())
 
 
-def run_unit(unit: WorkUnit) -> Iterator[ResultRow]:
+def run_unit(unit: Any) -> Iterator[Any]:
     """Fit once, then yield one row per cell, in the unit's order.
 
     Exceptions are caught per cell: a cell that raises, or a fit that raises (then every cell of
-    the unit), gives an ``error`` row with the traceback.
+    the unit), gives an ``error`` row with the traceback. A
+    :class:`~galilai_detect.bench.passive_work.PassiveUnit` runs the passive protocol
+    (:func:`~galilai_detect.bench.passive_work.run_passive_unit`) and yields passive rows.
     """
+    if getattr(unit, "kind", "active") == "passive":
+        from galilai_detect.bench.passive_work import run_passive_unit
+
+        yield from run_passive_unit(unit)
+        return
     fitted = fit_unit(unit)
     try:
         for cell in unit.cells:
