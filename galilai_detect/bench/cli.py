@@ -33,6 +33,15 @@ def _list(args: argparse.Namespace) -> int:
     sweeps = shipped_sweeps()
     width = max(len(n) for n in sweeps)
     for name, s in sweeps.items():
+        if getattr(s, "protocol", "active") == "passive":
+            ep = s.episodes
+            print(f"{name.ljust(width)}  {s.env_id:24s} passive: {', '.join(f.factor for f in s.shifts)} shifted "
+                  f"(minor, severe) at steps {ep.shift_step[0]}-{ep.shift_step[1]}; {ep.train}/{ep.calibration}/"
+                  f"{ep.test} episodes of {ep.steps} steps, {len(s.seeds)} seeds; "
+                  f"{','.join(d.key for d in s.detectors)}")
+            if args.verbose and s.description:
+                print(f"{'':{width}}  {s.description}")
+            continue
         grid = f"{len(s.seen_test_values)} x {len(s.unseen_values)}"
         dets = ",".join(d.key for d in s.detectors)
         probes = f", {s.probes} probes" if s.probes else ""
@@ -55,6 +64,9 @@ def _sweep_of(args: argparse.Namespace) -> "Sweep":
     if args.seeds is not None:
         sweep = sweep.select(n_seeds=args.seeds)
     if args.probes is not None:
+        if getattr(sweep, "protocol", "active") == "passive":
+            raise ValueError(f"--probes is for active sweeps; {sweep.name} is passive (its [episodes] calibration "
+                             "sets the calibration episodes)")
         sweep = dataclasses.replace(sweep, probes=args.probes)
     return sweep
 
@@ -94,6 +106,9 @@ def _plan(args: argparse.Namespace) -> int:
 
     try:
         sweep = _sweep_of(args)
+        if getattr(sweep, "protocol", "active") == "passive":
+            raise ValueError(f"{sweep.name} is a passive sweep: plan estimates active sweeps only (a passive "
+                             "sweep's cost is its episodes; run its -quick variant to see it)")
         if args.stored is None:
             print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,

@@ -7,6 +7,11 @@ For every sweep registered in ``DIR/results.db``, with the rows of the detectors
 * ``DIR/<sweep>-heatmaps.png``: the detectors' heatmaps side by side;
 * ``DIR/<sweep>-detection-vs-shift.png``: detection rate against the unseen factor's shift.
 
+Passive sweeps (``protocol = "passive"``) get their own lines
+(:mod:`~galilai_detect.bench.passive_report`): a second printed table, one line per (sweep,
+robot, factor, shift size, detector, aggregate), and ``DIR/passive_metrics.csv``; the
+passive rows are in ``DIR/passive_results.csv``.
+
 ``<sweep>`` is the sweep's name, or name and short identity when several registered sweeps
 share the name (for example the same sweep run with different ``--seeds``). When rows record a
 ``calibration_time``, the printed table has a column with each detector's mean seconds per
@@ -24,9 +29,12 @@ from pathlib import Path
 from typing import Any
 
 from galilai_detect.bench.metrics import DEFAULT_BOOTSTRAP, METRICS, DetectorMetrics, detector_metrics, write_metrics_csv
+from galilai_detect.bench.passive_report import (PassiveMetrics, format_passive_table, passive_metrics,
+                                                 write_passive_csv)
+from galilai_detect.bench.passive_sweep import PassiveSweep
 from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.bench.runner import DB_NAME
-from galilai_detect.bench.store import RESULT_COLUMNS, ResultStore
+from galilai_detect.bench.store import PASSIVE_COLUMNS, RESULT_COLUMNS, ResultStore
 
 __all__ = ["Report", "make_report", "format_table", "mean_calibration_time"]
 
@@ -44,15 +52,23 @@ class Report:
         n_bootstrap: Bootstrap resamples of the intervals.
         calibration_times: Mean seconds per calibration by ``(sweep, detector)``, for those whose
             rows record one (:func:`mean_calibration_time`).
+        passive: The lines of the passive sweeps (:func:`~galilai_detect.bench.passive_report.passive_metrics`).
     """
 
     metrics: list[DetectorMetrics] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     n_bootstrap: int = DEFAULT_BOOTSTRAP
     calibration_times: dict[tuple[str, str], float] = field(default_factory=dict)
+    passive: list[PassiveMetrics] = field(default_factory=list)
 
     def table(self) -> str:
-        return format_table(self.metrics, self.n_bootstrap, self.calibration_times)
+        """The printed tables: the active sweeps' (if any), then the passive sweeps' (if any)."""
+        parts = []
+        if self.metrics or not self.passive:
+            parts.append(format_table(self.metrics, self.n_bootstrap, self.calibration_times))
+        if self.passive:
+            parts.append(format_passive_table(self.passive))
+        return "\n\n".join(parts)
 
 
 def mean_calibration_time(rows: Sequence[Mapping[str, Any]]) -> float | None:
@@ -107,6 +123,10 @@ def make_report(directory: str | Path, n_bootstrap: int = DEFAULT_BOOTSTRAP, see
         for sweep in sweeps:
             stem = sweep.name if names[sweep.name] == 1 else f"{sweep.name}-{sweep.identity()[:8]}"
             rows = store.rows(sweep)
+            if isinstance(sweep, PassiveSweep):
+                report.passive += passive_metrics(rows, sweep=stem, env_id=sweep.env_id,
+                                                  target_false_alarm_rate=sweep.alarm.false_alarm_rate)
+                continue
             by_detector = {d.key: [r for r in rows if r["detector"] == d.key] for d in sweep.detectors}
             by_detector = {k: v for k, v in by_detector.items() if v}
             if not by_detector:
@@ -130,17 +150,22 @@ def make_report(directory: str | Path, n_bootstrap: int = DEFAULT_BOOTSTRAP, see
                 report.files.append(plot_detection_vs_shift(
                     counts, sweep.unseen_values, sweep.nominal, directory / f"{stem}-detection-vs-shift.png",
                     unseen_factor=sweep.unseen_factor, title=title))
-        report.files.append(write_metrics_csv(report.metrics, directory / "metrics.csv"))
-        report.files.append(_write_rows(store, directory / "results.csv"))
+        if report.metrics or not report.passive:
+            report.files.append(write_metrics_csv(report.metrics, directory / "metrics.csv"))
+            report.files.append(_write_rows(store, directory / "results.csv"))
+        if report.passive:
+            report.files.append(write_passive_csv(report.passive, directory / "passive_metrics.csv"))
+            report.files.append(_write_rows(store, directory / "passive_results.csv", "passive"))
     return report
 
 
-def _write_rows(store: ResultStore, path: Path) -> Path:
-    columns = ["id"] + [c for c in RESULT_COLUMNS if c not in ("info", "traceback")]
+def _write_rows(store: ResultStore, path: Path, kind: str = "active") -> Path:
+    names = PASSIVE_COLUMNS if kind == "passive" else RESULT_COLUMNS
+    columns = ["id"] + [c for c in names if c not in ("info", "traceback")]
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
-        for row in store.rows():
+        for row in store.rows(kind=kind):
             row = dict(row)
             for col in ("params", "versions"):
                 row[col] = _compact(row[col])
