@@ -19,9 +19,9 @@ from typing import Any
 __all__ = ["PassiveMetrics", "passive_metrics", "format_passive_table", "write_passive_csv", "PASSIVE_METRICS"]
 
 #: The averaged metrics, in table order.
-PASSIVE_METRICS = ("auroc", "average_precision", "fpr_at_95tpr", "false_alarm_rate", "detection_rate")
+PASSIVE_METRICS = ("auroc", "matched_auroc", "average_precision", "fpr_at_95tpr", "false_alarm_rate", "detection_rate")
 
-_LABELS = {"auroc": "AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR", "false_alarm_rate": "false al.",
+_LABELS = {"auroc": "AUROC", "matched_auroc": "matched AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR", "false_alarm_rate": "false al.",
            "detection_rate": "detected", "median_delay": "median delay"}
 
 
@@ -40,6 +40,7 @@ class PassiveMetrics:
         n_rows: ``ok`` rows (seeds).
         n_errors: ``error`` rows.
         auroc: Mean over seeds of the per-step AUROC (NaN: none defined).
+        matched_auroc: Mean AUROC of shifted steps against the same steps of nominal episodes.
         average_precision: Mean per-step AP.
         fpr_at_95tpr: Mean per-step FPR at 95% TPR.
         false_alarm_rate: Mean share of test episodes alarming before their shift.
@@ -59,6 +60,7 @@ class PassiveMetrics:
     n_rows: int
     n_errors: int
     auroc: float
+    matched_auroc: float
     average_precision: float
     fpr_at_95tpr: float
     false_alarm_rate: float
@@ -115,7 +117,8 @@ def format_passive_table(metrics: Sequence[PassiveMetrics]) -> str:
     widths = [max(len(r[i]) for r in [header] + lines) for i in range(len(header))]
     fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
     rates = sorted({m.target_false_alarm_rate for m in metrics if not math.isnan(m.target_false_alarm_rate)})
-    note = (f"[passive: means over seeds; per-step AUROC/AP/FPR@95TPR; false alarms and detections per test "
+    note = (f"[passive: means over seeds; per-step AUROC/AP/FPR@95TPR (shifted vs pre-shift steps; matched AUROC: "
+            "vs the same steps of held-out nominal episodes); false alarms and detections per test "
             f"episode at thresholds calibrated for {', '.join(f'{r:g}' for r in rates) or '?'} false alarms; "
             "median delay in steps after the shift, over all detected episodes]")
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in lines), note])

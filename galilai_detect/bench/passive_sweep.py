@@ -16,6 +16,7 @@ its row holds the per-step AUROC, AP and FPR@95TPR, the detection delay and the 
 
     [policy]
     name = "random"              # or "sb3:PATH.zip" (with algorithm = "SAC"), or "package.module:factory"
+    # params = { noise = 0.1 }   # a factory's keyword arguments: factory(env, **params)
 
     [episodes]
     train = 50                   # training episodes (the task distribution)
@@ -99,10 +100,13 @@ class PolicySpec:
             Stable-Baselines3 checkpoint, acting deterministically) or ``"package.module:factory"``
             where ``factory(env)`` returns a callable ``obs -> action``.
         algorithm: The SB3 class of a checkpoint (``"SAC"``, ``"TD3"``, ``"PPO"``, ...); only with ``sb3:``.
+        params: Keyword arguments of a factory, ``factory(env, **params)``; only with a factory. A
+            factory that takes ``seed`` gets the collection's seed unless ``params`` sets one.
     """
 
     name: str = "random"
     algorithm: str | None = None
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -119,6 +123,11 @@ class PolicySpec:
             module, _, attr = self.name.partition(":")
             if not module or not attr:
                 raise ValueError(f"policy {self.name!r}: use 'random', 'sb3:PATH.zip' or 'package.module:factory'")
+        if not isinstance(self.params, Mapping):
+            raise ValueError(f"policy {self.name!r}: params must be a table, got {self.params!r}")
+        if self.params and self.kind != "factory":
+            raise ValueError(f"policy {self.name!r}: 'params' are for a 'package.module:factory' policy")
+        object.__setattr__(self, "params", to_jsonable(self.params))
 
     @property
     def kind(self) -> str:
@@ -132,7 +141,12 @@ class PolicySpec:
         raise ValueError(f"policy {self.name!r}: use 'random', 'sb3:PATH.zip' or 'package.module:factory'")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name} if self.algorithm is None else {"name": self.name, "algorithm": self.algorithm}
+        out: dict[str, Any] = {"name": self.name}
+        if self.algorithm is not None:
+            out["algorithm"] = self.algorithm
+        if self.params:
+            out["params"] = dict(self.params)
+        return out
 
 
 @dataclass(frozen=True)
@@ -452,7 +466,7 @@ class PassiveSweep:
             raise ValueError(f"passive sweep: unknown keys {sorted(unknown)}; known: {sorted(_KEYS)}")
         name = data.get("name", "?")
         try:
-            policy = PolicySpec(**_table(data.get("policy", {}), "policy", {"name", "algorithm"}, set()))
+            policy = PolicySpec(**_table(data.get("policy", {}), "policy", {"name", "algorithm", "params"}, set()))
             ep = dict(_table(data["episodes"], "episodes", {"train", "calibration", "test", "steps", "shift_step"},
                              {"train", "calibration", "test", "steps", "shift_step"}))
             ep["shift_step"] = tuple(ep["shift_step"]) if isinstance(ep["shift_step"], (list, tuple)) else ep["shift_step"]

@@ -13,18 +13,19 @@ shift_value, aggregate)``. The worker:
    (:func:`galilai_detect.passive.calibrate_scores`, conformal, per episode by default);
 4. per (factor, shift), runs the test episodes with the factor shifted at a step drawn uniformly
    from ``episodes.shift_step`` (:class:`~galilai_envs.ScheduledIntervention`, reset seed
-   :func:`test_seed`, a function of the run seed, the factor and the shifted value only), scores
+   :func:`shift_seed`, a function of the run seed, the factor and the shifted value only), scores
    every transition once, and per aggregate computes the row's metrics (:func:`cell_metrics`).
 
 The episodes depend on the run seed and the cell alone, never on the detector, so every
 detector of a seed watches the same episodes; the detector sees transitions only, never the
-factor values. Same seed, same rows, bit for bit (timings aside).
+factor values nor the shift labels. Same seed, same rows, bit for bit (timings aside).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import math
 import os
 import socket
@@ -52,7 +53,7 @@ from galilai_detect.seeding import Stream, derive_seed, float_key
 from galilai_envs import ScheduledIntervention
 
 __all__ = ["PassiveUnit", "PassiveCell", "run_passive_unit", "cell_metrics", "shift_steps", "train_seed",
-           "calibration_seed", "test_seed", "detector_seed", "make_policy", "TRACES"]
+           "calibration_seed", "shift_seed", "matched_negatives", "detector_seed", "make_policy", "TRACES"]
 
 #: ``(factor, shift, shift_value, aggregate label)``.
 PassiveCell = tuple[str, str, float, str]
@@ -77,7 +78,7 @@ def _name_key(name: str) -> int:
     return int.from_bytes(hashlib.sha256(name.encode()).digest()[:4], "little")
 
 
-def test_seed(seed: int, factor: str, value: float) -> int:
+def shift_seed(seed: int, factor: str, value: float) -> int:
     """The first reset seed of the test episodes of ``factor`` shifted to ``value`` (it also seeds
     the draw of each episode's shift step): a function of the run seed and the cell alone."""
     return derive_seed(seed, Stream.PASSIVE, 2, _name_key(factor), *float_key(value))
@@ -121,14 +122,25 @@ def make_policy(spec: PolicySpec) -> Any:
     factory = getattr(module, attr, None)
     if not callable(factory):
         raise ValueError(f"policy {spec.name!r}: {module_name} has no callable {attr!r}")
-    return _Factory(factory)
+    return _Factory(factory, dict(spec.params), _takes_seed(factory))
+
+
+def _takes_seed(function: Any) -> bool:
+    try:
+        parameters = inspect.signature(function).parameters.values()
+    except (TypeError, ValueError):  # no signature to read: do not guess
+        return False
+    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
 
 
 @dataclass(frozen=True)
 class _Factory:
-    """A ``factory(env) -> policy``, called afresh for every collection (so each starts alike)."""
+    """A ``factory(env, **params) -> policy``, called afresh for every collection, with the
+    collection's seed when it takes one."""
 
     factory: Any
+    params: Mapping[str, Any]
+    takes_seed: bool
 
 
 def _collect(env: gym.Env, policy: Any, n: int, seed: int, steps: int) -> Transitions:
@@ -136,7 +148,10 @@ def _collect(env: gym.Env, policy: Any, n: int, seed: int, steps: int) -> Transi
         # a factory's own randomness: the global generators and the action space, seeded per collection
         seed_globals(seed)
         env.action_space.seed(seed)
-        policy = policy.factory(env)
+        kwargs = dict(policy.params)
+        if policy.takes_seed:
+            kwargs.setdefault("seed", seed)
+        policy = policy.factory(env, **kwargs)
         if not callable(policy) and not callable(getattr(policy, "predict", None)):
             raise ValueError(f"a policy factory must return a callable obs -> action, got {policy!r}")
     return collect_transitions(env, policy, n, seed=seed, max_steps=steps)
@@ -158,7 +173,27 @@ def _finite_or_none(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
 
-def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration) -> dict[str, Any]:
+def matched_negatives(nominal_stats: np.ndarray, nominal: Transitions, shifts: np.ndarray,
+                      lengths: Sequence[int]) -> np.ndarray:
+    """Time-matched negatives: for test episode ``e`` shifted at step ``k`` (of ``lengths[e]``
+    steps), the statistic of nominal episode ``e mod n`` at steps ``k..`` (those it has).
+
+    Steps early in an episode (the transient after a reset) and late ones score differently, so
+    pre-shift steps are not a fair negative class for post-shift steps (a shift that changes
+    nothing would get an AUROC away from 0.5); the same steps of unshifted episodes are.
+    """
+    slices = nominal.episode_slices()
+    out = []
+    for e, (k, n) in enumerate(zip(shifts, lengths)):
+        if k < 0:
+            continue
+        s = slices[e % len(slices)]
+        out.append(nominal_stats[s][k:n])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration,
+                 nominal_scores: Any = None, nominal: Transitions | None = None) -> dict[str, Any]:
     """A row's metrics from one cell's test ``transitions`` (with episode ids and shift labels),
     their per-step ``scores`` and a ``calibration`` (its threshold and aggregate).
 
@@ -169,7 +204,9 @@ def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration
     episode without a shift: at all); ``detection_rate``, the share of shifted episodes whose
     first alarm comes at or after the shift; ``median_delay`` and ``mean_delay``, the steps from
     the shift to that alarm (``None`` when none is detected). ``info`` lists them per episode,
-    with the first :data:`TRACES` episodes' statistic.
+    with the first :data:`TRACES` episodes' statistic. Given held-out ``nominal`` episodes and
+    their scores, ``matched_auroc`` is the AUROC of the shifted steps against the same steps of
+    those unshifted episodes (:func:`matched_negatives`), free of the time-in-episode confound.
     """
     stats = aggregate_scores(scores, transitions, calibration.aggregate)
     labels = np.asarray(transitions.shifted, dtype=bool)
@@ -179,8 +216,18 @@ def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration
     detected = (alarms >= 0) & (shifts >= 0) & (alarms >= shifts)
     delays = (alarms - shifts)[detected]
     n_shifted_episodes = int((shifts >= 0).sum())
-    traces = [[float(f"{v:.6g}") for v in stats[s]] for s in transitions.episode_slices()[:TRACES]]
+    slices = transitions.episode_slices()
+    traces = [[float(f"{v:.6g}") for v in stats[s]] for s in slices[:TRACES]]
+    matched = None
+    if nominal is not None:
+        negatives = matched_negatives(aggregate_scores(nominal_scores, nominal, calibration.aggregate), nominal,
+                                      shifts, [s.stop - s.start for s in slices])
+        positives = stats[labels]
+        both = np.concatenate([positives, negatives])
+        y = np.concatenate([np.ones(len(positives), bool), np.zeros(len(negatives), bool)])
+        matched = _finite_or_none(auroc(both, y))
     return dict(
+        matched_auroc=matched,
         auroc=_finite_or_none(auroc(stats, labels)),
         average_precision=_finite_or_none(average_precision(stats, labels)),
         fpr_at_95tpr=_finite_or_none(fpr_at_tpr(stats, labels, 0.95)),
@@ -247,7 +294,7 @@ class PassiveUnit:
         return PassiveRow(task_id=self.task_id, sweep_id=self.sweep_id, detector=spec.key,
                           detector_config=spec.config_id(), detector_name=spec.name, seed=self.seed, factor=factor,
                           shift=shift, shift_value=value, aggregate=aggregate,
-                          cell_seed=test_seed(self.seed, factor, value), **outcome)
+                          cell_seed=shift_seed(self.seed, factor, value), **outcome)
 
     def make_env(self, do: Mapping[str, float] | None = None) -> gym.Env:
         """The nominal env, or, given ``do``, one shifted by it at a step of ``episodes.shift_step``."""
@@ -355,17 +402,19 @@ def run_passive_unit(unit: PassiveUnit) -> Iterator[PassiveRow]:
                 t_collect = time.perf_counter()
                 env = unit.make_env({factor: value})
                 try:
-                    test = _collect(env, policy, unit.episodes.test, test_seed(unit.seed, factor, value),
+                    test = _collect(env, policy, unit.episodes.test, shift_seed(unit.seed, factor, value),
                                     unit.episodes.steps)
                 finally:
                     env.close()
                 collect_time = time.perf_counter() - t_collect
                 t_score = time.perf_counter()
-                scores = np.asarray(fitted.detector.score(test), dtype=np.float64)
+                # the detector sees the transitions, never their labels
+                unlabelled = Transitions(test.obs, test.actions, test.next_obs, test.episode, test.step)
+                scores = np.asarray(fitted.detector.score(unlabelled), dtype=np.float64)
                 tested = ((factor, value), test, scores, collect_time, time.perf_counter() - t_score)
             _, test, scores, collect_time, score_time = tested
-            outcome = cell_metrics(scores, test, fitted.thresholds[label])
-            outcome["info"]["scored_per_second"] = len(test) / score_time if score_time > 0 else None
+            outcome = cell_metrics(scores, test, fitted.thresholds[label], fitted.calibration_scores,
+                                   fitted.calibration_transitions)
             row = unit.cell_row(cell, status=RowStatus.OK, collect_time=collect_time, score_time=score_time,
                                 params=fitted.params, **outcome, **timing, **common,
                                 wall_time=time.perf_counter() - t, started_at=started, finished_at=utc_now())

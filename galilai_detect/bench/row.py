@@ -192,7 +192,7 @@ class PassiveRow:
     aggregate: str
     """The streaming aggregate's label (``"raw"``, ``"window_mean(window=10)"``, ``"cusum(drift=1.0)"``)."""
     cell_seed: int
-    """The reset seed of the cell's first test episode (:func:`~galilai_detect.bench.passive_work.test_seed`)."""
+    """The reset seed of the cell's first test episode (:func:`~galilai_detect.bench.passive_work.shift_seed`)."""
     status: RowStatus
     """``ok`` or ``error``."""
     auroc: float | None = None
@@ -201,6 +201,9 @@ class PassiveRow:
     """Per-step average precision, shifted steps positive."""
     fpr_at_95tpr: float | None = None
     """Per-step false-positive rate at the lowest threshold that flags 95% of the shifted steps."""
+    matched_auroc: float | None = None
+    """AUROC of the shifted steps against the same steps of the held-out nominal episodes (free of
+    the time-in-episode confound that the per-step AUROC carries when scores drift along an episode)."""
     threshold: float | None = None
     """The alarm threshold, calibrated on the held-out nominal episodes."""
     false_alarm_rate: float | None = None
