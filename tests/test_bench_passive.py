@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from galilai_detect.bench import ResultStore, run_sweep
-from galilai_detect.bench.passive_sweep import AggregateSpec, AlarmSpec, EpisodeSpec, PassiveSweep, PolicySpec
+from galilai_detect.bench.passive_sweep import (AggregateSpec, AlarmSpec, EpisodeSpec, PassiveSweep, PolicySpec,
+                                                check_passive_against_env)
 from galilai_detect.bench.passive_work import cell_metrics, shift_steps, shift_seed
 from galilai_detect.bench.report import make_report
 from galilai_detect.bench.runner import DB_NAME
 from galilai_detect.bench.store import SCHEMA_VERSION
-from galilai_detect.bench.sweep import load_sweep, shipped_sweeps, sweep_from_dict
+from galilai_detect.bench.sweep import load_sweep, resolve_sweep, shipped_sweeps, sweep_from_dict
 from galilai_detect.passive import Raw, Transitions, WindowMean, calibrate_scores
 
 # Timings, hosts and clocks differ between runs; everything else must not.
@@ -87,7 +88,8 @@ def test_passive_sweep_file_round_trip_and_identity(tmp_path):
         for name in (f"{robot}-passive", f"{robot}-passive-quick"):
             s = shipped[name]
             assert isinstance(s, PassiveSweep) and {"mass", "gravity"} <= {f.factor for f in s.shifts}
-            assert len(s.shifts) >= 3
+            assert len(s.shifts) >= 3 and resolve_sweep(name) == s
+            check_passive_against_env(s)
 
 
 @pytest.mark.parametrize("change, match", [

@@ -114,7 +114,8 @@ def test_check_against_env():
 
 
 def test_shipped_sweeps_load_and_validate():
-    sweeps = shipped_sweeps()
+    # the passive sweeps are checked in test_bench_passive.py
+    sweeps = {n: s for n, s in shipped_sweeps().items() if getattr(s, "protocol", "active") == "active"}
     envs = {"hopper", "walker2d", "halfcheetah"}
     panes = [f"{e}-{p}" for e in envs for p in ("gravity_x-mass", "gravity-mass", "mass-friction")]
     panes += ["trifinger-damping-block_mass", "trifinger-block_mass-block_size", "trifinger-perception_frequency-block_mass"]
