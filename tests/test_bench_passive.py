@@ -127,13 +127,15 @@ def _episodes(n_steps, shift_at):
 def test_cell_metrics_count_false_alarms_detections_and_delays():
     test = _episodes(10, [4, 4, 6, -1])
     scores = np.zeros(40)
-    scores[[0 * 10 + 6, 1 * 10 + 2, 3 * 10 + 8]] = 5.0  # ep 0: alarm 2 steps after its shift; ep 1: before
+    # ep 0: alarm 2 steps after its shift; ep 1: before it; ep 2: on the shifted transition itself
+    scores[[0 * 10 + 6, 1 * 10 + 2, 2 * 10 + 6, 3 * 10 + 8]] = 5.0
     cal = calibrate_scores(np.zeros(190), _episodes(10, [-1] * 19), false_alarm_rate=0.05, aggregate=Raw())
     m = cell_metrics(scores, test, cal)
     assert list(shift_steps(test)) == [4, 4, 6, -1]
-    assert m["info"]["first_alarms"] == [6, 2, -1, 8]
+    assert m["info"]["first_alarms"] == [6, 2, 6, 8]
     assert m["false_alarm_rate"] == 0.5  # ep 1 alarmed before its shift, ep 3 has none and alarmed
-    assert m["detection_rate"] == pytest.approx(1 / 3) and m["median_delay"] == 2.0 and m["info"]["delays"] == [2]
+    assert m["detection_rate"] == pytest.approx(2 / 3) and m["info"]["delays"] == [2, 0]
+    assert m["median_delay"] == 1.0 and m["mean_delay"] == 1.0
     assert m["n_steps"] == 40 and m["n_shifted"] == 6 + 6 + 4 and m["matched_auroc"] is None
     # time-matched negatives: nominal episodes scoring like the test episodes' shifted steps give 0.5
     nominal = _episodes(10, [-1, -1])
@@ -141,9 +143,9 @@ def test_cell_metrics_count_false_alarms_detections_and_delays():
     assert same["matched_auroc"] == 0.5 and same["auroc"] > 0.8  # the pre-shift steps are not a fair baseline
     # a window mean raises the alarm later and lower: delay grows with the window
     cal_w = dataclasses.replace(cal, aggregate=WindowMean(3), threshold=1.0)
-    assert cell_metrics(scores, test, cal_w)["info"]["first_alarms"] == [6, 2, -1, 8]
+    assert cell_metrics(scores, test, cal_w)["info"]["first_alarms"] == [6, 2, 6, 8]
     cal_w = dataclasses.replace(cal_w, threshold=1.5)  # a lone 5.0 in a 3-step window: 5/3 > 1.5, later steps lower
-    assert cell_metrics(scores, test, cal_w)["info"]["first_alarms"] == [6, 2, -1, 8]
+    assert cell_metrics(scores, test, cal_w)["info"]["first_alarms"] == [6, 2, 6, 8]
     cal_w = dataclasses.replace(cal_w, threshold=2.0)  # never reached by a window mean of one spike
     assert cell_metrics(scores, test, cal_w)["detection_rate"] == 0.0
 
