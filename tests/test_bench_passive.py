@@ -72,9 +72,7 @@ def _stable(rows):
 
 def test_passive_sweep_file_round_trip_and_identity(tmp_path):
     sweep = tiny(policy=PolicySpec("test_bench_passive:scripted_policy"))
-    path = tmp_path / "s.toml"
-    path.write_text(sweep.to_toml())
-    back = load_sweep(path)
+    back = load_sweep(sweep.save(tmp_path / "s.toml"))
     assert back == sweep and back.identity() == sweep.identity()
     # adding a shift or an aggregate keeps the task (rows are shared); the episodes make a new one
     more = dataclasses.replace(sweep, aggregates=sweep.aggregates + (AggregateSpec("cusum", {"drift": 1.0}),))
@@ -252,3 +250,20 @@ def test_version_3_store_migrates_on_first_write_and_keeps_its_rows(tmp_path):
         assert store.schema_version == SCHEMA_VERSION == 4
         assert len(store.rows(active)) == 4 and store.count("passive") == 4
         assert run_sweep(active, tmp_path, executor="inline", progress=False).planned == 0
+
+
+def test_cli_runs_lists_and_reports_passive_sweeps(tmp_path, capsys):
+    from galilai_detect.cli import main
+
+    path = tiny(aggregates=["raw"]).save(tmp_path / "p.toml")
+    out = tmp_path / "run"
+    assert main(["bench", "run", str(path), "--out", str(out), "--executor", "inline", "--no-progress"]) == 0
+    assert "2 ok, 0 errors" in capsys.readouterr().out
+    assert main(["bench", "report", str(out), "--no-plots"]) == 0
+    printed = capsys.readouterr().out
+    assert "matched AUROC" in printed and "passive_metrics.csv" in printed
+    assert main(["bench", "list"]) == 0
+    assert "hopper-passive-quick" in capsys.readouterr().out
+    assert main(["bench", "plan", str(path)]) == 2
+    assert main(["bench", "run", str(path), "--out", str(out), "--probes", "3"]) == 2
+    assert "passive" in capsys.readouterr().err

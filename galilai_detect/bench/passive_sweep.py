@@ -49,6 +49,7 @@ import hashlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from galilai_detect.bench.sweep import DetectorSpec, canonical_json, env_factor_specs
@@ -494,6 +495,19 @@ class PassiveSweep:
         if not d["env_kwargs"]:
             del d["env_kwargs"]
         return tomli_w.dumps(d)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the sweep as TOML (``.toml``) or YAML (``.yaml``/``.yml``, needs PyYAML)."""
+        path = Path(path)
+        if path.suffix in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError as e:
+                raise ValueError("YAML sweep files need PyYAML: pip install pyyaml (or use TOML)") from e
+            path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        else:
+            path.write_text(self.to_toml())
+        return path
 
 
 def check_passive_against_env(sweep: PassiveSweep) -> None:
