@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from galilai_detect.bench import ResultStore, run_sweep
-from galilai_detect.bench.passive_sweep import (AggregateSpec, AlarmSpec, EpisodeSpec, PassiveSweep, PolicySpec,
-                                                check_passive_against_env)
-from galilai_detect.bench.passive_work import cell_metrics, shift_steps, shift_seed
+from galilai_detect.bench.passive_sweep import AggregateSpec, AlarmSpec, EpisodeSpec, PassiveSweep, PolicySpec, check_passive_against_env
+from galilai_detect.bench.passive_work import cell_metrics, shift_seed, shift_steps
 from galilai_detect.bench.report import make_report
 from galilai_detect.bench.runner import DB_NAME
 from galilai_detect.bench.store import SCHEMA_VERSION

@@ -8,15 +8,19 @@
 * :mod:`~galilai_detect.bench.lease`: the claims that let several drivers share one store;
 * :mod:`~galilai_detect.bench.store`: :class:`ResultStore`, one row per (sweep, cell, detector, seed);
 * :mod:`~galilai_detect.bench.metrics`, :mod:`~galilai_detect.bench.plots`,
-  :mod:`~galilai_detect.bench.report`: counts, rates, AUROC/AP/FPR@95TPR, heatmaps, CSV.
+  :mod:`~galilai_detect.bench.report`: counts, rates, AUROC/AP/FPR@95TPR, heatmaps, CSV;
+* :mod:`~galilai_detect.bench.passive_sweep`, :mod:`~galilai_detect.bench.passive_work`,
+  :mod:`~galilai_detect.bench.passive_report`: passive sweeps (``protocol = "passive"``), the
+  mid-episode protocol of passive detectors, their rows (:class:`PassiveRow`) and report lines.
 
 Command line: ``galilai bench list | run | report``.
 """
 
-from galilai_detect.bench.row import ResultRow, RowStatus
+from galilai_detect.bench.passive_sweep import PassiveSweep
+from galilai_detect.bench.row import PassiveRow, ResultRow, RowStatus
 from galilai_detect.bench.runner import RunSummary, run_sweep
 from galilai_detect.bench.store import ResultStore
 from galilai_detect.bench.sweep import DetectorSpec, Sweep, load_sweep, resolve_sweep, shipped_sweeps
 
-__all__ = ["Sweep", "DetectorSpec", "load_sweep", "resolve_sweep", "shipped_sweeps", "ResultStore", "ResultRow",
-           "RowStatus", "run_sweep", "RunSummary"]
+__all__ = ["Sweep", "PassiveSweep", "DetectorSpec", "load_sweep", "resolve_sweep", "shipped_sweeps", "ResultStore",
+           "ResultRow", "PassiveRow", "RowStatus", "run_sweep", "RunSummary"]

@@ -21,7 +21,8 @@ __all__ = ["PassiveMetrics", "passive_metrics", "format_passive_table", "write_p
 #: The averaged metrics, in table order.
 PASSIVE_METRICS = ("auroc", "matched_auroc", "average_precision", "fpr_at_95tpr", "false_alarm_rate", "detection_rate")
 
-_LABELS = {"auroc": "AUROC", "matched_auroc": "matched AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR", "false_alarm_rate": "false al.",
+_LABELS = {"auroc": "AUROC", "matched_auroc": "matched AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR",
+           "false_alarm_rate": "false al.",
            "detection_rate": "detected", "median_delay": "median delay"}
 
 
@@ -115,7 +116,7 @@ def format_passive_table(metrics: Sequence[PassiveMetrics]) -> str:
               str(m.n_rows), str(m.n_errors), *(_fmt(getattr(m, k)) for k in PASSIVE_METRICS),
               "n/a" if math.isnan(m.median_delay) else f"{m.median_delay:g} (n={m.n_delays})"] for m in metrics]
     widths = [max(len(r[i]) for r in [header] + lines) for i in range(len(header))]
-    fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()  # noqa: E731
     rates = sorted({m.target_false_alarm_rate for m in metrics if not math.isnan(m.target_false_alarm_rate)})
     note = (f"[passive: means over seeds; per-step AUROC/AP/FPR@95TPR (shifted vs pre-shift steps; matched AUROC: "
             "vs the same steps of held-out nominal episodes); false alarms and detections per test "

@@ -184,7 +184,7 @@ def matched_negatives(nominal_stats: np.ndarray, nominal: Transitions, shifts: n
     """
     slices = nominal.episode_slices()
     out = []
-    for e, (k, n) in enumerate(zip(shifts, lengths)):
+    for e, (k, n) in enumerate(zip(shifts, lengths, strict=True)):
         if k < 0:
             continue
         s = slices[e % len(slices)]

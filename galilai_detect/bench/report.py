@@ -29,8 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from galilai_detect.bench.metrics import DEFAULT_BOOTSTRAP, METRICS, DetectorMetrics, detector_metrics, write_metrics_csv
-from galilai_detect.bench.passive_report import (PassiveMetrics, format_passive_table, passive_metrics,
-                                                 write_passive_csv)
+from galilai_detect.bench.passive_report import PassiveMetrics, format_passive_table, passive_metrics, write_passive_csv
 from galilai_detect.bench.passive_sweep import PassiveSweep
 from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.bench.runner import DB_NAME

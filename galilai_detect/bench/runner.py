@@ -36,11 +36,11 @@ from tqdm.auto import tqdm
 
 from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, UnitLost, make_executor
 from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
-from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
-from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
 from galilai_detect.bench.passive_sweep import PassiveSweep, check_passive_against_env
 from galilai_detect.bench.passive_work import PassiveUnit
-from galilai_detect.bench.sweep import AnySweep, DetectorSpec, Sweep, check_against_env
+from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
+from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
+from galilai_detect.bench.sweep import AnySweep, DetectorSpec, check_against_env
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
 from galilai_detect.registry import resolve_detector_class, resolve_passive_detector_class
 

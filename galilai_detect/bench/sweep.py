@@ -58,7 +58,8 @@ from galilai_envs.factors import env_factor_specs
 if TYPE_CHECKING:
     from galilai_detect.bench.passive_sweep import PassiveSweep
 
-__all__ = ["DetectorSpec", "Sweep", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal",
+__all__ = ["DetectorSpec", "Sweep", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
+           "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
 _SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors", "calibration",
