@@ -106,10 +106,7 @@ def _plan(args: argparse.Namespace) -> int:
 
     try:
         sweep = _sweep_of(args)
-        if getattr(sweep, "protocol", "active") == "passive":
-            raise ValueError(f"{sweep.name} is a passive sweep: plan estimates active sweeps only (a passive "
-                             "sweep's cost is its episodes; run its -quick variant to see it)")
-        if args.stored is None:
+        if args.stored is None and getattr(sweep, "protocol", "active") == "active":
             print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
                           cells_per_unit=args.cells_per_unit)

@@ -331,9 +331,13 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
         cells_per_unit: As ``bench run --cells-per-unit``.
 
     Raises:
-        ValueError: the sweep does not fit its env, or a detector is unknown.
+        ValueError: the sweep does not fit its env, a detector is unknown, or the sweep is a
+            passive one (whose cost is its episodes: run its ``-quick`` variant to see it).
         RuntimeError: a probe unit failed (its error is in the message).
     """
+    if getattr(sweep, "protocol", "active") != "active":
+        raise ValueError(f"{sweep.name} is a passive sweep: plan estimates active sweeps only (a passive "
+                         "sweep's cost is its episodes; run its -quick variant to see it)")
     t0 = time.perf_counter()
     workers = max(1, int(workers or os.cpu_count() or 1))
     check_against_env(sweep)
