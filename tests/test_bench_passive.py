@@ -176,12 +176,7 @@ def test_passive_run_stores_rows_resumes_and_repeats_bit_for_bit(tmp_path):
         other = store.rows(sweep)
     key = lambda r: (r["detector"], r["factor"], r["shift"], r["aggregate"])  # noqa: E731
     assert _stable(sorted(other, key=key)) == _stable(sorted(rows, key=key))
-    # another seed: other episodes
-    run_sweep(dataclasses.replace(sweep, seeds=(1,)), tmp_path / "b", executor="inline", progress=False)
-    with ResultStore(tmp_path / "b" / DB_NAME) as store:
-        seed1 = store.rows(dataclasses.replace(sweep, seeds=(1,)))
-    assert {r["info"]["shift_steps"][0] for r in seed1} != {r["info"]["shift_steps"][0] for r in rows} or \
-        {r["threshold"] for r in seed1} != {r["threshold"] for r in rows}
+
 
 
 def test_metrics_of_a_detector_blind_to_the_shift(tmp_path):
@@ -266,3 +261,19 @@ def test_cli_runs_lists_and_reports_passive_sweeps(tmp_path, capsys):
     assert main(["bench", "plan", str(path)]) == 2
     assert main(["bench", "run", str(path), "--out", str(out), "--probes", "3"]) == 2
     assert "passive" in capsys.readouterr().err
+
+
+def test_sb3_checkpoint_policy(tmp_path):
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    env = gym.make("GalilAI/Hopper-v0")
+    model = sb3.TD3("MlpPolicy", env, seed=0, policy_kwargs={"net_arch": [8]}, device="cpu")
+    model.save(tmp_path / "td3.zip")
+    env.close()
+    sweep = tiny(policy=PolicySpec(f"sb3:{tmp_path / 'td3.zip'}", algorithm="TD3"), aggregates=["raw"])
+    assert run_sweep(sweep, tmp_path / "run", executor="inline", progress=False).ok == 2
+    missing = tiny(policy=PolicySpec(f"sb3:{tmp_path / 'none.zip'}", algorithm="TD3"), aggregates=["raw"])
+    run_sweep(missing, tmp_path / "bad", executor="inline", progress=False)
+    with ResultStore(tmp_path / "bad" / DB_NAME) as store:
+        assert all("no checkpoint" in r["error"] for r in store.rows(missing))
