@@ -114,11 +114,18 @@ def test_check_against_env():
 
 
 def test_shipped_sweeps_load_and_validate():
-    sweeps = shipped_sweeps()
+    # the passive sweeps are checked in test_bench_passive.py
+    sweeps = {n: s for n, s in shipped_sweeps().items() if getattr(s, "protocol", "active") == "active"}
     envs = {"hopper", "walker2d", "halfcheetah"}
     panes = [f"{e}-{p}" for e in envs for p in ("gravity_x-mass", "gravity-mass", "mass-friction")]
     panes += ["trifinger-damping-block_mass", "trifinger-block_mass-block_size", "trifinger-perception_frequency-block_mass"]
-    assert set(sweeps) == set(panes) | {p + "-quick" for p in panes}
+    trifinger = [p for p in panes if p.startswith("trifinger")]
+    mujoco_engine = {p.replace("trifinger-", "trifinger-mujoco-") + "-quick" for p in trifinger}
+    assert set(sweeps) == set(panes) | {p + "-quick" for p in panes} | mujoco_engine
+    for name in mujoco_engine:  # the same quick panes on the other engine, for the results page
+        twin = sweeps[name.replace("trifinger-mujoco-", "trifinger-")]
+        assert sweeps[name].env_kwargs == {"engine": "mujoco"}
+        assert (sweeps[name].train_values, sweeps[name].detectors) == (twin.train_values, twin.detectors)
     checked = 0
     for name, sweep in sweeps.items():
         assert sweep.has_in_distribution_column, name
