@@ -52,4 +52,8 @@ galilai bench run "$HERE/sweeps/trifinger-perception_frequency-block_mass-3x3.to
 for pane in trifinger-perception_frequency-block_mass trifinger-damping-block_mass trifinger-block_mass-block_size; do
   verdicts_quick "$pane"
 done
+# 7. The three TriFinger quick panes on the MuJoCo engine, both verdicts (1 worker).
+for pane in trifinger-mujoco-perception_frequency-block_mass trifinger-mujoco-damping-block_mass trifinger-mujoco-block_mass-block_size; do
+  galilai bench run "$pane-quick" --out "$RUNS/verdicts/$pane-quick" --detector galilai --detector galilai-paper --workers 1
+done
 # collect with: python docs/results/collect.py RUNS --groups verdicts
