@@ -13,7 +13,7 @@ import galilai_envs  # noqa: F401
 from galilai_envs import ScheduledIntervention
 
 ENV_IDS = ["GalilAI/Hopper-v0", "GalilAI/Walker2d-v0", "GalilAI/HalfCheetah-v0", "GalilAI/TriFingerPush-v0",
-           "GalilAI/FetchPush-v0"]
+           ("GalilAI/TriFingerPush-v0", {"engine": "mujoco"}), "GalilAI/FetchPush-v0"]
 #: A gravity each env feels at once (the nominal is -9.81 everywhere).
 SHIFTED = {"gravity": -16.0}
 STEPS, AT = 8, 4
@@ -40,9 +40,10 @@ def rollout(env, acts, at=None, do=SHIFTED):
     return np.array(out), infos
 
 
-@pytest.fixture(scope="module", params=ENV_IDS)
+@pytest.fixture(scope="module", params=ENV_IDS, ids=str)
 def env(request):
-    e = gym.make(request.param)
+    env_id, kwargs = request.param if isinstance(request.param, tuple) else (request.param, {})
+    e = gym.make(env_id, **kwargs)
     yield e
     e.close()
 
