@@ -47,12 +47,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.sweep import DetectorSpec, canonical_json, env_factor_specs
+from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, env_factor_specs
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
 
@@ -290,7 +290,7 @@ class AggregateSpec:
 
 
 @dataclass(frozen=True)
-class PassiveSweep:
+class PassiveSweep(SweepSelection):
     """A passive sweep: see the module docstring.
 
     Attributes:
@@ -395,42 +395,7 @@ class PassiveSweep:
         return tuple((s.factor, size, values[(s.factor, size)], a.label)
                      for s in self.shifts for size in SHIFT_SIZES for a in self.aggregates)
 
-    def detector(self, key: str) -> DetectorSpec:
-        for d in self.detectors:
-            if d.key == key:
-                return d
-        raise KeyError(key)
-
-    def select(self, detectors: Sequence[str] | None = None, n_seeds: int | None = None) -> "PassiveSweep":
-        """A copy restricted to some detectors (by label, else by name) and/or with seeds ``0..n_seeds-1``."""
-        out = self
-        if detectors:
-            def matches(n: str) -> list[DetectorSpec]:
-                return [d for d in self.detectors if d.key == n] or [d for d in self.detectors if d.name == n]
-
-            missing = [n for n in detectors if not matches(n)]
-            if missing:
-                raise ValueError(f"sweep {self.name!r} has no detector {missing}; it has {[d.key for d in self.detectors]}")
-            picked = {d.key for n in detectors for d in matches(n)}
-            out = dataclasses.replace(out, detectors=tuple(d for d in self.detectors if d.key in picked))
-        if n_seeds is not None:
-            if n_seeds < 1:
-                raise ValueError("--seeds must be at least 1")
-            out = dataclasses.replace(out, seeds=tuple(range(n_seeds)))
-        return out
-
     # -- identity and files ----------------------------------------------------------------------
-    def content(self) -> dict[str, Any]:
-        """Everything that determines the results (the name and description do not)."""
-        d = self.to_dict()
-        d.pop("name")
-        d.pop("description", None)
-        return d
-
-    def identity(self) -> str:
-        """SHA-256 hex digest of the canonical content."""
-        return hashlib.sha256(canonical_json(self.content()).encode()).hexdigest()
-
     def task_identity(self) -> str:
         """The identity without detectors, seeds, shifts and aggregates: the env, policy, episodes
         and alarm. Rows are keyed by it, the detector, the seed and the cell (which holds the

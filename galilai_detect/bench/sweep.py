@@ -58,7 +58,7 @@ from galilai_envs.factors import env_factor_specs
 if TYPE_CHECKING:
     from galilai_detect.bench.passive_sweep import PassiveSweep
 
-__all__ = ["DetectorSpec", "Sweep", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
+__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
            "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
@@ -155,8 +155,61 @@ class DetectorSpec:
         return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
 
 
+class SweepSelection:
+    """What every kind of sweep (:class:`Sweep`, the passive one) does with its detectors, seeds and
+    identity; the sweep is a frozen dataclass with ``name``, ``description``, ``detectors``,
+    ``seeds`` and ``to_dict()``."""
+
+    name: str
+    detectors: tuple[DetectorSpec, ...]
+
+    def to_dict(self) -> dict[str, Any]:  # pragma: no cover - every sweep defines it
+        raise NotImplementedError
+
+    def detector(self, key: str) -> DetectorSpec:
+        for d in self.detectors:
+            if d.key == key:
+                return d
+        raise KeyError(key)
+
+    def select(self, detectors: Sequence[str] | None = None, n_seeds: int | None = None) -> Any:
+        """A copy restricted to some detectors and/or with seeds ``0..n_seeds-1``.
+
+        A detector is chosen by its label (``key``); a name that is no detector's label chooses
+        every detector of that name (``"galilai"`` is the label of the calibrated GalilAI in the
+        shipped sweeps, ``"galilai-paper"`` that of the paper's verdict).
+        """
+        out = self
+        if detectors:
+            def matches(n: str) -> list[DetectorSpec]:
+                by_key = [d for d in self.detectors if d.key == n]
+                return by_key or [d for d in self.detectors if d.name == n]
+
+            missing = [n for n in detectors if not matches(n)]
+            if missing:
+                raise ValueError(f"sweep {self.name!r} has no detector {missing}; it has {[d.key for d in self.detectors]}")
+            picked = {d.key for n in detectors for d in matches(n)}
+            out = dataclasses.replace(out, detectors=tuple(d for d in self.detectors if d.key in picked))  # type: ignore[type-var]
+        if n_seeds is not None:
+            if n_seeds < 1:
+                raise ValueError("--seeds must be at least 1")
+            out = dataclasses.replace(out, seeds=tuple(range(n_seeds)))  # type: ignore[type-var]
+        return out
+
+    def content(self) -> dict[str, Any]:
+        """Everything that determines the results (the name and description do not)."""
+        d = self.to_dict()
+        d.pop("name")
+        d.pop("description", None)
+        return d
+
+    def identity(self) -> str:
+        """SHA-256 hex digest of the canonical (sorted JSON) content."""
+        return hashlib.sha256(canonical_json(self.content()).encode()).hexdigest()
+
+
 @dataclass(frozen=True)
-class Sweep:
+class Sweep(SweepSelection):
     """One heatmap pane of the paper: see the module docstring.
 
     Attributes:
@@ -244,48 +297,7 @@ class Sweep:
     def has_in_distribution_column(self) -> bool:
         return any(self.is_in_distribution(u) for u in self.unseen_values)
 
-    def detector(self, key: str) -> DetectorSpec:
-        for d in self.detectors:
-            if d.key == key:
-                return d
-        raise KeyError(key)
-
-    def select(self, detectors: Sequence[str] | None = None, n_seeds: int | None = None) -> "Sweep":
-        """A copy restricted to some detectors and/or with seeds ``0..n_seeds-1``.
-
-        A detector is chosen by its label (``key``); a name that is no detector's label chooses
-        every detector of that name (``"galilai"`` is the label of the calibrated GalilAI in the
-        shipped sweeps, ``"galilai-paper"`` that of the paper's verdict).
-        """
-        out = self
-        if detectors:
-            def matches(n: str) -> list[DetectorSpec]:
-                by_key = [d for d in self.detectors if d.key == n]
-                return by_key or [d for d in self.detectors if d.name == n]
-
-            picked = {d.key for n in detectors for d in matches(n)}
-            chosen = [d for d in self.detectors if d.key in picked]
-            missing = [n for n in detectors if not matches(n)]
-            if missing:
-                raise ValueError(f"sweep {self.name!r} has no detector {missing}; it has {[d.key for d in self.detectors]}")
-            out = dataclasses.replace(out, detectors=tuple(chosen))
-        if n_seeds is not None:
-            if n_seeds < 1:
-                raise ValueError("--seeds must be at least 1")
-            out = dataclasses.replace(out, seeds=tuple(range(n_seeds)))
-        return out
-
     # -- identity and files ----------------------------------------------------------------------
-    def content(self) -> dict[str, Any]:
-        """Everything that determines the results (the name and description do not)."""
-        d = self.to_dict()
-        d.pop("name")
-        d.pop("description", None)
-        return d
-
-    def identity(self) -> str:
-        """SHA-256 hex digest of the canonical (sorted JSON) content."""
-        return hashlib.sha256(canonical_json(self.content()).encode()).hexdigest()
 
     def task_identity(self) -> str:
         """The identity without detectors and seeds. The store keys a row by it, the detector's
