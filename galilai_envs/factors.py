@@ -142,7 +142,9 @@ def intervention_table(env_id: str, construct: str, reset: str, randomize: str) 
         (f"`gym.make(..., randomize={{{randomize}}})`", "draw uniformly at every reset from the env's seeded generator"),
         ("`env.unwrapped.causal_factors`", "values in force (a fresh dict)"),
         ('`info["causal_factors"]` on reset', "values read back from the simulator"),
-        (f"`env.unwrapped.intervene({{{reset}}})`", "set now, mid-episode; in force until the next reset or `intervene(undo=True)`, reported in `info[\"intervention\"]`"),
+        (f"`env.unwrapped.intervene({{{reset}}})`",
+         "set now, mid-episode; in force until the next reset or `intervene(undo=True)`, "
+         'reported in `info["intervention"]`'),
     ]
     return "\n".join(f"| {a} | {b} |" for a, b in rows)
 

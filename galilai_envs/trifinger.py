@@ -29,6 +29,7 @@ from galilai_envs.trifinger_factors import (
     SIM_TIMESTEP,
     SPAWN_RADIUS,
     TRIFINGER_FACTORS,
+    check_task_arguments,
     trifinger_assets,
     trifinger_urdf,
 )
@@ -86,12 +87,7 @@ class CausalTriFingerPushEnv(CausalFactorsMixin, gym.Env[np.ndarray, np.ndarray]
                  randomize: Mapping[str, tuple[float, float]] | None = None,
                  action_repeat: int = 10, reset_noise_scale: float = 0.05,
                  render_mode: str | None = None, width: int = 320, height: int = 240) -> None:
-        if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
-            raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
-        if not (isinstance(reset_noise_scale, (int, float)) and 0.0 <= reset_noise_scale <= 0.5):
-            raise ValueError(f"reset_noise_scale must be in [0, 0.5] rad, got {reset_noise_scale!r}")
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        check_task_arguments(action_repeat, reset_noise_scale, render_mode, self.metadata["render_modes"])
         self.action_repeat = action_repeat
         self.reset_noise_scale = float(reset_noise_scale)
         self.render_mode = render_mode

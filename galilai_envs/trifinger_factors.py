@@ -10,13 +10,14 @@ starting-state distribution and goal from here: the two engines cannot drift apa
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Sequence
 from pathlib import Path
 
 import gymnasium as gym
 
 from galilai_envs.factors import FactorSpec, specs_by_name
 
-__all__ = ["TRIFINGER_FACTORS", "SIM_TIMESTEP", "MAX_TORQUE", "REST_POSE", "SPAWN_RADIUS", "GOAL_XY",
+__all__ = ["TRIFINGER_FACTORS", "check_task_arguments", "SIM_TIMESTEP", "MAX_TORQUE", "REST_POSE", "SPAWN_RADIUS", "GOAL_XY",
            "EXTRA_HINT", "trifinger_assets", "trifinger_urdf"]
 
 TRIFINGER_FACTORS = specs_by_name(
@@ -69,3 +70,14 @@ def trifinger_assets() -> Path:
 def trifinger_urdf(assets: Path | None = None) -> Path:
     """The TriFinger Pro URDF both engines load (``urdf/pro/trifingerpro.urdf`` of the distribution)."""
     return (trifinger_assets() if assets is None else assets) / "urdf" / "pro" / "trifingerpro.urdf"
+
+
+def check_task_arguments(action_repeat: object, reset_noise_scale: object, render_mode: object,
+                         render_modes: Sequence[str]) -> None:
+    """``ValueError`` for a bad constructor argument of either engine's env (before anything is built)."""
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
+    if not (isinstance(reset_noise_scale, (int, float)) and 0.0 <= reset_noise_scale <= 0.5):
+        raise ValueError(f"reset_noise_scale must be in [0, 0.5] rad, got {reset_noise_scale!r}")
+    if render_mode not in (None, *render_modes):
+        raise ValueError(f"render_mode must be None or one of {list(render_modes)}, got {render_mode!r}")
