@@ -45,7 +45,7 @@ MEMBERS, HIDDEN, BATCH = 10, (200, 200), 256
 
 def flop_per_sample_member(sizes: list[int]) -> int:
     """Forward + backward FLOPs of one member on one sample (matmuls only)."""
-    pairs = list(zip(sizes[:-1], sizes[1:]))
+    pairs = list(zip(sizes[:-1], sizes[1:], strict=False))
     forward = sum(2 * i * o for i, o in pairs)
     return 2 * forward + sum(2 * i * o for i, o in pairs[1:])
 
@@ -80,7 +80,7 @@ def autograd_fit(model: ProbabilisticEnsemble, data: tuple[np.ndarray, ...], see
 def matmul_loop(sizes: list[int], batch: int, steps: int, activation: bool) -> Callable[[], None]:
     """A tight loop of the model's batched matmuls forward and backward (and the activation)."""
     gen = torch.Generator().manual_seed(0)
-    w = [torch.rand(MEMBERS, i, o, generator=gen) * 0.1 for i, o in zip(sizes[:-1], sizes[1:])]
+    w = [torch.rand(MEMBERS, i, o, generator=gen) * 0.1 for i, o in zip(sizes[:-1], sizes[1:], strict=False)]
     b = [torch.rand(MEMBERS, 1, o, generator=gen) for o in sizes[1:]]
     x = torch.randn(MEMBERS, batch, sizes[0], generator=gen)
     g_out = torch.randn(MEMBERS, batch, sizes[-1], generator=gen)
@@ -129,17 +129,18 @@ def main() -> None:
         stack = [synthetic(n, state_dim, action_dim, k) for k in range(args.stack)]
 
         def model() -> ProbabilisticEnsemble:
-            return ProbabilisticEnsemble(state_dim, action_dim, ensemble_size=MEMBERS, hidden_sizes=HIDDEN)
+            return ProbabilisticEnsemble(state_dim, action_dim, ensemble_size=MEMBERS, hidden_sizes=HIDDEN)  # noqa: B023
 
-        # name -> (callable, samples x members it processes)
+        # name -> (callable, samples x members it processes); all run within this iteration, so
+        # their closures over the loop's variables are what they mean (ruff's B023 waived here)
         # The previous trainer first in each round: it allocates per step, and runs slower right
         # after the stacked fits' large allocations.
         work: dict[str, tuple[Callable[[], None], int]] = {
-            "previous trainer (autograd)": (lambda: autograd_fit(model(), data, 0), n * MEMBERS),
-            "trainer (fit)": (lambda: model().fit(*data, epochs=1, batch_size=BATCH, seed=0), n * MEMBERS),
+            "previous trainer (autograd)": (lambda: autograd_fit(model(), data, 0), n * MEMBERS),  # noqa: B023
+            "trainer (fit)": (lambda: model().fit(*data, epochs=1, batch_size=BATCH, seed=0), n * MEMBERS),  # noqa: B023
             f"trainer, {args.stack} fits stacked": (
-                lambda: fit_ensembles([model() for _ in stack], stack, epochs=1, batch_size=BATCH,
-                                      seeds=list(range(len(stack)))), n * MEMBERS * len(stack)),
+                lambda: fit_ensembles([model() for _ in stack], stack, epochs=1, batch_size=BATCH,  # noqa: B023
+                                      seeds=list(range(len(stack)))), n * MEMBERS * len(stack)),  # noqa: B023
         }
         for batch in (BATCH, 1024, 4096):
             steps = max(4, steps_per_epoch * BATCH // batch // 2)

@@ -97,7 +97,7 @@ def report(rows: list[dict], ks: list[int], alpha: float = 0.05) -> None:
             continue  # an unfinished fit
         places, stats = np.array([r["loc"] for r in est]), np.array([r["stat"] for r in est])
 
-        def local(r: dict, k: int) -> float:
+        def local(r: dict, k: int, places: np.ndarray = places, stats: np.ndarray = stats) -> float:
             if r["loc"] is None:
                 return r["stat"]  # diverged: +inf either way
             near = np.argsort(np.abs(places - r["loc"]))[:k]

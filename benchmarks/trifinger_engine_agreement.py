@@ -96,7 +96,8 @@ def main() -> None:
         runs = {e: [push(e, {name: v}) for v in values] for e in ("pybullet", "mujoco")}
         moved = {e: [r[0] for r in rs] for e, rs in runs.items()}
         gap = [float(np.sqrt(np.mean((a[1] - b[1]) ** 2))) for a, b in zip(runs["pybullet"], runs["mujoco"], strict=True)]
-        print(f"\n### {name}\n\n| value | cube moved, pybullet (m) | cube moved, MuJoCo (m) | finger 0 final joints, pybullet | MuJoCo | joint RMS gap (rad) |")
+        print(f"\n### {name}\n\n| value | cube moved, pybullet (m) | cube moved, MuJoCo (m) "
+              "| finger 0 final joints, pybullet | MuJoCo | joint RMS gap (rad) |")
         print("|---|---|---|---|---|---|")
         for i, v in enumerate(values):
             fp, fm = runs["pybullet"][i][1][-1], runs["mujoco"][i][1][-1]
@@ -127,7 +128,8 @@ def main() -> None:
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=90)
-    print("\n### Summary\n\n| factor | effect on the cube's displacement, pybullet | MuJoCo | agree | range pybullet / MuJoCo (m) | mean joint RMS gap (rad) |")
+    print("\n### Summary\n\n| factor | effect on the cube's displacement, pybullet | MuJoCo | agree "
+          "| range pybullet / MuJoCo (m) | mean joint RMS gap (rad) |")
     print("|---|---|---|---|---|---|")
     word = {1: "rises", -1: "falls", 0: "flat"}
     for name, signs, ranges, gap in summary:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from memberwise_ensemble import MemberwiseEnsemble
 from torch.distributions import Independent, Normal, kl_divergence
 
 from galilai_detect.pnn import (
@@ -19,7 +20,6 @@ from galilai_detect.pnn import (
     moment_match,
     transitions_from_rollouts,
 )
-from memberwise_ensemble import MemberwiseEnsemble
 
 SMALL = {"ensemble_size": 4, "hidden_sizes": (32, 32)}
 
@@ -219,10 +219,10 @@ def test_fit_ensembles_equals_fitting_each_model_alone(data):
     sets = [data, toy_dynamics(600, noise=0.1, seed=4), toy_dynamics(350, noise=0.05, seed=5)]
     seeds = [11, 12, 13]
     alone = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in sets]
-    alone_losses = [m.fit(*d, epochs=2, batch_size=64, seed=k) for m, d, k in zip(alone, sets, seeds)]
+    alone_losses = [m.fit(*d, epochs=2, batch_size=64, seed=k) for m, d, k in zip(alone, sets, seeds, strict=False)]
     together = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in sets]
     losses = fit_ensembles(together, sets, epochs=2, batch_size=64, seeds=seeds)
-    for m1, m2, l1, l2 in zip(alone, together, alone_losses, losses):
+    for m1, m2, l1, l2 in zip(alone, together, alone_losses, losses, strict=False):
         assert l2 == pytest.approx(l1, rel=1e-5) and m2.fit_info == {**m1.fit_info, "losses": l2}
         assert m2.is_fitted
         for k, v in m1.state_dict().items():
@@ -255,7 +255,7 @@ def test_fit_ensembles_rejects_bad_input_and_leaves_the_models_alone(data):
             fit_ensembles(ms, ds, epochs=1, seeds=seeds)
     with pytest.raises(ValueError, match="epochs"):
         fit_ensembles(models, [data, data], epochs=0, seeds=[0, 1])
-    for m, state in zip(models, before):
+    for m, state in zip(models, before, strict=False):
         assert m.is_fitted and m.fit_info["epochs"] == 1
         assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
 
@@ -307,7 +307,7 @@ def test_save_load_round_trips_with_weights_only(tmp_path, data, fitted):
     loaded = ProbabilisticEnsemble.load(path)
     assert loaded.is_fitted and loaded.fit_info == fitted.fit_info
     s, a = data[0], data[1]
-    for ours, theirs in zip(fitted.predict(s, a), loaded.predict(s, a)):
+    for ours, theirs in zip(fitted.predict(s, a), loaded.predict(s, a), strict=False):
         assert torch.equal(ours, theirs)
     buffer = io.BytesIO()
     loaded.save(buffer)

@@ -126,7 +126,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
         sizes = self.layer_sizes
         # Allocated empty: the weights come from ``fit``'s seed (no global RNG is used).
         self.weights = torch.nn.ParameterList(
-            [torch.nn.Parameter(torch.empty(m, i, o)) for i, o in zip(sizes[:-1], sizes[1:])])
+            [torch.nn.Parameter(torch.empty(m, i, o)) for i, o in zip(sizes[:-1], sizes[1:], strict=False)])
         self.biases = torch.nn.ParameterList(
             [torch.nn.Parameter(torch.empty(m, 1, o)) for o in sizes[1:]])
         self.max_logvar = torch.nn.Parameter(torch.full((m, 1, d), self.init_max_logvar))
@@ -175,7 +175,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
         with torch.no_grad():
             for (w, b), w_param, b_param in zip(
                     init_layers(generator, self.ensemble_size, self.layer_sizes),
-                    self.weights, self.biases):
+                    self.weights, self.biases, strict=False):
                 w_param.copy_(w)
                 b_param.copy_(b)
             self.max_logvar.fill_(self.init_max_logvar)
@@ -193,7 +193,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
             x = x.unsqueeze(0)
         h = x.expand(self.ensemble_size, -1, -1) if x.shape[0] == 1 else x
         last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=False)):
             h = torch.baddbmm(b, h, w)
             if i < last:
                 h = self._act(h)
@@ -256,7 +256,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
         delta = s2 - s
         with torch.no_grad():
             for buf, value in zip((self.input_mean, self.input_std, self.delta_mean,
-                                   self.delta_std), (*mean_std(x_raw), *mean_std(delta))):
+                                   self.delta_std), (*mean_std(x_raw), *mean_std(delta)), strict=False):
                 buf.copy_(value)
             self.fitted.fill_(False)
         x = (x_raw - self.input_mean) / self.input_std
@@ -402,7 +402,7 @@ def fit_ensembles(
     for seed in seeds:
         check_fit_arguments(epochs, batch_size, lr, seed)
     checked = []
-    for k, (m, item) in enumerate(zip(models, data)):
+    for k, (m, item) in enumerate(zip(models, data, strict=False)):
         try:
             states, actions, next_states = item
             checked.append(check_transitions(states, actions, next_states, m.state_dim, m.action_dim, device))
@@ -418,7 +418,7 @@ def fit_ensembles(
     for n, group in by_length.items():
         _fit_group([models[k] for k in group], [checked[k] for k in group], [seeds[k] for k in group], n,
                    epochs, batch_size, float(lr), progress, [losses[k] for k in group])
-    for m, seed, (s, _, _), loss in zip(models, seeds, checked, losses):
+    for m, seed, (s, _, _), loss in zip(models, seeds, checked, losses, strict=False):
         with torch.no_grad():
             m.fitted.fill_(True)
         m.fit_info = {"seed": seed, "epochs": int(epochs), "batch_size": int(batch_size),
@@ -431,7 +431,7 @@ def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Ten
                losses: list[list[float]]) -> None:
     """Train models whose data all have ``n`` rows as one stack; append their epoch losses."""
     generators = [torch.Generator().manual_seed(seed) for seed in seeds]
-    xs, ys = zip(*(m._prepare_fit(*d, g) for m, d, g in zip(models, data, generators)))
+    xs, ys = zip(*(m._prepare_fit(*d, g) for m, d, g in zip(models, data, generators, strict=False)), strict=False)
     first, members = models[0], models[0].ensemble_size
     params = StackedParameters(
         [torch.cat([m.weights[i] for m in models]) for i in range(len(first.weights))],
@@ -442,14 +442,14 @@ def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Ten
     offsets = torch.arange(len(models), device=device).repeat_interleave(members).unsqueeze(1) * n
     streams = [epoch_orders(g, n, members, epochs, first.bootstrap) for g in generators]
     orders = (torch.cat([o.to(device).expand(members, -1) for o in per_model]) + offsets
-              for per_model in zip(*streams))
+              for per_model in zip(*streams, strict=False))
     if progress:
         from tqdm.auto import tqdm
 
         orders = tqdm(orders, total=epochs, desc="PNN ensemble", unit="epoch")
 
     def record(epoch_losses: Tensor) -> None:
-        for loss, value in zip(losses, epoch_losses.tolist()):
+        for loss, value in zip(losses, epoch_losses.tolist(), strict=False):
             loss.append(value)
         check_finite_losses(epoch_losses, len(losses[0]))
 
@@ -458,5 +458,5 @@ def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Ten
     with torch.no_grad():
         for k, m in enumerate(models):
             rows = slice(k * members, (k + 1) * members)
-            for target, source in zip([*m.weights, *m.biases, m.max_logvar, m.min_logvar], params.all()):
+            for target, source in zip([*m.weights, *m.biases, m.max_logvar, m.min_logvar], params.all(), strict=False):
                 target.copy_(source[rows])
