@@ -17,8 +17,10 @@ class PassiveDetector(ABC):
 
     ``fit(transitions)`` learns the training distribution's transitions and returns the detector;
     ``score(transitions)`` gives a float64 array of one score per row, higher = more anomalous,
-    computed for all rows at once (a row's score never depends on the other rows). Subclasses
-    implement :meth:`_fit` and :meth:`_score`; the shared checks live here, so bad input raises a
+    computed for all rows at once (a row's score never depends on the other rows);
+    ``score_step(obs, action, next_obs)`` gives one transition's score, the online monitor's call.
+    Subclasses implement :meth:`_fit` and :meth:`_score`, and may override :meth:`_score_step`
+    with a cheaper path for one row; the shared checks live here, so bad input raises a
     ``ValueError`` before anything changes.
 
     Args:
@@ -63,6 +65,27 @@ class PassiveDetector(ABC):
         if len(transitions) == 0:
             return np.zeros(0)
         return np.asarray(self._score(transitions), dtype=np.float64).reshape(len(transitions))
+
+    def score_step(self, obs: Any, action: Any, next_obs: Any) -> float:
+        """The score of one transition, as :meth:`score` gives it for a one-row batch.
+
+        The online monitor's call: it skips building a :class:`Transitions`, and detectors with a
+        cheaper path for one row (a numpy forward instead of torch's per-call overhead) use it, so
+        the result may differ from :meth:`score`'s in the last float32 digits.
+        """
+        if not self.is_fitted:
+            raise ValueError(f"this {type(self).__name__} is not fitted yet: call fit(transitions) first")
+        o, a, n = (np.asarray(v, dtype=np.float64).reshape(-1) for v in (obs, action, next_obs))
+        if len(o) != self.obs_dim or len(n) != self.obs_dim or len(a) != self.action_dim:
+            raise ValueError(f"a transition of widths (obs {len(o)}, action {len(a)}, next_obs {len(n)}); this "
+                             f"detector was fitted on obs {self.obs_dim}, action {self.action_dim}")
+        if not (np.isfinite(o).all() and np.isfinite(a).all() and np.isfinite(n).all()):
+            raise ValueError("the transition contains NaN or infinite values")
+        return float(self._score_step(o, a, n))
+
+    def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
+        """One checked row (1-D float64 arrays); by default a one-row :meth:`_score`."""
+        return float(self._score(Transitions(obs[None], action[None], next_obs[None]))[0])
 
     @abstractmethod
     def _fit(self, transitions: Transitions) -> None: ...

@@ -67,13 +67,18 @@ class GaussianDetector(PassiveDetector):
             cov = (1 - s) * sample + s * np.trace(sample) / p * np.eye(p)
         # A fully degenerate case (every row equal) has a zero covariance: fall back to identity.
         chol = np.linalg.cholesky(cov + 1e-9 * np.eye(len(cov)))
-        self.mean_, self.std_, self.cholesky_, self.shrinkage_ = mean, std, chol, s
+        whiten = np.linalg.solve(chol, np.eye(len(chol)))  # L^-1: one matrix-vector product per row online
+        self.mean_, self.std_, self.cholesky_, self.whiten_, self.shrinkage_ = mean, std, chol, whiten, s
 
     def _score(self, transitions: Transitions) -> np.ndarray:
         z = (transitions.features() - self.mean_) / self.std_
         # ||L^-1 z||: the Mahalanobis distance without forming the inverse
         w = np.linalg.solve(self.cholesky_, z.T)
         return np.sqrt(np.sum(w ** 2, axis=0))
+
+    def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
+        z = (np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_
+        return float(np.sqrt(np.sum((self.whiten_ @ z) ** 2)))
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "shrinkage": self.shrinkage}
@@ -85,8 +90,9 @@ class KNNDetector(PassiveDetector):
     Features are ``[obs, action, next_obs - obs]`` with each column standardised by the training
     statistics. Scoring is batched: squared distances of a chunk of query rows to every stored row
     in one matrix product (``|q|^2 + |x|^2 - 2 q.x``, in torch), then a top-k, so memory stays at
-    ``chunk_size x n_stored``. At most ``max_train`` training rows are stored, a seeded random
-    subset of larger training sets (the cost of a score is proportional to that number).
+    ``chunk_size x n_stored``; one row (:meth:`score_step`) takes the same steps in numpy. At most
+    ``max_train`` training rows are stored, a seeded random subset of larger training sets (the
+    cost of a score is proportional to that number).
 
     Args:
         k: Neighbours averaged (>= 1).
@@ -119,6 +125,7 @@ class KNNDetector(PassiveDetector):
         mean, std = standardiser(f)
         x = torch.from_numpy((f - mean) / std)
         self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, x.square().sum(dim=1)
+        self.train_np_, self.train_sq_np_ = x.numpy(), self.train_sq_.numpy()  # views: the one-row path
 
     def _score(self, transitions: Transitions) -> np.ndarray:
         # torch rather than numpy: one matrix product and a top-k per chunk, on torch's own threads
@@ -134,6 +141,13 @@ class KNNDetector(PassiveDetector):
                 near = torch.topk(d2, self.k, dim=1, largest=False).values
                 out[start:start + len(c)] = near.clamp_min(0.0).sqrt().mean(dim=1).numpy()
         return out
+
+    def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
+        # numpy for one row: torch's per-call overhead would cost more than the distances
+        q = (np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_
+        d2 = self.train_sq_np_ - 2.0 * (self.train_np_ @ q)  # + |q|^2 after the selection
+        near = np.partition(d2, self.k - 1)[:self.k] + q @ q
+        return float(np.sqrt(np.maximum(near, 0.0)).mean())
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size}

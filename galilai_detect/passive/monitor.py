@@ -31,8 +31,9 @@ class OODMonitorWrapper(gym.Wrapper):
       :class:`galilai_envs.ScheduledIntervention` counts), or None before any alarm.
 
     ``reset`` clears the aggregate, the alarm and the step count. The wrapper only observes: the
-    env's observations, rewards and episodes are unchanged. Scoring one row costs one small batch
-    through the detector (no model is rebuilt).
+    env's observations, rewards and episodes are unchanged. Each step costs one call of the
+    detector's ``score_step`` (its cheap one-row path), or of ``score`` on a one-row batch for a
+    detector without one.
 
     Args:
         env: An env with flat vector observations and actions of the shapes the detector was fitted on.
@@ -77,7 +78,7 @@ class OODMonitorWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._state.reset()
-        self._obs = np.asarray(obs, dtype=np.float64).reshape(1, -1)
+        self._obs = np.asarray(obs, dtype=np.float64).reshape(-1)
         self._t, self._alarm_step = 0, None
         return obs, info
 
@@ -85,9 +86,13 @@ class OODMonitorWrapper(gym.Wrapper):
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        next_obs = np.asarray(obs, dtype=np.float64).reshape(1, -1)
-        row = Transitions(self._obs, np.asarray(action, dtype=np.float64).reshape(1, -1), next_obs)
-        score = float(self.detector.score(row)[0])
+        next_obs = np.asarray(obs, dtype=np.float64).reshape(-1)
+        score_step = getattr(self.detector, "score_step", None)
+        if callable(score_step):  # one row without a Transitions, and a detector's cheap path for it
+            score = float(score_step(self._obs, action, next_obs))
+        else:  # any detector with fit and score
+            row = Transitions(self._obs[None], np.asarray(action, dtype=np.float64).reshape(1, -1), next_obs[None])
+            score = float(self.detector.score(row)[0])
         statistic = self._state.update(score)
         if self._alarm_step is None and statistic > self.threshold:
             self._alarm_step = self._t

@@ -38,7 +38,9 @@ class PEDMDetector(PassiveDetector):
     a plain squared error ignores the variance altogether.
 
     Scoring runs the members as one batched forward over ``chunk_size`` rows at a time, with
-    the model's own weights and normalisation buffers, under ``torch.inference_mode``.
+    the model's own weights and normalisation buffers, under ``torch.inference_mode``. One row
+    (:meth:`score_step`, the online monitor's call) runs through a float32 numpy copy of the
+    weights instead: for a single row torch's per-call overhead costs more than the arithmetic.
 
     Args:
         ensemble_size: Members M.
@@ -69,6 +71,7 @@ class PEDMDetector(PassiveDetector):
                   transitions.next_obs.astype(np.float32), epochs=self.epochs, batch_size=self.batch_size,
                   lr=self.lr, seed=self.seed)
         model.eval()
+        self._rows = _NumpyEnsemble(model)
         self.model = model  # only once it trained: a failed fit keeps the previous model
 
     def _score(self, transitions: Transitions) -> np.ndarray:
@@ -88,6 +91,53 @@ class PEDMDetector(PassiveDetector):
                 out[start:start + len(xs)] = nll.double().numpy()
         return out
 
+    def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
+        return self._rows.nll(np.concatenate([obs, action]), next_obs - obs)
+
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),
                 "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size}
+
+
+class _NumpyEnsemble:
+    """A float32 numpy copy of a fitted ensemble's forward pass and mixture NLL, for one row.
+
+    Fewest numpy calls: each costs a microsecond or two, as much as a small layer's arithmetic.
+    The input standardisation is folded into the first layer (``W' = W / std``, ``b' = b - (mean /
+    std) W``), which changes only float32 rounding.
+    """
+
+    def __init__(self, model: ProbabilisticEnsemble) -> None:
+        if model.activation != "silu":
+            raise ValueError(f"the one-row path implements the silu activation only, got {model.activation!r}")
+
+        def arr(t: torch.Tensor) -> np.ndarray:
+            return t.detach().cpu().numpy().astype(np.float32).copy()
+
+        weights, biases = [arr(w) for w in model.weights], [arr(b) for b in model.biases]  # (M, in, out), (M, 1, out)
+        mean, std = arr(model.input_mean), arr(model.input_std)
+        biases[0] = biases[0] - (mean / std)[None, None, :] @ weights[0]
+        weights[0] = weights[0] / std[None, :, None]
+        self.weights, self.biases = weights, biases
+        self.min_logvar, self.max_logvar = arr(model.min_logvar)[:, 0], arr(model.max_logvar)[:, 0]
+        self.delta_mean, self.delta_std = arr(model.delta_mean), arr(model.delta_std)
+        self.state_dim, self.log_m = model.state_dim, math.log(model.ensemble_size)
+
+    def nll(self, x: np.ndarray, delta: np.ndarray) -> float:
+        h = x.astype(np.float32)[None, None, :]  # (1, 1, in), broadcast over the M members
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = np.matmul(h, w)
+            h += b
+            if i < last:  # silu: h / (1 + exp(-h))
+                h /= np.exp(-h) + 1.0
+        d = self.state_dim
+        mean, raw = h[:, 0, :d], h[:, 0, d:]
+        # the model's soft bounds on the log-variance (two softplus steps)
+        logvar = self.min_logvar + np.logaddexp(0.0, (self.max_logvar - self.min_logvar)
+                                                - np.logaddexp(0.0, self.max_logvar - raw))
+        y = (delta.astype(np.float32) - self.delta_mean) / self.delta_std
+        err = y - mean
+        member_nll = 0.5 * (np.sum(err * err * np.exp(-logvar) + logvar, axis=1, dtype=np.float64)
+                            + d * _LOG_2PI)
+        return float(self.log_m - np.logaddexp.reduce(-member_nll))
