@@ -1,22 +1,28 @@
 """Passive detectors on Hopper: scoring throughput, the monitor's overhead, detection of a mid-episode shift.
 
 1. Transitions scored per second by each detector in one batch (the PEDM-style detector's
-   target: >= 50k/s on two cores).
-2. The cost of ``OODMonitorWrapper`` on a policy's step: bare Hopper steps and monitored ones,
-   interleaved in rounds in the same run, as a ratio.
-3. Detection with a random policy on 200-step episodes (no early termination, so every episode
-   has the shift): a severe shift (mass x1.5, gravity x1.5) injected at a random step in
-   [20, 150] by ``ScheduledIntervention``. Per-step AUROC, and per aggregate the alarms at a
-   per-episode false-alarm rate of 1% (calibrated on 100 held-out in-distribution episodes):
-   the fraction of shifted episodes alarmed after the shift, the fraction alarmed before it
-   (false alarms) and the median delay from the shift to the alarm (over the alarmed ones).
+   target: >= 50k/s on this machine).
+2. The cost of ``OODMonitorWrapper`` on a policy's step: bare Hopper steps and monitored ones
+   (the same policy), interleaved in rounds in the same run, as a ratio of step times.
+3. Detection on 200-step episodes (no early termination, so every episode has the shift) under a
+   scripted policy (``--policy``, default ``standing``: a PD controller holding the standing pose
+   with action noise): shifts of mass and gravity by x1.5 (severe), x1.2 and x1.1 (minor),
+   injected at a random step in [20, 150] by ``ScheduledIntervention``. Per-step AUROC, and per
+   aggregate the alarms at a per-episode false-alarm rate of 1% (calibrated on 100 held-out
+   in-distribution episodes): the fraction of shifted episodes alarmed after the shift, the
+   fraction alarmed before it, the median delay from the shift to the alarm (over the alarmed
+   ones), and the fraction of 100 fresh in-distribution episodes that alarm at all.
 
-    python benchmarks/bench_passive.py [--quick] [--threads N]
+Every section prints the load average it ran under; the last lines compare the figures with the
+targets.
+
+    python benchmarks/bench_passive.py [--quick] [--policy standing|random] [--threads N]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 
@@ -28,7 +34,6 @@ import galilai_envs  # noqa: F401
 from galilai_detect.passive import (
     CUSUM,
     OODMonitorWrapper,
-    RandomPolicy,
     Raw,
     Transitions,
     WindowMean,
@@ -37,15 +42,19 @@ from galilai_detect.passive import (
     collect_transitions,
     first_alarms,
 )
+from galilai_detect.passive.policies import make_policy
 from galilai_detect.registry import make_passive_detector
 from galilai_envs import ScheduledIntervention
 
-STEPS = 200
-SHIFTS = {"mass x1.5": {"mass": 1.5}, "gravity x1.5": {"gravity": -9.81 * 1.5}}
+G = -9.81
+SHIFTS = {"mass x1.5": {"mass": 1.5}, "gravity x1.5": {"gravity": 1.5 * G},
+          "mass x1.2": {"mass": 1.2}, "gravity x1.2": {"gravity": 1.2 * G},
+          "mass x1.1": {"mass": 1.1}, "gravity x1.1": {"gravity": 1.1 * G}}
+SEVERE = ("mass x1.5", "gravity x1.5")
 
 
-def hopper(**kwargs) -> gym.Env:
-    return gym.make("GalilAI/Hopper-v0", terminate_when_unhealthy=False, max_episode_steps=STEPS, **kwargs)
+def load() -> str:
+    return f"load average {os.getloadavg()[0]:.2f}"
 
 
 def throughput(detector, rows: Transitions, repeats: int = 3) -> float:
@@ -57,94 +66,136 @@ def throughput(detector, rows: Transitions, repeats: int = 3) -> float:
     return len(rows) / best
 
 
-def step_rate(env: gym.Env, n: int, seed: int) -> float:
-    policy = RandomPolicy(env.action_space, seed=seed)
+def step_time(env: gym.Env, policy_name: str, n: int, seed: int) -> float:
+    """Seconds per step of ``policy_name`` acting in ``env`` (policy included)."""
+    policy = make_policy(policy_name, env, seed=seed)
     obs, _ = env.reset(seed=seed)
     t = time.perf_counter()
     for _ in range(n):
         obs, _, terminated, truncated, _ = env.step(policy(obs))
         if terminated or truncated:
             obs, _ = env.reset()
-    return n / (time.perf_counter() - t)
+    return (time.perf_counter() - t) / n
 
 
-def monitor_overhead(detectors: dict, threshold: float, rounds: int, n: int) -> None:
+def monitor_overhead(make_env, policy_name: str, detectors: dict, rounds: int, n: int) -> dict[str, float]:
     """Bare and monitored steps alternate round by round, so both see the same machine load."""
     bare: list[float] = []
     monitored: dict[str, list[float]] = {name: [] for name in detectors}
     for r in range(rounds):
-        bare.append(step_rate(hopper(), n, r))
-        for name, det in detectors.items():
-            monitored[name].append(step_rate(OODMonitorWrapper(hopper(), det, threshold), n, r))
-    b = np.median(bare)
-    print(f"  bare Hopper: {b:,.0f} steps/s (median of {rounds} rounds of {n} steps)")
-    for name, rates in monitored.items():
-        m = np.median(rates)
-        print(f"  monitored by {name:8s}: {m:,.0f} steps/s; step time x{b / m:.2f} of the bare step")
+        bare.append(step_time(make_env(), policy_name, n, r))
+        for name, det in detectors.items():  # a threshold never reached: the cost of scoring alone
+            monitored[name].append(step_time(OODMonitorWrapper(make_env(), det, 1e300), policy_name, n, r))
+    b = float(np.median(bare))
+    print(f"  bare step (policy + Hopper): {b * 1e6:.0f} us (median of {rounds} rounds of {n} steps)")
+    ratios = {}
+    for name, times in monitored.items():
+        m = float(np.median(times))
+        # per round, so that a load change between rounds does not enter the ratio
+        ratios[name] = float(np.median(np.array(times) / np.array(bare)))
+        print(f"  monitored by {name:10s}: {m * 1e6:.0f} us, +{(m - b) * 1e6:.0f} us; "
+              f"step time x{ratios[name]:.2f} of the bare step")
+    return ratios
 
 
-def detection(name: str, det, cal_scores: np.ndarray, cal: Transitions, drift_scores: np.ndarray,
-              tests: dict[str, Transitions]) -> None:
-    drift = float(np.quantile(drift_scores, 0.95))  # from episodes kept apart from the calibration's
-    aggregates = {"raw": Raw(), "window 10": WindowMean(10), f"CUSUM (drift {drift:.3g})": CUSUM(drift)}
+def detection(name: str, det, cal: Transitions, drift_set: Transitions, fresh: Transitions,
+              tests: dict[str, Transitions]) -> dict[str, dict[str, float]]:
+    """Print and return per shift: AUROC and, per aggregate, hit rate, false alarms and median delay."""
+    cal_scores, fresh_scores = det.score(cal), det.score(fresh)
+    drift = float(np.quantile(det.score(drift_set), 0.9))  # from episodes kept apart from the calibration's
+    aggregates = {"raw": Raw(), "window 5": WindowMean(5), "window 10": WindowMean(10),
+                  f"CUSUM (drift {drift:.3g})": CUSUM(drift)}
     calibrations = {a: calibrate_scores(cal_scores, cal, false_alarm_rate=0.01, per="episode", aggregate=agg)
                     for a, agg in aggregates.items()}
+    fresh_alarms = {a: float((first_alarms(fresh_scores, fresh, c) >= 0).mean()) for a, c in calibrations.items()}
+    print(f"  {name}: in-distribution episodes that alarm at all ({len(set(fresh.episode.tolist()))} fresh ones): "
+          + ", ".join(f"{a} {v:.2f}" for a, v in fresh_alarms.items()))
+    results: dict[str, dict[str, float]] = {}
     for shift, test in tests.items():
         scores = det.score(test)
-        print(f"  {name:8s} {shift:13s} per-step AUROC {auroc(scores, test.shifted):.3f}")
+        results[shift] = {"auroc": auroc(scores, test.shifted)}
+        print(f"  {name:10s} {shift:13s} per-step AUROC {results[shift]['auroc']:.3f}")
         k = np.array([int(np.argmax(ep.shifted)) for ep in test.episodes()])
         for a, c in calibrations.items():
             alarm = first_alarms(scores, test, c)
             delay = alarm - k
-            hit, false = (alarm >= 0) & (delay >= 0), (alarm >= 0) & (delay < 0)
-            median = f"{np.median(delay[hit]):.0f}" if hit.any() else "-"
-            print(f"      {a:22s} alarmed after the shift {hit.mean():.2f}, before it {false.mean():.2f}, "
-                  f"median delay {median} steps")
+            hit, early = (alarm >= 0) & (delay >= 0), (alarm >= 0) & (delay < 0)
+            median = float(np.median(delay[hit])) if hit.any() else float("nan")
+            results[shift][a] = median
+            results[shift][f"{a} hit"] = float(hit.mean())
+            results[shift][f"{a} early"] = float(early.mean())
+            results[shift][f"{a} fresh"] = fresh_alarms[a]
+            print(f"      {a:22s} alarmed after the shift {hit.mean():.2f}, before it {early.mean():.2f}, "
+                  f"median delay {'-' if np.isnan(median) else f'{median:.0f}'} steps")
+    return results
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small data (a smoke run, not the figures)")
+    parser.add_argument("--policy", default="standing", help="a galilai_detect.passive.policies name (default standing)")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    n_train, n_cal, n_drift, n_test = (5, 99, 5, 5) if args.quick else (50, 100, 20, 50)
-    steps = 20 if args.quick else STEPS
-    print(f"load average {os.getloadavg()}, torch threads {torch.get_num_threads()}, cores {os.cpu_count()}")
+    # --quick: shorter episodes, yet the shift comes after the landing transient of the first ~20 steps
+    n_train, n_cal, n_drift, n_fresh, n_test = (15, 99, 5, 20, 10) if args.quick else (100, 100, 20, 100, 50)
+    steps = 100 if args.quick else 200
+    window = (30, 60) if args.quick else (20, 150)
+    print(f"{load()}, torch threads {torch.get_num_threads()}, cores {os.cpu_count()}, policy {args.policy!r}")
+
+    def hopper(**kw) -> gym.Env:
+        return gym.make("GalilAI/Hopper-v0", terminate_when_unhealthy=False, max_episode_steps=steps, **kw)
+
+    def collect(env: gym.Env, n: int, seed: int) -> Transitions:
+        return collect_transitions(env, make_policy(args.policy, env, seed=seed), n_episodes=n, seed=seed)
 
     t = time.perf_counter()
-    mk = (lambda **kw: gym.make("GalilAI/Hopper-v0", terminate_when_unhealthy=False, max_episode_steps=steps, **kw))
-    train = collect_transitions(mk(), n_episodes=n_train, seed=0)
-    cal = collect_transitions(mk(), n_episodes=n_cal, seed=1)
-    drift_set = collect_transitions(mk(), n_episodes=n_drift, seed=2)
-    window = (20, 150) if not args.quick else (5, 15)
-    tests = {s: collect_transitions(ScheduledIntervention(mk(), do, at_step=window), n_episodes=n_test, seed=3)
-             for s, do in SHIFTS.items()}
-    print(f"collected {len(train)} training, {len(cal)} calibration, {len(drift_set)} drift and "
+    train, cal, drift_set, fresh = (collect(hopper(), n, s) for n, s in
+                                    ((n_train, 0), (n_cal, 1), (n_drift, 2), (n_fresh, 4)))
+    tests = {s: collect(ScheduledIntervention(hopper(), do, at_step=window), n_test, 3) for s, do in SHIFTS.items()}
+    print(f"collected {len(train)} training, {len(cal)} calibration, {len(drift_set)} drift, {len(fresh)} fresh and "
           f"{sum(map(len, tests.values()))} test transitions in {time.perf_counter() - t:.0f} s")
 
-    params = {"pedm": {"epochs": 2 if args.quick else 40}, "gaussian": {}, "knn": {}}
+    params = {"pedm": {"epochs": 10 if args.quick else 40}, "gaussian": {}, "knn": {}}
     detectors = {}
     for name, p in params.items():
         t = time.perf_counter()
         detectors[name] = make_passive_detector(name, p).fit(train)
-        print(f"fit {name}: {time.perf_counter() - t:.1f} s ({p or 'defaults'})")
+        print(f"fit {name}: {time.perf_counter() - t:.1f} s ({p or 'defaults'}, {load()})")
+    # The same fitted ensemble, scored by its normalised prediction error instead of the NLL.
+    detectors["pedm error"] = copy.copy(detectors["pedm"])
+    detectors["pedm error"].score_kind = "error"
+    detectors = {k: detectors[k] for k in ("pedm", "pedm error", "gaussian", "knn")}
 
-    print(f"\nbatch scoring (load average {os.getloadavg()[0]:.2f}):")
+    print(f"\nbatch scoring ({load()}):")
     rng = np.random.default_rng(0)
     big = cal.select(rng.integers(0, len(cal), 50_000 if not args.quick else 5_000))
+    rates = {}
     for name, det in detectors.items():
-        print(f"  {name:8s}: {throughput(det, big):,.0f} transitions/s")
+        rates[name] = throughput(det, big)
+        print(f"  {name:10s}: {rates[name]:,.0f} transitions/s ({load()})")
 
-    print(f"\nmonitor overhead (load average {os.getloadavg()[0]:.2f}):")
-    monitor_overhead(detectors, threshold=1e300,  # never alarms: the cost of scoring alone
-                      rounds=3 if not args.quick else 1, n=2000 if not args.quick else 200)
+    print(f"\nmonitor overhead, policy {args.policy!r} ({load()}):")
+    ratios = monitor_overhead(hopper, args.policy, detectors, rounds=2 if args.quick else 5,
+                              n=300 if args.quick else 2000)
+    print(f"  ({load()})")
 
-    print(f"\ndetection, random policy, shift at a random step in {list(window)}, {n_test} episodes per shift, "
-          f"per-episode false-alarm rate 1% (load average {os.getloadavg()[0]:.2f}):")
-    for name, det in detectors.items():
-        detection(name, det, det.score(cal), cal, det.score(drift_set), tests)
-    print(f"\nload average after: {os.getloadavg()}")
+    print(f"\ndetection, policy {args.policy!r}, shift at a random step in {list(window)}, {n_test} episodes per "
+          f"shift, per-episode false-alarm rate 1% ({load()}):")
+    results = {name: detection(name, det, cal, drift_set, fresh, tests) for name, det in detectors.items()}
+
+    print(f"\ntargets ({load()}):")
+    for name in ("pedm", "pedm error"):
+        print(f"  {name} batch scoring: {rates[name]:,.0f} transitions/s (target >= 50,000); monitored step time "
+              f"x{ratios[name]:.2f} of the bare step")
+    for name, res in results.items():
+        for shift in SEVERE:
+            r = res[shift]
+            aggs = [a for a in r if a != "auroc" and not a.endswith((" hit", " early", " fresh"))]
+            print(f"  {name:10s} {shift:13s} AUROC {r['auroc']:.3f} (target >= 0.9); alarmed after the shift / "
+                  f"median delay (target <= 50) / fresh episodes alarmed (1% expected): "
+                  + "; ".join(f"{a} {r[f'{a} hit']:.2f} / {r[a]:.0f} / {r[f'{a} fresh']:.2f}" for a in aggs))
+    print(f"\n{load()} after; {os.getloadavg()}")
 
 
 if __name__ == "__main__":

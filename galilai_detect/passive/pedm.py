@@ -11,31 +11,38 @@ import torch
 
 from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.transitions import Transitions
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
 from galilai_detect.pnn.training import check_fit_arguments
 
-__all__ = ["PEDMDetector"]
+__all__ = ["PEDMDetector", "SCORES"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
+#: The per-transition scores :class:`PEDMDetector` offers.
+SCORES = ("nll", "error")
+
 
 class PEDMDetector(PassiveDetector):
-    """Negative log-likelihood of the observed change of state under an ensemble dynamics model.
+    """How unlikely the observed change of state is under an ensemble dynamics model.
 
     Fitting trains a :class:`~galilai_detect.pnn.ProbabilisticEnsemble` (M members, each a
     Gaussian over ``next_obs - obs`` given ``(obs, action)``) on the training transitions. The
-    score of a transition is ``-log p(delta | obs, action)`` under the ensemble's *mixture*, the
-    uniform mixture of its members' Gaussians (``-logsumexp_m log N_m(delta) + log M``), in the
-    model's standardised delta units (a constant shift away from raw units, so ranks and
-    thresholds are unaffected).
+    score of a transition, in the model's standardised delta units, is one of:
 
-    Why the mixture NLL: it grows with the prediction error measured in the predicted standard
-    deviations (a shift that changes the dynamics moves the observed change away from where
-    every member expects it), and it weighs that error by how sure the model is: where the
-    members agree and predict a small variance, a small error is already unlikely; where the
-    training data were thin (members disagree) the mixture is wide and the same error is not
-    alarming. A moment-matched single Gaussian would blur the members into one wide Gaussian;
-    a plain squared error ignores the variance altogether.
+    * ``score="nll"`` (default, PEDM's own): ``-log p(delta | obs, action)`` under the uniform
+      *mixture* of the members' Gaussians (``-logsumexp_m log N_m(delta) + log M``). It grows with
+      the prediction error measured in the predicted standard deviations and weighs that error by
+      how sure the model is: where members agree on a small variance a small error is already
+      unlikely; where the data were thin the mixture is wide. It also carries the
+      ``sum log var`` term, so a state where the model is merely confident scores differently
+      from one where it is not, error or none.
+    * ``score="error"``: the squared prediction error normalised per dimension,
+      ``sum_d (delta_d - mu*_d)^2 / var*_d`` with ``mu*``, ``var*`` the moment-matched mean and
+      variance of the members (:func:`~galilai_detect.pnn.moment_match`: the aleatoric variance
+      plus the members' disagreement). In distribution it is about a chi-square with
+      ``obs_dim`` degrees of freedom wherever the robot is, so only the error moves it; on
+      Hopper it separates small mass shifts markedly better than the NLL (the passive
+      detectors' docs page has the figures).
 
     Scoring runs the members as one batched forward over ``chunk_size`` rows at a time, with
     the model's own weights and normalisation buffers, under ``torch.inference_mode``. One row
@@ -49,12 +56,16 @@ class PEDMDetector(PassiveDetector):
         batch_size: Minibatch size of the training.
         lr: Adam's learning rate of the training.
         chunk_size: Rows per forward when scoring.
+        score: ``"nll"`` or ``"error"`` (above).
         seed: Seed of the ensemble's weights, bootstrap resamples and minibatch orders.
     """
 
     def __init__(self, *, ensemble_size: int = 5, hidden_sizes: Sequence[int] = (200, 200), epochs: int = 40,
-                 batch_size: int = 256, lr: float = 1e-3, chunk_size: int = 8192, seed: int | None = 0) -> None:
+                 batch_size: int = 256, lr: float = 1e-3, chunk_size: int = 8192, score: str = "nll",
+                 seed: int | None = 0) -> None:
         super().__init__(seed=seed)
+        if score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {score!r}")
         # The ensemble's own checks, at construction, so that a bad argument fails before a fit.
         ProbabilisticEnsemble(1, 1, ensemble_size=ensemble_size, hidden_sizes=hidden_sizes)
         check_fit_arguments(epochs, batch_size, lr, seed)
@@ -62,6 +73,7 @@ class PEDMDetector(PassiveDetector):
             raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
         self.ensemble_size, self.hidden_sizes = int(ensemble_size), tuple(int(h) for h in hidden_sizes)
         self.epochs, self.batch_size, self.lr, self.chunk_size = epochs, batch_size, lr, chunk_size
+        self.score_kind = score
         self.model: ProbabilisticEnsemble | None = None
 
     def _fit(self, transitions: Transitions) -> None:
@@ -86,17 +98,21 @@ class PEDMDetector(PassiveDetector):
                 xs = (x[start:start + self.chunk_size] - m.input_mean) / m.input_std
                 y = (delta[start:start + self.chunk_size] - m.delta_mean) / m.delta_std
                 mean, logvar = m(xs)  # (M, B, D), standardised delta units
-                member_ll = -0.5 * ((y - mean).square() * torch.exp(-logvar) + logvar + _LOG_2PI).sum(-1)
-                nll = log_m - torch.logsumexp(member_ll, dim=0)
-                out[start:start + len(xs)] = nll.double().numpy()
+                if self.score_kind == "error":
+                    mu, var = moment_match(mean, torch.exp(logvar))
+                    s = ((y - mu).square() / var).sum(-1)
+                else:
+                    member_ll = -0.5 * ((y - mean).square() * torch.exp(-logvar) + logvar + _LOG_2PI).sum(-1)
+                    s = log_m - torch.logsumexp(member_ll, dim=0)
+                out[start:start + len(xs)] = s.double().numpy()
         return out
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
-        return self._rows.nll(np.concatenate([obs, action]), next_obs - obs)
+        return self._rows.score(np.concatenate([obs, action]), next_obs - obs, self.score_kind)
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),
-                "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size}
+                "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size, "score": self.score_kind}
 
 
 class _NumpyEnsemble:
@@ -123,7 +139,8 @@ class _NumpyEnsemble:
         self.delta_mean, self.delta_std = arr(model.delta_mean), arr(model.delta_std)
         self.state_dim, self.log_m = model.state_dim, math.log(model.ensemble_size)
 
-    def nll(self, x: np.ndarray, delta: np.ndarray) -> float:
+    def score(self, x: np.ndarray, delta: np.ndarray, kind: str) -> float:
+        """The ``kind`` score (:data:`SCORES`) of one row: ``x = [obs, action]``, ``delta = next_obs - obs``."""
         h = x.astype(np.float32)[None, None, :]  # (1, 1, in), broadcast over the M members
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
@@ -137,6 +154,10 @@ class _NumpyEnsemble:
         logvar = self.min_logvar + np.logaddexp(0.0, (self.max_logvar - self.min_logvar)
                                                 - np.logaddexp(0.0, self.max_logvar - raw))
         y = (delta.astype(np.float32) - self.delta_mean) / self.delta_std
+        if kind == "error":  # moment matching as pnn.moment_match computes it
+            mu = mean.mean(axis=0)
+            var = np.exp(logvar).mean(axis=0) + ((mean - mu) ** 2).mean(axis=0)
+            return float(np.sum((y - mu) ** 2 / var, dtype=np.float64))
         err = y - mean
         member_nll = 0.5 * (np.sum(err * err * np.exp(-logvar) + logvar, axis=1, dtype=np.float64)
                             + d * _LOG_2PI)
