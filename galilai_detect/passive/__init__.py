@@ -11,7 +11,9 @@ calibrated threshold:
   :func:`galilai_detect.registry.make_passive_detector`;
 * :class:`Raw`, :class:`WindowMean`, :class:`CUSUM`: streaming aggregates;
 * :func:`calibrate`: a threshold at a false-alarm rate per step or per episode;
-* :class:`OODMonitorWrapper`: the online monitor; :func:`auroc`: per-step quality.
+* :class:`OODMonitorWrapper`: the online monitor; :func:`auroc`: per-step quality;
+* :func:`make_policy`, :func:`standing_policy`, :class:`PDPosePolicy`: scripted policies that keep
+  a robot in states where a shift shows (:mod:`.policies`).
 
 :class:`PEDMDetector` needs torch; it is imported on first use.
 """
@@ -26,6 +28,7 @@ from galilai_detect.passive.calibration import Calibration, calibrate, calibrate
 from galilai_detect.passive.classical import GaussianDetector, KNNDetector
 from galilai_detect.passive.metrics import auroc
 from galilai_detect.passive.monitor import OODMonitorWrapper
+from galilai_detect.passive.policies import POLICIES, PDPosePolicy, make_policy, random_policy, standing_policy
 from galilai_detect.passive.transitions import RandomPolicy, Transitions, collect_transitions
 
 if TYPE_CHECKING:
@@ -33,7 +36,8 @@ if TYPE_CHECKING:
 
 __all__ = ["Transitions", "RandomPolicy", "collect_transitions", "PassiveDetector", "PEDMDetector",
            "GaussianDetector", "KNNDetector", "Raw", "WindowMean", "CUSUM", "window_mean", "cusum",
-           "Calibration", "calibrate", "calibrate_scores", "first_alarms", "OODMonitorWrapper", "auroc"]
+           "Calibration", "calibrate", "calibrate_scores", "first_alarms", "OODMonitorWrapper", "auroc",
+           "POLICIES", "PDPosePolicy", "make_policy", "standing_policy", "random_policy"]
 
 
 def __getattr__(name: str) -> Any:
