@@ -13,8 +13,8 @@ from galilai_detect.passive import (
     GaussianDetector,
     KNNDetector,
     OODMonitorWrapper,
-    Raw,
     RandomPolicy,
+    Raw,
     Transitions,
     WindowMean,
     auroc,
@@ -281,7 +281,7 @@ def test_monitor_alarms_after_a_scheduled_shift_not_before_and_resets(fitted, da
         assert [i["ood_alarm"] for i in infos] == [t >= alarm for t in range(len(infos))]  # sticky
         assert all(i["ood_alarm_step"] == (alarm if t >= alarm else None) for t, i in enumerate(infos))
         # the online scores and statistics are the batch ones
-        batch = det.score(Transitions(*(np.array(c) for c in zip(*rows))))
+        batch = det.score(Transitions(*(np.array(c) for c in zip(*rows, strict=True))))
         np.testing.assert_allclose([i["ood_score"] for i in infos], batch, rtol=1e-9)
         np.testing.assert_allclose([i["ood_statistic"] for i in infos], window_mean(batch, 5), rtol=1e-9)
 

@@ -112,7 +112,8 @@ class PEDMDetector(PassiveDetector):
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),
-                "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size, "score": self.score_kind}
+                "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size,
+                "score": self.score_kind}
 
 
 class _NumpyEnsemble:
@@ -143,7 +144,7 @@ class _NumpyEnsemble:
         """The ``kind`` score (:data:`SCORES`) of one row: ``x = [obs, action]``, ``delta = next_obs - obs``."""
         h = x.astype(np.float32)[None, None, :]  # (1, 1, in), broadcast over the M members
         last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             h = np.matmul(h, w)
             h += b
             if i < last:  # silu: h / (1 + exp(-h))

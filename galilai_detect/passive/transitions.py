@@ -96,7 +96,9 @@ class Transitions:
 
     def select(self, rows: Any) -> Transitions:
         """The rows picked by an index array, a boolean mask or a slice."""
-        pick = (lambda a: None if a is None else a[rows])
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[rows]
+
         return Transitions(self.obs[rows], self.actions[rows], self.next_obs[rows],
                            pick(self.episode), pick(self.step), pick(self.shifted))
 
@@ -108,7 +110,7 @@ class Transitions:
             return []
         starts = np.flatnonzero(np.diff(self.episode)) + 1
         bounds = [0, *starts.tolist(), len(self)]
-        return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
     def episodes(self) -> Iterator[Transitions]:
         """Each episode's rows, in order."""
