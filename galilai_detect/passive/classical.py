@@ -90,7 +90,7 @@ class KNNDetector(PassiveDetector):
     Features are ``[obs, action, next_obs - obs]`` with each column standardised by the training
     statistics. Scoring is batched: squared distances of a chunk of query rows to every stored row
     in one matrix product (``|q|^2 + |x|^2 - 2 q.x``, in torch), then a top-k, so memory stays at
-    ``chunk_size x n_stored``; one row (:meth:`score_step`) takes the same steps in numpy. At most
+    ``chunk_size x n_stored``; one row (:meth:`score_step`) takes the same steps without a batch. At most
     ``max_train`` training rows are stored, a seeded random subset of larger training sets (the
     cost of a score is proportional to that number).
 
@@ -125,7 +125,6 @@ class KNNDetector(PassiveDetector):
         mean, std = standardiser(f)
         x = torch.from_numpy((f - mean) / std)
         self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, x.square().sum(dim=1)
-        self.train_np_, self.train_sq_np_ = x.numpy(), self.train_sq_.numpy()  # views: the one-row path
 
     def _score(self, transitions: Transitions) -> np.ndarray:
         # torch rather than numpy: one matrix product and a top-k per chunk, on torch's own threads
@@ -143,11 +142,15 @@ class KNNDetector(PassiveDetector):
         return out
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
-        # numpy for one row: torch's per-call overhead would cost more than the distances
-        q = (np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_
-        d2 = self.train_sq_np_ - 2.0 * (self.train_np_ @ q)  # + |q|^2 after the selection
-        near = np.partition(d2, self.k - 1)[:self.k] + q @ q
-        return float(np.sqrt(np.maximum(near, 0.0)).mean())
+        # One matrix-vector product and a top-k, in torch on its own threads: numpy's BLAS may run a
+        # product this size on several threads, which costs milliseconds on a busy machine.
+        import torch
+
+        q = torch.from_numpy((np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_)
+        with torch.inference_mode():
+            d2 = torch.addmv(self.train_sq_, self.train_, q, alpha=-2.0)  # + |q|^2 after the selection
+            near = torch.topk(d2, self.k, largest=False).values + q.dot(q)
+            return float(near.clamp_min(0.0).sqrt().mean())
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size}
