@@ -176,8 +176,14 @@ def main() -> None:
         print(f"  {name:10s}: {rates[name]:,.0f} transitions/s ({load()})")
 
     print(f"\nmonitor overhead, policy {args.policy!r} ({load()}):")
-    ratios = monitor_overhead(hopper, args.policy, detectors, rounds=2 if args.quick else 5,
-                              n=300 if args.quick else 2000)
+    ratios = monitor_overhead(hopper, args.policy, detectors, rounds=2 if args.quick else 20,
+                              n=300 if args.quick else 500)
+    row = cal.select([0])
+    for name, det in detectors.items():  # the detector's own share of a monitored step
+        t = time.perf_counter()
+        for _ in range(500):
+            det.score_step(row.obs[0], row.actions[0], row.next_obs[0])
+        print(f"  {name:10s} score_step alone: {(time.perf_counter() - t) / 500 * 1e6:.0f} us")
     print(f"  ({load()})")
 
     print(f"\ndetection, policy {args.policy!r}, shift at a random step in {list(window)}, {n_test} episodes per "

@@ -79,7 +79,7 @@ class PassiveDetector(ABC):
         if len(o) != self.obs_dim or len(n) != self.obs_dim or len(a) != self.action_dim:
             raise ValueError(f"a transition of widths (obs {len(o)}, action {len(a)}, next_obs {len(n)}); this "
                              f"detector was fitted on obs {self.obs_dim}, action {self.action_dim}")
-        if not (np.isfinite(o).all() and np.isfinite(a).all() and np.isfinite(n).all()):
+        if not np.isfinite(np.concatenate((o, a, n))).all():  # one check: this runs at every monitored step
             raise ValueError("the transition contains NaN or infinite values")
         return float(self._score_step(o, a, n))
 
