@@ -8,9 +8,10 @@ import pytest
 import torch
 
 import galilai_envs  # noqa: F401
-from galilai_detect.passive import OODMonitorWrapper, Transitions, collect_transitions
+from galilai_detect.passive import OODMonitorWrapper, Transitions, auroc, collect_transitions
 from galilai_detect.passive.policies import POLICIES, PDPosePolicy, make_policy, standing_policy
 from galilai_detect.registry import make_passive_detector
+from galilai_envs import ScheduledIntervention
 
 STEPS = 60
 
@@ -46,6 +47,27 @@ def test_standing_keeps_hopper_upright_where_random_actions_make_it_fall(standin
     env = hopper()
     fallen = collect_transitions(env, make_policy("random", env, seed=0), n_episodes=4, seed=0)
     assert fallen.obs[:, 0].min() < 1.0 or np.abs(fallen.obs[:, 1]).max() > 0.2
+
+
+def test_under_the_standing_policy_pedm_sees_a_gravity_shift_that_random_actions_hide():
+    # The measured claim of the docs at a small scale: 30 training episodes of 100 steps, gravity x1.5
+    # from step 50 (after the landing transient of the first ~20 steps); defaults otherwise.
+    def env(**kwargs):
+        return gym.make("GalilAI/Hopper-v0", terminate_when_unhealthy=False, max_episode_steps=100, **kwargs)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        quality = {}
+        for name in ("standing", "random"):
+            train = collect_transitions(env(), make_policy(name, env(), seed=0), n_episodes=30, seed=0)
+            shifted = ScheduledIntervention(env(), {"gravity": 1.5 * -9.81}, at_step=50)
+            test = collect_transitions(shifted, make_policy(name, env(), seed=1), n_episodes=4, seed=1)
+            detector = make_passive_detector("pedm", score="error").fit(train)
+            quality[name] = auroc(detector.score(test), test.shifted)
+    finally:
+        torch.set_num_threads(threads)
+    assert quality["standing"] > 0.9 and quality["random"] < 0.7, quality
 
 
 def test_policies_are_seeded():
