@@ -72,6 +72,11 @@ class PDPosePolicy:
     actuator's control units per radian (Hopper's actuators multiply a control by 200 N m, so
     ``kp = 5`` is 1000 N m per radian). The noise is drawn from a generator of the policy's own.
 
+    There is no balance feedback: the pose holds where the robot's feet support it. Hopper (whose
+    foot reaches both behind and in front of the ankle) and HalfCheetah stand for whole episodes;
+    Walker2d's feet reach only forward of the ankle, and it tips over after one to a few hundred
+    steps.
+
     Args:
         env: A MuJoCo env observing joint positions then velocities (the locomotion robots).
         pose: Target angle of each actuated joint (default: all zero, the robots' standing pose).
