@@ -138,7 +138,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     # --quick: shorter episodes, yet the shift comes after the landing transient of the first ~20 steps
-    n_train, n_cal, n_drift, n_fresh, n_test = (15, 99, 5, 20, 10) if args.quick else (100, 100, 20, 100, 50)
+    n_train, n_cal, n_drift, n_fresh, n_test = (30, 99, 5, 20, 10) if args.quick else (100, 100, 20, 100, 50)
     steps = 100 if args.quick else 200
     window = (30, 60) if args.quick else (20, 150)
     print(f"{load()}, torch threads {torch.get_num_threads()}, cores {os.cpu_count()}, policy {args.policy!r}")
@@ -156,7 +156,7 @@ def main() -> None:
     print(f"collected {len(train)} training, {len(cal)} calibration, {len(drift_set)} drift, {len(fresh)} fresh and "
           f"{sum(map(len, tests.values()))} test transitions in {time.perf_counter() - t:.0f} s")
 
-    params = {"pedm": {"epochs": 10 if args.quick else 40}, "gaussian": {}, "knn": {}}
+    params = {"pedm": {"epochs": 40}, "gaussian": {}, "knn": {}}
     detectors = {}
     for name, p in params.items():
         t = time.perf_counter()
