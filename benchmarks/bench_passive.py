@@ -3,7 +3,8 @@
 1. Transitions scored per second by each detector in one batch (the PEDM-style detector's
    target: >= 50k/s on this machine).
 2. The cost of ``OODMonitorWrapper`` on a policy's step: bare Hopper steps and monitored ones
-   (the same policy), interleaved in rounds in the same run, as a ratio of step times.
+   (the same policy), interleaved in rounds in the same run, as a ratio of step times; with the
+   scripted policy, and with an (untrained) SB3 PPO MLP policy's ``predict`` if SB3 is installed.
 3. Detection on 200-step episodes (no early termination, so every episode has the shift) under a
    scripted policy (``--policy``, default ``standing``: a PD controller holding the standing pose
    with action noise): shifts of mass and gravity by x1.5 (severe), x1.2 and x1.1 (minor),
@@ -66,9 +67,9 @@ def throughput(detector, rows: Transitions, repeats: int = 3) -> float:
     return len(rows) / best
 
 
-def step_time(env: gym.Env, policy_name: str, n: int, seed: int) -> float:
-    """Seconds per step of ``policy_name`` acting in ``env`` (policy included)."""
-    policy = make_policy(policy_name, env, seed=seed)
+def step_time(env: gym.Env, make_policy_for, n: int, seed: int) -> float:
+    """Seconds per step of the policy ``make_policy_for(env, seed)`` acting in ``env`` (policy included)."""
+    policy = make_policy_for(env, seed)
     obs, _ = env.reset(seed=seed)
     t = time.perf_counter()
     for _ in range(n):
@@ -78,14 +79,29 @@ def step_time(env: gym.Env, policy_name: str, n: int, seed: int) -> float:
     return (time.perf_counter() - t) / n
 
 
-def monitor_overhead(make_env, policy_name: str, detectors: dict, rounds: int, n: int) -> dict[str, float]:
+def sb3_policy_factory():
+    """An untrained SB3 PPO ``MlpPolicy`` as ``policy(obs)``: the cost of a neural policy's step
+    (its weights do not change its cost). None without stable-baselines3."""
+    try:
+        from stable_baselines3 import PPO
+    except ImportError:
+        return None
+
+    def make(env: gym.Env, seed: int):
+        model = PPO("MlpPolicy", env, seed=seed, device="cpu")
+        return lambda obs: model.predict(obs, deterministic=True)[0]
+
+    return make
+
+
+def monitor_overhead(make_env, make_policy_for, detectors: dict, rounds: int, n: int) -> dict[str, float]:
     """Bare and monitored steps alternate round by round, so both see the same machine load."""
     bare: list[float] = []
     monitored: dict[str, list[float]] = {name: [] for name in detectors}
     for r in range(rounds):
-        bare.append(step_time(make_env(), policy_name, n, r))
+        bare.append(step_time(make_env(), make_policy_for, n, r))
         for name, det in detectors.items():  # a threshold never reached: the cost of scoring alone
-            monitored[name].append(step_time(OODMonitorWrapper(make_env(), det, 1e300), policy_name, n, r))
+            monitored[name].append(step_time(OODMonitorWrapper(make_env(), det, 1e300), make_policy_for, n, r))
     b = float(np.median(bare))
     print(f"  bare step (policy + Hopper): {b * 1e6:.0f} us (median of {rounds} rounds of {n} steps)")
     ratios = {}
@@ -176,8 +192,17 @@ def main() -> None:
         print(f"  {name:10s}: {rates[name]:,.0f} transitions/s ({load()})")
 
     print(f"\nmonitor overhead, policy {args.policy!r} ({load()}):")
-    ratios = monitor_overhead(hopper, args.policy, detectors, rounds=2 if args.quick else 20,
-                              n=300 if args.quick else 500)
+    rounds, n = (2, 300) if args.quick else (20, 500)
+    ratios = monitor_overhead(hopper, lambda env, seed: make_policy(args.policy, env, seed=seed), detectors,
+                              rounds, n)
+    sb3 = sb3_policy_factory()
+    if sb3 is None:
+        print("  (stable-baselines3 is not installed: no neural policy's step to compare with)")
+        sb3_ratios = None
+    else:
+        print(f"monitor overhead, an SB3 PPO MlpPolicy's predict per step ({load()}):")
+        sb3_ratios = monitor_overhead(hopper, sb3, {k: detectors[k] for k in ("pedm", "pedm error", "gaussian")},
+                                      rounds // 2, n)
     row = cal.select([0])
     for name, det in detectors.items():  # the detector's own share of a monitored step
         t = time.perf_counter()
@@ -192,8 +217,9 @@ def main() -> None:
 
     print(f"\ntargets ({load()}):")
     for name in ("pedm", "pedm error"):
+        sb3_text = "" if sb3_ratios is None else f", x{sb3_ratios[name]:.2f} with an SB3 MLP policy"
         print(f"  {name} batch scoring: {rates[name]:,.0f} transitions/s (target >= 50,000); monitored step time "
-              f"x{ratios[name]:.2f} of the bare step")
+              f"x{ratios[name]:.2f} of the bare step with the {args.policy!r} policy{sb3_text}")
     for name, res in results.items():
         for shift in SEVERE:
             r = res[shift]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -141,6 +143,13 @@ def test_score_step_is_the_one_row_score(name, fitted, standing_data):
         det.score_step(rows.obs[0], np.full(3, np.nan), rows.next_obs[0])
     with pytest.raises(ValueError, match="not fitted"):
         type(det)().score_step(rows.obs[0], rows.actions[0], rows.next_obs[0])
+    # far outside the training data (activations of -1e4): finite, no overflow warning, still the batch's number
+    far = Transitions(rows.obs[:1] * 1e4, rows.actions[:1], rows.next_obs[:1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        one = det.score_step(far.obs[0], far.actions[0], far.next_obs[0])
+    assert np.isfinite(one)
+    np.testing.assert_allclose(one, det.score(far)[0], rtol=1e-4)
 
 
 def test_pedm_error_score_is_the_normalised_squared_error(fitted, standing_data):

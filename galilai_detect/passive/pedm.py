@@ -147,8 +147,9 @@ class _NumpyEnsemble:
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             h = np.matmul(h, w)
             h += b
-            if i < last:  # silu: h / (1 + exp(-h))
-                h /= np.exp(-h) + 1.0
+            if i < last:  # silu: h / (1 + exp(-h)); exp overflows to inf for h < -88, and h / inf = -0 is right
+                with np.errstate(over="ignore"):
+                    h /= np.exp(-h) + 1.0
         d = self.state_dim
         mean, raw = h[:, 0, :d], h[:, 0, d:]
         # the model's soft bounds on the log-variance (two softplus steps)
