@@ -17,6 +17,7 @@ import pytest
 
 import galilai_envs
 from galilai_detect import GalilAIDetector
+from galilai_detect.registry import make_detector
 from galilai_detect.backends import MujocoBackend, ProcessPoolBackend, StepLoopBackend
 from galilai_detect.backends.base import check_compatible, copy_like
 from galilai_detect.galilai.planner import CEMConfig
@@ -252,3 +253,16 @@ def test_fit_refuses_walker2d_with_halfcheetah_before_any_rollout(monkeypatch):
     detector = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False, verdict="paper")
     with pytest.raises(ValueError, match="robot structure"):
         detector.fit(walker_and_cheetah(), seed=0)
+
+
+@pytest.mark.parametrize("name", ["galilai", "pnn"])
+def test_detect_names_another_robot_of_equal_spaces(name):
+    # a detector fitted on Walker2d asked about a HalfCheetah stepped like it: same spaces, so the
+    # message must say that the robot differs, not the spaces
+    params = {"search": {"n_plans": 4, "n_iterations": 1}, "progress": False, "verdict": "paper"}
+    if name == "pnn":
+        params.update(ensemble_size=2, hidden_sizes=[8], epochs=1, calibration_seeds=1)
+    detector = make_detector(name, params)
+    detector.fit([gym.make("GalilAI/Walker2d-v0", do={"mass": m}) for m in (0.8, 1.2)], seed=0)
+    with pytest.raises(ValueError, match="another robot than the training envs"):
+        detector.detect(walker_and_cheetah()[1])

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like"]
+__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch"]
 
 
 @dataclass(frozen=True)
@@ -150,6 +150,16 @@ def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], sig
                              f"{backend_cls.signature(c)} vs {signature}")
         copies.append(c)
     return copies
+
+
+def signature_mismatch(test: tuple, train: tuple, what: str = "the test env") -> str:
+    """Why ``what``'s signature ``test`` differs from the training envs' ``train``: its spaces and
+    sizes, or (with equal spaces) the robot itself. Every backend's signature ends with the robot's
+    structure id."""
+    if test[:-1] == train[:-1]:
+        return (f"{what} is another robot than the training envs (structure id {test[-1]} vs {train[-1]}): "
+                "same spaces, other bodies, joints or actuators")
+    return f"{what}'s spaces differ from the training envs': {test} vs {train}"
 
 
 def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any], what: str = "environments") -> None:

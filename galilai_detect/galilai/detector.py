@@ -19,7 +19,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for, check_backend_name
-from galilai_detect.backends.base import copy_like
+from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_bool, check_int, check_optional_int, is_real
 from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
 from galilai_detect.detection import Detection, check_stable, describe_env, unstable_detection
@@ -438,8 +438,7 @@ class GalilAIDetector(Persistent):
                              f"{cls.name!r} backend the detector was fitted with")
         test_copy = cls.copy_env(test_env)
         if cls.signature(test_copy) != fitted.signature():
-            raise ValueError("the test env's spaces differ from the training envs': "
-                             f"{cls.signature(test_copy)} vs {fitted.signature()}")
+            raise ValueError(signature_mismatch(cls.signature(test_copy), fitted.signature()))
         return self._examine_copy(test_copy, fitted.seed if seed is None else seed, second_search=second_search)
 
     def _examine_copy(self, test_copy: Any, seed: int, exclude: int | None = None,

@@ -25,7 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories, check_backend_name
-from galilai_detect.backends.base import copy_like
+from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_bool, check_int, check_optional_int, is_int, is_real
 from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
 from galilai_detect.detection import Detection, check_stable, unstable_detection
@@ -128,8 +128,7 @@ class PNNDetector(Persistent):
         assert self._backend_cls is not None
         copy = self._backend_cls.copy_env(env)
         if self._backend_cls.signature(copy) != self._signature:
-            raise ValueError(f"the env's spaces differ from the training envs': {self._backend_cls.signature(copy)} "
-                             f"vs {self._signature}")
+            raise ValueError(signature_mismatch(self._backend_cls.signature(copy), self._signature, "the env"))
         return copy
 
     def _rollout(self, copies: list[Any]) -> Trajectories:
