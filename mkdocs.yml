@@ -73,6 +73,7 @@ nav:
       - GalilAI: detectors/galilai.md
       - PNN baseline: detectors/pnn.md
       - Passive detectors: detectors/passive.md
+      - Active vs passive: active-vs-passive.md
       - Your own detector: detectors/custom.md
   - Deployment with SB3: deployment.md
   - Benchmarking: benchmarking.md
