@@ -413,6 +413,43 @@ def table(all_rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def summary_table(all_rows: Sequence[Mapping[str, Any]]) -> str:
+    """One Markdown row per (robot, factor, size): GalilAI's detections and false alarms, then per
+    passive aggregate its detections, false alarms and median delay (the page's main table)."""
+    cells: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
+    for r in all_rows:
+        cells.setdefault((r["robot"], r["factor"], r["size"]), []).append(r)
+    passive = list(dict.fromkeys(r["method"] for r in all_rows if r["method"] != "GalilAI"))
+    head = "| robot | shift | GalilAI: detected / false alarms | " + " | ".join(
+        f"{m.removeprefix('PEDM-error, ')}: detected / false alarms / median delay" for m in passive) + " | per-step AUROC (raw) |"
+    lines = [head, "|" + " --- |" * (4 + len(passive))]
+    for (robot, factor, size), group in cells.items():
+        by = {r["method"]: r for r in group}
+        g = by["GalilAI"]
+        value = g["value"]
+        parts = [f"{_fmt(by[m]['detection_rate'])} / {_fmt(by[m]['false_alarm_rate'])} / "
+                 f"{_fmt(by[m]['median_delay_steps'], 0)}" for m in passive]
+        lines.append(f"| {robot} | {factor} {size} ({value:.4g}) | {_fmt(g['detection_rate'])} / "
+                     f"{_fmt(g['false_alarm_rate'])} | " + " | ".join(parts) + f" | {_fmt(by[passive[0]]['auroc'], 3)} |")
+    return "\n".join(lines)
+
+
+def cost_table(results: Mapping[str, Mapping[str, Any]]) -> str:
+    """One Markdown row per robot: what each kind costs."""
+    lines = ["| robot | GalilAI fit: sim steps / wall time | GalilAI per test env: sim steps / wall time | "
+             "passive fit: training transitions / wall time | passive per deployed step: monitored / bare step time |",
+             "|" + " --- |" * 5]
+    for robot, res in results.items():
+        a, p = res["active"], res["passive"]
+        det = next(iter(a["cells"].values()))
+        o = p["overhead"]
+        step = f"x{o['ratio']:.2f} ({o['bare_us']:.0f} -> {o['monitored_us']:.0f} us)" if o else "-"
+        lines.append(f"| {robot} | {a['fit']['sim_steps']:,} / {a['fit']['wall_time']:.1f} s | "
+                     f"{det['sim_steps']:,} / {det['wall_time'] * 1e3:.0f} ms | "
+                     f"{p['fit']['train_steps']:,} / {p['fit']['wall_time']:.1f} s | {step} |")
+    return "\n".join(lines)
+
+
 def write(out: Path, all_rows: list[dict[str, Any]], meta: Mapping[str, Any]) -> None:
     """``rows.json`` (rows and run details) and ``rows.csv`` (rows without per-episode lists)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -554,6 +591,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     files = plot(args.out, results, args.aggregate)
     print()
     print(table(all_rows))
+    print(f"\n{summary_table(all_rows)}\n\n{cost_table(results)}\n(load average {load():.2f})")
     print(f"\nwrote {args.out / 'rows.json'}, {args.out / 'rows.csv'}, " + ", ".join(str(f) for f in files))
     print(f"total {time.perf_counter() - started:.0f} s; load average {load():.2f} ({os.getloadavg()})")
 

@@ -129,6 +129,10 @@ def test_rows_files_table_and_plots(active, passive, tmp_path):
         assert len(list(csv.DictReader(f))) == len(rows)
     text = avp.table(rows)
     assert text.count("\n") == len(rows) + 1 and "| hopper | mass | minor | GalilAI |" in text
+    summary = avp.summary_table(rows).splitlines()
+    assert len(summary) == 2 + 6 and summary[2].startswith("| hopper | mass minor (1.1) |")
+    cost = avp.cost_table({"hopper": {"active": active, "passive": passive}})
+    assert f"{active['fit']['sim_steps']:,}" in cost
     files = avp.plot(tmp_path, {"hopper": {"active": active, "passive": passive, "alpha": 0.05}}, "CUSUM")
     assert [f.name for f in files] == ["delays.png", "traces.png", "active-p-values.png"]
     assert all(f.stat().st_size > 1000 for f in files)
