@@ -475,7 +475,7 @@ def plot(out: Path, results: Mapping[str, Mapping[str, Any]], aggregate: str) ->
     files = []
 
     # 1. passive: delay distribution per cell (undetected episodes shown at the right end)
-    fig, axes = plt.subplots(1, len(robots), figsize=(4.2 * len(robots), 3.6), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, len(robots), figsize=(5.6 * len(robots), 3.8), squeeze=False, sharey=True)
     for ax, robot in zip(axes[0], robots, strict=True):
         passive = results[robot]["passive"]
         data, labels = [], []
@@ -511,6 +511,7 @@ def plot(out: Path, results: Mapping[str, Mapping[str, Any]], aggregate: str) ->
             ax.axvline(0, color="k", lw=0.8)
             ax.axhline(threshold, color="k", ls="--", lw=0.8, label="threshold")
             ax.set_yscale("symlog", linthresh=max(threshold, 1e-9) / 10)  # CUSUM sits at 0 until evidence builds
+            ax.set_ylim(bottom=0)
             ax.set_title(f"{robot}, {factor}", fontsize=9)
             if i == len(robots) - 1:
                 ax.set_xlabel("steps from the shift")
@@ -543,11 +544,22 @@ def plot(out: Path, results: Mapping[str, Mapping[str, Any]], aggregate: str) ->
     return files
 
 
-def _jsonable_result(r: Mapping[str, Any]) -> dict[str, Any]:
+def jsonable_result(r: Mapping[str, Any]) -> dict[str, Any]:
     """A side's result with its ``(factor, size)`` keys as ``"factor/size"`` strings."""
     out = dict(r)
     out["cells"] = {f"{f}/{s}": v for (f, s), v in r["cells"].items()}
     return out
+
+
+def load_results(path: Path) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]]]:
+    """The rows and the per-robot results (as :func:`plot` takes them) of a ``rows.json``."""
+    data = json.loads(Path(path).read_text())
+    results = {}
+    for robot, res in data["meta"]["details"].items():
+        results[robot] = dict(res)
+        for side in ("active", "passive"):
+            results[robot][side] = {**res[side], "cells": {tuple(k.split("/")): v for k, v in res[side]["cells"].items()}}
+    return data["rows"], results
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -558,9 +570,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--aggregate", default="CUSUM", help="the passive aggregate the plots show")
     parser.add_argument("--out", type=Path, default=None,
                         help="default docs/results/active-vs-passive/quick (with --quick) or .../full")
+    parser.add_argument("--replot", action="store_true", help="redraw the figures and tables of --out's rows.json")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("docs/results/active-vs-passive") / ("quick" if args.quick else "full")
+    if args.replot:
+        saved_rows, saved = load_results(args.out / "rows.json")
+        plot(args.out, saved, args.aggregate)
+        print(f"{summary_table(saved_rows)}\n\n{cost_table(saved)}")
+        return
     config = QUICK if args.quick else FULL
     import torch
 
@@ -585,7 +603,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{robot} done in {time.perf_counter() - t:.0f} s, load average {load():.2f}")
     meta = {"quick": args.quick, "config": dataclasses.asdict(config), "seed": args.seed, "seen": SEEN,
             "passive_detector": PASSIVE_DETECTOR, "wall_time_s": time.perf_counter() - started, "load_end": load(),
-            "details": {r: {k: _jsonable_result(v) if k in ("active", "passive") else v for k, v in res.items()}
+            "details": {r: {k: jsonable_result(v) if k in ("active", "passive") else v for k, v in res.items()}
                         for r, res in results.items()}}
     write(args.out, all_rows, meta)
     files = plot(args.out, results, args.aggregate)

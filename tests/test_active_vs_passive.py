@@ -123,7 +123,8 @@ def test_rows_files_table_and_plots(active, passive, tmp_path):
     assert all(r["fit_sim_steps"] == active["fit"]["sim_steps"] and r["false_alarm_per"] == "test env"
                for r in galilai)
     assert {r["false_alarm_per"] for r in rows if r["method"] != "GalilAI"} == {"episode"}
-    avp.write(tmp_path, rows, {"seed": 0})
+    details = {"hopper": {"active": avp.jsonable_result(active), "passive": avp.jsonable_result(passive)}}
+    avp.write(tmp_path, rows, {"seed": 0, "details": details})
     assert json.loads((tmp_path / "rows.json").read_text())["rows"][0]["method"] == "GalilAI"
     with (tmp_path / "rows.csv").open() as f:
         assert len(list(csv.DictReader(f))) == len(rows)
@@ -136,3 +137,6 @@ def test_rows_files_table_and_plots(active, passive, tmp_path):
     files = avp.plot(tmp_path, {"hopper": {"active": active, "passive": passive, "alpha": 0.05}}, "CUSUM")
     assert [f.name for f in files] == ["delays.png", "traces.png", "active-p-values.png"]
     assert all(f.stat().st_size > 1000 for f in files)
+    saved_rows, saved = avp.load_results(tmp_path / "rows.json")  # what --replot draws from
+    assert avp.summary_table(saved_rows) == avp.summary_table(rows)
+    assert avp.cost_table(saved) == cost
