@@ -335,6 +335,7 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
         cells[(factor, size)] = {}
         for a, c in calibrations.items():
             m = cell_metrics(scores, test, c, cal_scores, cal)
+            m["info"].pop("traces")  # whole episodes; the statistic around the shift below is what the plots use
             m["around"] = around_shift(aggregate_scores(scores, test, c.aggregate), test, m["info"]["shift_steps"])
             m["score_rate"] = len(test) / score_time if score_time > 0 else None
             m["value"] = value
@@ -453,7 +454,8 @@ def cost_table(results: Mapping[str, Mapping[str, Any]]) -> str:
 def write(out: Path, all_rows: list[dict[str, Any]], meta: Mapping[str, Any]) -> None:
     """``rows.json`` (rows and run details) and ``rows.csv`` (rows without per-episode lists)."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "rows.json").write_text(json.dumps({"meta": meta, "rows": all_rows}, indent=1, default=float) + "\n")
+    # compact: the details hold every episode's statistic around its shift
+    (out / "rows.json").write_text(json.dumps({"meta": meta, "rows": all_rows}, separators=(",", ":"), default=float) + "\n")
     keys = [k for k in all_rows[0] if k != "delays"] if all_rows else []
     keys += sorted({k for r in all_rows for k in r} - set(keys) - {"delays"})
     with (out / "rows.csv").open("w", newline="") as f:
@@ -520,7 +522,7 @@ def plot(out: Path, results: Mapping[str, Mapping[str, Any]], aggregate: str) ->
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     files.append(out / "traces.png")
-    fig.savefig(files[-1], dpi=110)
+    fig.savefig(files[-1], dpi=90)
     plt.close(fig)
 
     # 3. active: GalilAI's p-values, in-distribution test envs and every shift, alpha dashed
