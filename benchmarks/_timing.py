@@ -6,6 +6,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 
 def env_steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
@@ -17,3 +18,26 @@ def env_steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
         if terminated or truncated:
             env.reset()
     return len(actions) / (time.perf_counter() - start)
+
+
+class PhysicsClock:
+    """Adds up the time spent inside ``mujoco.rollout`` while active (benchmark-only instrumentation)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self._original = mj_rollout.Rollout.rollout
+
+    def __enter__(self) -> PhysicsClock:
+        clock, original = self, self._original
+
+        def timed(pool, *args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return original(pool, *args, **kwargs)
+            finally:
+                clock.seconds += time.perf_counter() - t
+        mj_rollout.Rollout.rollout = timed
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        mj_rollout.Rollout.rollout = self._original

@@ -19,6 +19,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from _timing import PhysicsClock  # benchmarks/, the script's own directory
 from mujoco import rollout as mj_rollout
 
 import galilai_envs  # noqa: F401
@@ -54,29 +55,6 @@ def backend_throughput(repeats: int) -> None:
     print(f"1. backend, one paper CEM iteration ({env_steps} env steps, {nthread} threads, best of {repeats})")
     print(f"   bare mujoco.rollout   {b * 1e3:8.1f} ms  {env_steps / b:10,.0f} env steps/s")
     print(f"   MujocoBackend.rollout {o * 1e3:8.1f} ms  {env_steps / o:10,.0f} env steps/s   ratio {b / o:.3f}x of bare")
-
-
-class PhysicsClock:
-    """Adds up the time spent inside mujoco.rollout (benchmark-only instrumentation)."""
-
-    def __init__(self) -> None:
-        self.seconds = 0.0
-        self._original = mj_rollout.Rollout.rollout
-
-    def __enter__(self) -> "PhysicsClock":
-        clock, original = self, self._original
-
-        def timed(pool, *args, **kwargs):
-            t = time.perf_counter()
-            try:
-                return original(pool, *args, **kwargs)
-            finally:
-                clock.seconds += time.perf_counter() - t
-        mj_rollout.Rollout.rollout = timed
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        mj_rollout.Rollout.rollout = self._original
 
 
 def protocol(backend: str, train: list[gym.Env], test: gym.Env) -> tuple[float, float, float, object]:

@@ -22,7 +22,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from mujoco import rollout as mj_rollout
+from _timing import PhysicsClock  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401
 from galilai_detect import GalilAIDetector
@@ -70,29 +70,6 @@ def experiments_per_second(n_plans: int, n_envs: int, repeats: int) -> None:
         print(f"   {name:9s} {min(t):7.2f} s   {rate[name]:8.1f} experiments/s   "
               f"{rate[name] * ACTIONS * HOLD * 10:10,.0f} physics steps/s")
     print(f"   mujoco / pybullet: {rate['mujoco'] / rate['pybullet']:.2f}x   [{load()}]")
-
-
-class PhysicsClock:
-    """Adds up the time spent inside ``mujoco.rollout`` (benchmark-only instrumentation)."""
-
-    def __init__(self) -> None:
-        self.seconds = 0.0
-        self._original = mj_rollout.Rollout.rollout
-
-    def __enter__(self) -> PhysicsClock:
-        clock, original = self, self._original
-
-        def timed(pool, *args, **kwargs):
-            t = time.perf_counter()
-            try:
-                return original(pool, *args, **kwargs)
-            finally:
-                clock.seconds += time.perf_counter() - t
-        mj_rollout.Rollout.rollout = timed
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        mj_rollout.Rollout.rollout = self._original
 
 
 def detector_share(n_plans: int, n_iterations: int, n_envs: int) -> None:

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, env_factor_specs
+from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, check_seeds, env_factor_specs
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
 
@@ -356,13 +356,7 @@ class PassiveSweep(SweepSelection):
         if not aggregates or len(set(labels)) != len(labels):
             raise ValueError(f"sweep {self.name!r}: needs distinct aggregates, got {labels}")
         set_("aggregates", aggregates)
-        seeds = range(self.seeds) if isinstance(self.seeds, int) and not isinstance(self.seeds, bool) else self.seeds
-        seeds = tuple(seeds)
-        if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
-            raise ValueError(f"sweep {self.name!r}: seeds must be a positive count or a list of non-negative ints")
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"sweep {self.name!r}: seeds repeat: {seeds}")
-        set_("seeds", seeds)
+        set_("seeds", check_seeds(self.name, self.seeds))
         if not isinstance(self.env_kwargs, Mapping):
             raise ValueError(f"sweep {self.name!r}: env_kwargs must be a table/dict")
         if any(k in self.env_kwargs for k in ("do", "randomize")):

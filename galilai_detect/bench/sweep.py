@@ -58,7 +58,7 @@ from galilai_envs.factors import env_factor_specs
 if TYPE_CHECKING:
     from galilai_detect.bench.passive_sweep import PassiveSweep
 
-__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
+__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "check_seeds", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
            "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
@@ -153,6 +153,21 @@ class DetectorSpec:
         if "name" not in data:
             raise ValueError("detector entry: missing 'name'")
         return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
+
+
+def check_seeds(sweep_name: str, seeds: object) -> tuple[int, ...]:
+    """A sweep's ``seeds`` (a count or a list) as a tuple of distinct non-negative ints; ``ValueError`` otherwise."""
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        seeds = range(seeds)
+    try:
+        out = tuple(seeds)  # type: ignore[call-overload]
+    except TypeError:
+        out = ()
+    if not out or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in out):
+        raise ValueError(f"sweep {sweep_name!r}: seeds must be a positive count or a list of non-negative ints")
+    if len(set(out)) != len(out):
+        raise ValueError(f"sweep {sweep_name!r}: seeds repeat: {out}")
+    return out
 
 
 class SweepSelection:
@@ -268,13 +283,7 @@ class Sweep(SweepSelection):
         if len(set(keys)) != len(keys):
             raise ValueError(f"sweep {self.name!r}: detector labels repeat ({keys}); give each a unique 'label'")
         set_("detectors", dets)
-        seeds = range(self.seeds) if isinstance(self.seeds, int) and not isinstance(self.seeds, bool) else self.seeds
-        seeds = tuple(seeds)
-        if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
-            raise ValueError(f"sweep {self.name!r}: seeds must be a positive count or a list of non-negative ints")
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"sweep {self.name!r}: seeds repeat: {seeds}")
-        set_("seeds", seeds)
+        set_("seeds", check_seeds(self.name, self.seeds))
         if not isinstance(self.env_kwargs, Mapping):
             raise ValueError(f"sweep {self.name!r}: env_kwargs must be a table/dict")
         set_("env_kwargs", to_jsonable(self.env_kwargs))
