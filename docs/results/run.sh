@@ -56,4 +56,6 @@ done
 for pane in trifinger-mujoco-perception_frequency-block_mass trifinger-mujoco-damping-block_mass trifinger-mujoco-block_mass-block_size; do
   galilai bench run "$pane-quick" --out "$RUNS/verdicts/$pane-quick" --detector galilai --detector galilai-paper --workers 1
 done
+galilai bench run "$HERE/sweeps/trifinger-mujoco-perception_frequency-block_mass-3x3.toml" \
+  --out "$RUNS/verdicts/trifinger-mujoco-perception_frequency-block_mass-3x3" --workers 1
 # collect with: python docs/results/collect.py RUNS --groups verdicts
