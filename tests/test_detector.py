@@ -267,6 +267,7 @@ def test_a_first_stage_statistic_needs_no_second_search():
     det.fit(train_envs(), seed=0, probe_envs=probes)
     d = det.detect(hopper(gravity_x=10.0))
     assert d.info["paper_verdict"] is None and "labels" not in d.info  # no second search ran
-    assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment"}
+    assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment",
+                                         "multi_experiment_median"}
     assert d.info["p_value"] is not None
     assert d.score == d.info["statistics"]["nearest_ratio"]

@@ -27,7 +27,7 @@ from galilai_detect.galilai.belief import BELIEF_RULES, belief_set
 from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
-from galilai_detect.galilai.statistics import FIRST_STAGE, Examination, available, resolve_statistic
+from galilai_detect.galilai.statistics import FIRST_STAGE, NEEDS_VIEWS, Examination, available, resolve_statistic
 from galilai_detect.galilai.verdict import is_alone, isolation_masks
 from galilai_detect.persistence import DetectorState, Persistent, check_number, state_array, state_value
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
@@ -370,9 +370,9 @@ class GalilAIDetector(Persistent):
             traj = backend.rollout(expand_plan(plans, experiment.hold))
         stable = traj.valid.all(axis=1)
         if not stable.any():
-            if self.verdict == "calibrated" and self.statistic == "multi_experiment":
+            if self.verdict == "calibrated" and self.statistic in NEEDS_VIEWS:
                 check_stable(traj.valid, train_envs, "training env",
-                             f"the search's first {len(plans)} plans, which the 'multi_experiment' statistic "
+                             f"the search's first {len(plans)} plans, which the {self.statistic!r} statistic "
                              "compares under and none of which kept every training env stable")
             return None
         return Views(plans[stable], traj.obs[stable])

@@ -14,6 +14,7 @@ ones, not to be on any particular scale.
 | `interpolation` | learned experiment | distance to the segment between the two nearest training trajectories, over the segment's length |
 | `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
 | `multi_experiment` | the fit's search's first 40 plans | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
+| `multi_experiment_median` | the same | the same, the median over experiments: robust to a few outlying ones |
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
-           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "resolve_statistic",
+           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median", "view_terms", "NEEDS_VIEWS",
+           "resolve_statistic",
            "available"]
 
 _TINY = 1e-12
@@ -165,6 +167,26 @@ def local_interpolation(ex: Examination) -> float:
     return residual / max(local, _TINY)
 
 
+def view_terms(ex: Examination) -> np.ndarray:
+    """Per view (the fit's further experiments), the test env's log interpolation residual and log
+    nearest-neighbour ratio: shape ``(views, 2)``; all ``+inf`` when the test env diverges under a
+    view no training env diverged under."""
+    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
+        raise ValueError("the multi_experiment statistics need the fit's views (a detector fitted by 0.1 has none)")
+    terms = []
+    for train, test in zip(ex.view_train, ex.view_test, strict=True):
+        if not np.isfinite(test).all():
+            return np.full((len(ex.view_train), 2), np.inf)
+        z, t = _standardize(train, test)
+        everyone = np.arange(len(z))
+        residual = _segment_residual(z, t, everyone)[0]
+        to_test = np.linalg.norm(z - t, axis=1)
+        nearest = int(np.argmin(to_test))
+        spacing = np.delete(np.linalg.norm(z - z[nearest], axis=1), nearest).min()
+        terms += [np.log(residual + _TINY), np.log(to_test[nearest] / max(spacing, _TINY) + _TINY)]
+    return np.array(terms).reshape(-1, 2)
+
+
 def multi_experiment(ex: Examination) -> float:
     """Interpolation residual and nearest-neighbour ratio, in agreement over many experiments.
 
@@ -172,30 +194,30 @@ def multi_experiment(ex: Examination) -> float:
     nearly uniformly over the action range: diverse experiments), the test trajectory's residual from
     the segment between its two nearest training trajectories (over the segment's length) and its
     distance to the nearest (over that env's own nearest-neighbour distance); the statistic is the
-    mean of their logarithms over experiments and the two measures. One experiment's outcome can
-    be far from the training envs' by chance where the seen factor's effect is strongly
-    non-linear; a shift in an unseen factor moves the outcome off under most of them. Infinite
-    when the test env diverges under an experiment no training env diverged under.
+    mean of their logarithms over experiments and the two measures (:func:`view_terms`). One
+    experiment's outcome can be far from the training envs' by chance where the seen factor's effect
+    is strongly non-linear; a shift in an unseen factor moves the outcome off under most of them.
+    Infinite when the test env diverges under an experiment no training env diverged under.
     """
-    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
-        raise ValueError("the multi_experiment statistic needs the fit's views (a detector fitted by 0.1 has none)")
-    logs = []
-    for train, test in zip(ex.view_train, ex.view_test, strict=True):
-        if not np.isfinite(test).all():
-            return float("inf")
-        z, t = _standardize(train, test)
-        everyone = np.arange(len(z))
-        residual = _segment_residual(z, t, everyone)[0]
-        to_test = np.linalg.norm(z - t, axis=1)
-        nearest = int(np.argmin(to_test))
-        spacing = np.delete(np.linalg.norm(z - z[nearest], axis=1), nearest).min()
-        logs += [np.log(residual + _TINY), np.log(to_test[nearest] / max(spacing, _TINY) + _TINY)]
-    return float(np.mean(logs))
+    return float(np.mean(view_terms(ex).ravel()))  # the same order of summation as 0.2's
 
+
+def multi_experiment_median(ex: Examination) -> float:
+    """:func:`multi_experiment` with the median over views instead of the mean.
+
+    Robust to a few views whose outcome jumps for an in-distribution env (a contact that starts or
+    ends between neighbouring training envs): such probes no longer set the threshold above every
+    shift, while a shift that moves most views' outcomes moves the median as much as the mean.
+    """
+    return float(np.median(view_terms(ex).mean(axis=1)))
+
+
+#: Statistics that compare under the fit's views (the first plans of its search).
+NEEDS_VIEWS = frozenset({"multi_experiment", "multi_experiment_median"})
 
 #: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
 #: of them needs one rollout per env and no second search.
-FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment"})
+FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation"}) | NEEDS_VIEWS
 
 #: By name: what ``GalilAIDetector(statistic=...)`` accepts.
 STATISTICS: dict[str, StatisticFn] = {
@@ -205,6 +227,7 @@ STATISTICS: dict[str, StatisticFn] = {
     "interpolation": interpolation,
     "local_interpolation": local_interpolation,
     "multi_experiment": multi_experiment,
+    "multi_experiment_median": multi_experiment_median,
 }
 
 
@@ -218,4 +241,4 @@ def resolve_statistic(name: str) -> StatisticFn:
 def available(ex: Examination) -> dict[str, float]:
     """Every statistic the examination can give (the second search's only if it ran)."""
     return {name: fn(ex) for name, fn in STATISTICS.items()
-            if (ex.searched or name in FIRST_STAGE) and (name != "multi_experiment" or ex.view_train is not None)}
+            if (ex.searched or name in FIRST_STAGE) and (name not in NEEDS_VIEWS or ex.view_train is not None)}
