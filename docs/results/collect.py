@@ -46,7 +46,7 @@ def collect_pane(run_dir: Path, dest: Path, n_bootstrap: int) -> list[dict]:
     """Write one pane's files into ``dest``; return a summary row per detector."""
     summaries, metrics = [], []
     with ResultStore(run_dir / "results.db") as store:
-        sweep = max(store.sweeps(), key=lambda s: len(s.seeds))
+        sweep = max(store.sweeps(), key=lambda s: (len(s.seeds), len(s.detectors)))  # the widest registration
         all_rows = store.rows(sweep)
         counts, kept_rows = {}, []
         for det in sweep.detectors:
