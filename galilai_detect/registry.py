@@ -23,7 +23,7 @@ from typing import Any
 
 from galilai_detect.detection import Detector
 
-__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "accepted_settings", "detector_params",
+__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "import_named", "accepted_settings", "detector_params",
            "PASSIVE_DETECTORS", "make_passive_detector", "resolve_passive_detector_class"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
@@ -38,6 +38,30 @@ PASSIVE_DETECTORS: dict[str, str] = {
     "gaussian": "galilai_detect.passive.classical:GaussianDetector",
     "knn": "galilai_detect.passive.classical:KNNDetector",
 }
+
+
+def import_named(target: str, what: str) -> Any:
+    """The object ``"package.module:attr"`` names; ``ValueError`` naming ``what`` when the module
+    does not import or has no such attribute."""
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"cannot import module {module_name!r} of {what}: {e}") from e
+    found = getattr(module, attr, None)
+    if found is None:
+        raise ValueError(f"module {module_name!r} has no attribute {attr!r}")
+    return found
+
+
+def _resolve(name: object, registry: Mapping[str, str], kind: str) -> tuple[str, Any]:
+    """``(target, object)`` for a built-in name of ``registry`` or a ``"package.module:ClassName"``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a {kind} name must be a non-empty string, got {name!r}")
+    target = registry.get(name, name)
+    if ":" not in target:
+        raise ValueError(f"unknown {kind} {name!r}; use one of {sorted(registry)} or 'package.module:ClassName'")
+    return target, import_named(target, f"{kind} {name!r}")
 
 
 def _accepts(function: Callable[..., Any], name: str) -> bool:
@@ -59,19 +83,7 @@ def resolve_detector_class(name: str) -> type:
         ValueError: The name is malformed or unknown, its module does not import, or the class
             lacks ``fit`` or a ``detect`` that takes ``seed``.
     """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a detector name must be a non-empty string, got {name!r}")
-    target = DETECTORS.get(name, name)
-    if ":" not in target:
-        raise ValueError(f"unknown detector {name!r}; use one of {sorted(DETECTORS)} or 'package.module:ClassName'")
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"cannot import module {module_name!r} of detector {name!r}: {e}") from e
-    cls = getattr(module, attr, None)
-    if cls is None:
-        raise ValueError(f"module {module_name!r} has no attribute {attr!r}")
+    target, cls = _resolve(name, DETECTORS, "detector")
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "detect", None))):
         raise ValueError(f"{target} is not a detector: it needs fit(train_envs, seed=None) and "
                          "detect(test_env, seed=None)")
@@ -138,20 +150,7 @@ def resolve_passive_detector_class(name: str) -> type:
         ValueError: The name is malformed or unknown, its module does not import, or the class
             lacks ``fit`` or ``score``.
     """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a passive detector name must be a non-empty string, got {name!r}")
-    target = PASSIVE_DETECTORS.get(name, name)
-    if ":" not in target:
-        raise ValueError(f"unknown passive detector {name!r}; use one of {sorted(PASSIVE_DETECTORS)} or "
-                         "'package.module:ClassName'")
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"cannot import module {module_name!r} of passive detector {name!r}: {e}") from e
-    cls = getattr(module, attr, None)
-    if cls is None:
-        raise ValueError(f"module {module_name!r} has no attribute {attr!r}")
+    target, cls = _resolve(name, PASSIVE_DETECTORS, "passive detector")
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "score", None))):
         raise ValueError(f"{target} is not a passive detector: it needs fit(transitions) and score(transitions)")
     return cls
