@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, check_seeds, env_factor_specs
+from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, check_detectors, check_seeds, env_factor_specs
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
 
@@ -336,13 +336,7 @@ class PassiveSweep(SweepSelection):
         if len(set(factors)) != len(factors):
             raise ValueError(f"sweep {self.name!r}: shifted factors repeat: {factors}")
         set_("shifts", shifts)
-        dets = tuple(d if isinstance(d, DetectorSpec) else DetectorSpec.from_dict(d) for d in self.detectors)
-        if not dets:
-            raise ValueError(f"sweep {self.name!r}: needs at least one detector")
-        keys = [d.key for d in dets]
-        if len(set(keys)) != len(keys):
-            raise ValueError(f"sweep {self.name!r}: detector labels repeat ({keys}); give each a unique 'label'")
-        set_("detectors", dets)
+        set_("detectors", check_detectors(self.name, self.detectors))
         for what, cls in (("policy", PolicySpec), ("episodes", EpisodeSpec), ("alarm", AlarmSpec)):
             value = getattr(self, what)
             if not isinstance(value, cls):

@@ -58,7 +58,8 @@ from galilai_envs.factors import env_factor_specs
 if TYPE_CHECKING:
     from galilai_detect.bench.passive_sweep import PassiveSweep
 
-__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "check_seeds", "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
+__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "check_detectors", "check_seeds",
+           "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
            "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
 
@@ -153,6 +154,18 @@ class DetectorSpec:
         if "name" not in data:
             raise ValueError("detector entry: missing 'name'")
         return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
+
+
+def check_detectors(sweep_name: str, detectors: Sequence[Any]) -> tuple[DetectorSpec, ...]:
+    """A sweep's detectors (specs or their tables) as :class:`DetectorSpec`s with distinct labels;
+    ``ValueError`` otherwise."""
+    dets = tuple(d if isinstance(d, DetectorSpec) else DetectorSpec.from_dict(d) for d in detectors)
+    if not dets:
+        raise ValueError(f"sweep {sweep_name!r}: needs at least one detector")
+    keys = [d.key for d in dets]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"sweep {sweep_name!r}: detector labels repeat ({keys}); give each a unique 'label'")
+    return dets
 
 
 def check_seeds(sweep_name: str, seeds: object) -> tuple[int, ...]:
@@ -276,13 +289,7 @@ class Sweep(SweepSelection):
         set_("nominal", _floats([self.nominal], f"sweep {self.name!r} unseen.nominal")[0])
         if len(self.train_values) < 2:
             raise ValueError(f"sweep {self.name!r}: needs at least two training values")
-        dets = tuple(d if isinstance(d, DetectorSpec) else DetectorSpec.from_dict(d) for d in self.detectors)
-        if not dets:
-            raise ValueError(f"sweep {self.name!r}: needs at least one detector")
-        keys = [d.key for d in dets]
-        if len(set(keys)) != len(keys):
-            raise ValueError(f"sweep {self.name!r}: detector labels repeat ({keys}); give each a unique 'label'")
-        set_("detectors", dets)
+        set_("detectors", check_detectors(self.name, self.detectors))
         set_("seeds", check_seeds(self.name, self.seeds))
         if not isinstance(self.env_kwargs, Mapping):
             raise ValueError(f"sweep {self.name!r}: env_kwargs must be a table/dict")
