@@ -9,6 +9,18 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 
+def policy_step_time(env: gym.Env, policy, n: int, seed: int) -> float:
+    """Seconds per step of ``policy`` (``obs -> action``) acting in ``env`` for ``n`` steps, the
+    policy's own time included, resetting on termination or truncation."""
+    obs, _ = env.reset(seed=seed)
+    t = time.perf_counter()
+    for _ in range(n):
+        obs, _, terminated, truncated, _ = env.step(policy(obs))
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return (time.perf_counter() - t) / n
+
+
 def env_steps_per_second(env: gym.Env, actions: np.ndarray) -> float:
     """Env steps per second over ``actions``, resetting on termination or truncation."""
     env.reset(seed=0)

@@ -43,6 +43,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from _timing import policy_step_time  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401  (registers the GalilAI ids)
 from galilai_detect import CEMConfig, GalilAIDetector
@@ -277,14 +278,7 @@ def step_overhead(robot: str, detector: Any, steps: int, rounds: int = 3) -> dic
     bare, monitored = [], []
 
     def time_steps(env: gym.Env, seed: int) -> float:
-        policy = make_policy("standing", env, seed=seed)
-        obs, _ = env.reset(seed=seed)
-        t = time.perf_counter()
-        for _ in range(steps):
-            obs, _, terminated, truncated, _ = env.step(policy(obs))
-            if terminated or truncated:
-                obs, _ = env.reset()
-        elapsed = (time.perf_counter() - t) / steps
+        elapsed = policy_step_time(env, make_policy("standing", env, seed=seed), steps, seed)
         env.close()
         return elapsed
 

@@ -30,6 +30,7 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from _timing import policy_step_time  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401
 from galilai_detect.passive import (
@@ -69,14 +70,7 @@ def throughput(detector, rows: Transitions, repeats: int = 3) -> float:
 
 def step_time(env: gym.Env, make_policy_for, n: int, seed: int) -> float:
     """Seconds per step of the policy ``make_policy_for(env, seed)`` acting in ``env`` (policy included)."""
-    policy = make_policy_for(env, seed)
-    obs, _ = env.reset(seed=seed)
-    t = time.perf_counter()
-    for _ in range(n):
-        obs, _, terminated, truncated, _ = env.step(policy(obs))
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return (time.perf_counter() - t) / n
+    return policy_step_time(env, make_policy_for(env, seed), n, seed)
 
 
 def sb3_policy_factory():

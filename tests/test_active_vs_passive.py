@@ -19,6 +19,7 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "active_vs_passive
 
 
 def load_script():
+    sys.path.insert(0, str(SCRIPT.parent))  # the benchmarks' shared helpers (_timing)
     spec = importlib.util.spec_from_file_location("active_vs_passive", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
