@@ -45,9 +45,10 @@ class MujocoBackend(ExperimentBackend):
     env's own observation plus what it hides, notably the root's absolute position, which the
     paper found decisive. An env whose sensors refresh only on some steps (its ``sensor_rate``,
     e.g. TriFinger's ``perception_frequency``) shows the state of its last refresh in between, as
-    its own observations do (:func:`~galilai_envs.perception.held_steps`). Every experiment starts from the model's initial state (``qpos0``, at
-    rest, or its keyframe :data:`~galilai_envs.mujoco_env.EXPERIMENT_KEYFRAME` if it has one),
-    so results depend on nothing but the model and the actions.
+    its own observations do (:func:`~galilai_envs.perception.held_steps`). Every experiment
+    starts from the model's initial state (``qpos0``, at rest, or its keyframe
+    :data:`~galilai_envs.mujoco_env.EXPERIMENT_KEYFRAME` if it has one), so results depend on
+    nothing but the model and the actions.
     """
 
     name = "mujoco"
