@@ -26,9 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
-           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median", "view_terms", "NEEDS_VIEWS",
-           "resolve_statistic",
-           "available"]
+           "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median",
+           "view_terms", "NEEDS_VIEWS", "resolve_statistic", "available"]
 
 _TINY = 1e-12
 
@@ -199,7 +198,7 @@ def multi_experiment(ex: Examination) -> float:
     is strongly non-linear; a shift in an unseen factor moves the outcome off under most of them.
     Infinite when the test env diverges under an experiment no training env diverged under.
     """
-    return float(np.mean(view_terms(ex).ravel()))  # the same order of summation as 0.2's
+    return _mean_over_views(view_terms(ex))
 
 
 def multi_experiment_median(ex: Examination) -> float:
@@ -209,7 +208,15 @@ def multi_experiment_median(ex: Examination) -> float:
     ends between neighbouring training envs): such probes no longer set the threshold above every
     shift, while a shift that moves most views' outcomes moves the median as much as the mean.
     """
-    return float(np.median(view_terms(ex).mean(axis=1)))
+    return _median_over_views(view_terms(ex))
+
+
+def _mean_over_views(terms: np.ndarray) -> float:
+    return float(np.mean(terms.ravel()))  # the same order of summation as 0.2's
+
+
+def _median_over_views(terms: np.ndarray) -> float:
+    return float(np.median(terms.mean(axis=1)))
 
 
 #: Statistics that compare under the fit's views (the first plans of its search).
@@ -239,6 +246,12 @@ def resolve_statistic(name: str) -> StatisticFn:
 
 
 def available(ex: Examination) -> dict[str, float]:
-    """Every statistic the examination can give (the second search's only if it ran)."""
-    return {name: fn(ex) for name, fn in STATISTICS.items()
-            if (ex.searched or name in FIRST_STAGE) and (name not in NEEDS_VIEWS or ex.view_train is not None)}
+    """Every statistic the examination can give (the second search's only if it ran); the views'
+    terms, the costliest part, are computed once for both statistics that use them."""
+    out = {name: fn(ex) for name, fn in STATISTICS.items()
+           if (ex.searched or name in FIRST_STAGE) and name not in NEEDS_VIEWS}
+    if ex.view_train is not None:
+        terms = view_terms(ex)
+        out["multi_experiment"] = _mean_over_views(terms)
+        out["multi_experiment_median"] = _median_over_views(terms)
+    return out
