@@ -11,6 +11,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import galilai_envs  # noqa: F401
 from galilai_detect.backends import MujocoBackend
@@ -32,6 +33,17 @@ avp = load_script()
 TINY = avp.Config(n_plans=4, n_iterations=2, n_test_envs=3, n_null_envs=4, train=3, calibration=19, drift=2, test=3,
                   null=4, steps=60, shift_step=(20, 40), overhead_steps=20, n_probes=19,
                   detector_params={"ensemble_size": 2, "hidden_sizes": (16, 16), "epochs": 2})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread, as the script itself runs: bit-for-bit equality across calls is promised
+    for a fixed thread count, and multithreaded MKL products may differ in the last bit between
+    the first call of a process and later ones (seen once on CI)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
