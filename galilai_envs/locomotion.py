@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any
+
+import mujoco
 
 import gymnasium as gym
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
@@ -90,3 +93,32 @@ class CausalWalker2dEnv(CausalMujocoMixin, Walker2dEnv):
 
 class CausalHalfCheetahEnv(CausalMujocoMixin, HalfCheetahEnv):
     __doc__ = _docstring("HalfCheetah", "HalfCheetah-v5", "A planar cat-like robot that runs forward.")
+
+    def __init__(self, do: Mapping[str, float] | None = None,
+                 randomize: Mapping[str, tuple[float, float]] | None = None, **kwargs: Any) -> None:
+        # Gymnasium's half_cheetah.xml sets the compiler's deprecated `settotalmass`, and MuJoCo
+        # warns at every compile: once per env, hundreds of times in a sweep. The model it
+        # compiles is unchanged; only that one message is dropped.
+        with mujoco_warnings_dropped("'settotalmass' is deprecated"):
+            super().__init__(do=do, randomize=randomize, **kwargs)
+
+
+@contextmanager
+def mujoco_warnings_dropped(*fragments: str) -> Iterator[None]:
+    """Drop MuJoCo's warnings that contain one of ``fragments`` while the block runs; pass the
+    others on (to the handler installed before, or printed as MuJoCo prints them)."""
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if any(f in message for f in fragments):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            print(f"WARNING: {message}\n", flush=True)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)

@@ -90,6 +90,22 @@ def test_base_env_kwargs_keep_working():
     np.testing.assert_array_equal(obs[:6], env.unwrapped.init_qpos)
 
 
+def test_halfcheetah_drops_only_the_xml_deprecation_warning_and_restores_the_handler(capfd):
+    from galilai_envs.locomotion import mujoco_warnings_dropped
+
+    gym.make("GalilAI/HalfCheetah-v0", do={"mass": 1.2})
+    assert "settotalmass" not in capfd.readouterr().out  # printed once per env before
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own printing is back
+    seen: list[str] = []
+    mujoco.set_mju_user_warning(seen.append)
+    try:
+        with mujoco_warnings_dropped("no such text"):
+            gym.make("HalfCheetah-v5")  # other messages reach the handler installed before
+    finally:
+        mujoco.set_mju_user_warning(None)
+    assert any("settotalmass" in m for m in seen)
+
+
 # -- each factor changes the dynamics in the physically expected direction --------------------------
 
 def joint_speed(env_id: str, do: dict, action: float = 0.0, joint_speed0: float = 0.0, seconds: float = 0.0) -> float:
