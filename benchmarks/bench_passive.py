@@ -166,7 +166,7 @@ def main() -> None:
     print(f"collected {len(train)} training, {len(cal)} calibration, {len(drift_set)} drift, {len(fresh)} fresh and "
           f"{sum(map(len, tests.values()))} test transitions in {time.perf_counter() - t:.0f} s")
 
-    params = {"pedm": {"epochs": 40}, "gaussian": {}, "knn": {}}
+    params = {"pedm": {"epochs": 40}, "gaussian": {}, "knn": {}, "linear": {}}
     detectors = {}
     for name, p in params.items():
         t = time.perf_counter()
@@ -175,7 +175,7 @@ def main() -> None:
     # The same fitted ensemble, scored by its normalised prediction error instead of the NLL.
     detectors["pedm error"] = copy.copy(detectors["pedm"])
     detectors["pedm error"].score_kind = "error"
-    detectors = {k: detectors[k] for k in ("pedm", "pedm error", "gaussian", "knn")}
+    detectors = {k: detectors[k] for k in ("pedm", "pedm error", "gaussian", "knn", "linear")}
 
     print(f"\nbatch scoring ({load()}):")
     rng = np.random.default_rng(0)
@@ -195,7 +195,7 @@ def main() -> None:
         sb3_ratios = None
     else:
         print(f"monitor overhead, an SB3 PPO MlpPolicy's predict per step ({load()}):")
-        sb3_ratios = monitor_overhead(hopper, sb3, {k: detectors[k] for k in ("pedm", "pedm error", "gaussian")},
+        sb3_ratios = monitor_overhead(hopper, sb3, {k: detectors[k] for k in ("pedm", "pedm error", "gaussian", "linear")},
                                       rounds // 2, n)
     row = cal.select([0])
     for name, det in detectors.items():  # the detector's own share of a monitored step

@@ -5,7 +5,7 @@ class with ``fit(train_envs, seed=None)`` and ``detect(test_env, seed=None) -> D
 
 Passive detectors (they score a policy's transitions, :mod:`galilai_detect.passive`) have a registry
 of their own, :data:`PASSIVE_DETECTORS` and :func:`make_passive_detector`: ``"pedm"``,
-``"gaussian"``, ``"knn"`` or ``"package.module:ClassName"`` (a class with ``fit(transitions)`` and
+``"gaussian"``, ``"knn"``, ``"linear"`` or ``"package.module:ClassName"`` (a class with ``fit(transitions)`` and
 ``score(transitions)``).
 
 Execution settings are constructor arguments that change how a detector runs but not what it
@@ -37,6 +37,7 @@ PASSIVE_DETECTORS: dict[str, str] = {
     "pedm": "galilai_detect.passive.pedm:PEDMDetector",
     "gaussian": "galilai_detect.passive.classical:GaussianDetector",
     "knn": "galilai_detect.passive.classical:KNNDetector",
+    "linear": "galilai_detect.passive.classical:LinearGaussianDetector",
 }
 
 

@@ -36,7 +36,7 @@ from galilai_envs import ScheduledIntervention
 
 STEPS = 40
 SHIFT = {"gravity_x": 15.0}  # a strong push along +x: the paper's "wind" at 1.5 g
-TINY = {"pedm": {"ensemble_size": 3, "hidden_sizes": (64, 64), "epochs": 30}, "gaussian": {}, "knn": {}}
+TINY = {"pedm": {"ensemble_size": 3, "hidden_sizes": (64, 64), "epochs": 30}, "gaussian": {}, "knn": {}, "linear": {}}
 
 
 def hopper(**kwargs):
@@ -163,13 +163,14 @@ def test_bad_input_raises_and_leaves_the_detector_as_it_was(name, fitted, data):
 
 def test_bad_constructor_arguments():
     for name, kwargs in [("knn", {"k": 0}), ("knn", {"k": 10, "max_train": 5}), ("gaussian", {"shrinkage": 2.0}),
+                         ("linear", {"ridge": -1.0}), ("linear", {"ridge": float("nan")}),
                          ("pedm", {"hidden_sizes": (0,)}), ("pedm", {"epochs": 0}), ("pedm", {"seed": -1})]:
         with pytest.raises(ValueError):
             make_passive_detector(name, kwargs)
 
 
 def test_passive_registry_is_separate_from_the_active_one():
-    assert set(PASSIVE_DETECTORS) == {"pedm", "gaussian", "knn"} and set(DETECTORS) == {"galilai", "pnn"}
+    assert set(PASSIVE_DETECTORS) == {"pedm", "gaussian", "knn", "linear"} and set(DETECTORS) == {"galilai", "pnn"}
     assert isinstance(make_passive_detector("knn", k=3), KNNDetector)
     assert isinstance(make_passive_detector("galilai_detect.passive.classical:GaussianDetector"), GaussianDetector)
     with pytest.raises(ValueError, match="unknown passive detector"):

@@ -34,7 +34,7 @@ def fitted(standing_data):
     torch.set_num_threads(1)
     try:
         tiny = {"ensemble_size": 3, "hidden_sizes": (32, 32), "epochs": 2}
-        params = {"pedm": tiny, "pedm error": {**tiny, "score": "error"}, "gaussian": {}, "knn": {}}
+        params = {"pedm": tiny, "pedm error": {**tiny, "score": "error"}, "gaussian": {}, "knn": {}, "linear": {}}
         return {name: make_passive_detector(name.split()[0], p).fit(standing_data) for name, p in params.items()}
     finally:
         torch.set_num_threads(threads)
@@ -70,6 +70,21 @@ def test_under_the_standing_policy_pedm_sees_a_gravity_shift_that_random_actions
     finally:
         torch.set_num_threads(threads)
     assert quality["standing"] > 0.9 and quality["random"] < 0.7, quality
+
+
+def test_a_linear_dynamics_model_sees_a_mass_shift_that_the_joint_gaussian_misses():
+    # The docs' claim at a small scale: standing, 30 training episodes of 100 steps, mass x1.5 from
+    # step 50. The joint Gaussian scores the landing transient highest; the linear model's residual
+    # does not care where the robot is.
+    def env(**kwargs):
+        return gym.make("GalilAI/Hopper-v0", terminate_when_unhealthy=False, max_episode_steps=100, **kwargs)
+
+    train = collect_transitions(env(), make_policy("standing", env(), seed=0), n_episodes=30, seed=0)
+    shifted = ScheduledIntervention(env(), {"mass": 1.5}, at_step=50)
+    test = collect_transitions(shifted, make_policy("standing", env(), seed=10), n_episodes=4, seed=10)
+    quality = {name: auroc(make_passive_detector(name).fit(train).score(test), test.shifted)
+               for name in ("linear", "gaussian")}
+    assert quality["linear"] > 0.85 and quality["gaussian"] < 0.6, quality
 
 
 def test_policies_are_seeded():
@@ -130,7 +145,7 @@ def test_pd_policy_rejects_what_it_cannot_control():
 # ------------------------------------------------------------------------------ score_step
 
 
-@pytest.mark.parametrize("name", ["pedm", "pedm error", "gaussian", "knn"])
+@pytest.mark.parametrize("name", ["pedm", "pedm error", "gaussian", "knn", "linear"])
 def test_score_step_is_the_one_row_score(name, fitted, standing_data):
     det = fitted[name]
     rows = standing_data.select(slice(0, 30))

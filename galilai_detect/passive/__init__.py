@@ -7,7 +7,7 @@ calibrated threshold:
 * :class:`Transitions`, :func:`collect_transitions`: the data (from an env and a policy);
 * :class:`PassiveDetector`: the protocol, ``fit(transitions) -> self``, ``score(transitions)``;
 * :class:`PEDMDetector` (``"pedm"``), :class:`GaussianDetector` (``"gaussian"``),
-  :class:`KNNDetector` (``"knn"``), by name through
+  :class:`KNNDetector` (``"knn"``), :class:`LinearGaussianDetector` (``"linear"``), by name through
   :func:`galilai_detect.registry.make_passive_detector`;
 * :class:`Raw`, :class:`WindowMean`, :class:`CUSUM`: streaming aggregates;
 * :func:`calibrate`: a threshold at a false-alarm rate per step or per episode;
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean, cusum, window_mean
 from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.calibration import Calibration, calibrate, calibrate_scores, first_alarms
-from galilai_detect.passive.classical import GaussianDetector, KNNDetector
+from galilai_detect.passive.classical import GaussianDetector, KNNDetector, LinearGaussianDetector
 from galilai_detect.passive.metrics import auroc
 from galilai_detect.passive.monitor import OODMonitorWrapper
 from galilai_detect.passive.policies import POLICIES, PDPosePolicy, make_policy, random_policy, standing_policy
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from galilai_detect.passive.pedm import PEDMDetector
 
 __all__ = ["Transitions", "RandomPolicy", "collect_transitions", "PassiveDetector", "PEDMDetector",
-           "GaussianDetector", "KNNDetector", "Raw", "WindowMean", "CUSUM", "window_mean", "cusum",
+           "GaussianDetector", "KNNDetector", "LinearGaussianDetector", "Raw", "WindowMean", "CUSUM", "window_mean", "cusum",
            "Calibration", "calibrate", "calibrate_scores", "first_alarms", "OODMonitorWrapper", "auroc",
            "POLICIES", "PDPosePolicy", "make_policy", "standing_policy", "random_policy"]
 

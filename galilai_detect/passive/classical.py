@@ -1,4 +1,5 @@
-"""Two classical baselines on transition features ``[obs, action, next_obs - obs]``."""
+"""Three classical baselines: two on transition features ``[obs, action, next_obs - obs]``, one on
+the residual of a linear dynamics model."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 from galilai_detect.passive.base import PassiveDetector, standardiser
 from galilai_detect.passive.transitions import Transitions
 
-__all__ = ["GaussianDetector", "KNNDetector", "ledoit_wolf"]
+__all__ = ["GaussianDetector", "KNNDetector", "LinearGaussianDetector", "ledoit_wolf"]
 
 
 def ledoit_wolf(x: np.ndarray) -> tuple[np.ndarray, float]:
@@ -154,3 +155,61 @@ class KNNDetector(PassiveDetector):
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size}
+
+
+class LinearGaussianDetector(PassiveDetector):
+    """Mahalanobis distance of a transition's change of state from a linear dynamics model's prediction.
+
+    The classical system-identification baseline: ``next_obs - obs ~ W [obs, action, 1]`` fitted
+    by (ridge) least squares on standardised columns, and a Gaussian over its residuals (their
+    sample covariance). Where :class:`GaussianDetector` scores how unusual the whole transition
+    is, so that rare but in-distribution states (a robot landing from its initial height) score
+    highest, this one scores only how far the change of state is from what the state and action
+    predict: a heavier body or a stronger gravity moves that prediction wherever the robot is.
+    Deterministic: ``seed`` is accepted for the shared protocol and unused.
+
+    Args:
+        ridge: Added to the diagonal of the (standardised) normal equations, >= 0; a small value
+            keeps them solvable when some inputs are collinear, a large one biases the model.
+        seed: Unused (the fit has no randomness).
+    """
+
+    def __init__(self, *, ridge: float = 1e-6, seed: int | None = 0) -> None:
+        super().__init__(seed=seed)
+        if not isinstance(ridge, (int, float)) or isinstance(ridge, bool) or not (0.0 <= ridge < float("inf")):
+            raise ValueError(f"ridge must be a finite number >= 0, got {ridge!r}")
+        self.ridge = float(ridge)
+
+    def _inputs(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        u = (np.concatenate([obs, actions], axis=-1) - self.input_mean_) / self.input_std_
+        return np.concatenate([u, np.ones((*u.shape[:-1], 1))], axis=-1)
+
+    def _fit(self, transitions: Transitions) -> None:
+        u = np.concatenate([transitions.obs, transitions.actions], axis=1)
+        d = transitions.next_obs - transitions.obs
+        (input_mean, input_std), (delta_mean, delta_std) = standardiser(u), standardiser(d)
+        x = np.concatenate([(u - input_mean) / input_std, np.ones((len(u), 1))], axis=1)
+        y = (d - delta_mean) / delta_std
+        weights = np.linalg.solve(x.T @ x / len(x) + self.ridge * np.eye(x.shape[1]), x.T @ y / len(x))
+        r = y - x @ weights
+        cov = r.T @ r / len(r)
+        # A residual that is exactly zero (a state variable the model predicts perfectly) leaves cov
+        # singular: a jitter of 1e-9 of its scale keeps the Cholesky factor finite.
+        chol = np.linalg.cholesky(cov + 1e-9 * max(float(np.trace(cov)) / len(cov), 1e-12) * np.eye(len(cov)))
+        self.input_mean_, self.input_std_, self.delta_mean_, self.delta_std_ = input_mean, input_std, delta_mean, delta_std
+        self.weights_, self.cholesky_ = weights, chol
+        self.whiten_ = np.linalg.solve(chol, np.eye(len(chol)))  # L^-1, for one row online
+
+    def _residuals(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        return (next_obs - obs - self.delta_mean_) / self.delta_std_ - self._inputs(obs, actions) @ self.weights_
+
+    def _score(self, transitions: Transitions) -> np.ndarray:
+        r = self._residuals(transitions.obs, transitions.actions, transitions.next_obs)
+        w = np.linalg.solve(self.cholesky_, r.T)
+        return np.sqrt(np.sum(w ** 2, axis=0))
+
+    def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
+        return float(np.sqrt(np.sum((self.whiten_ @ self._residuals(obs, action, next_obs)) ** 2)))
+
+    def get_params(self) -> dict[str, Any]:
+        return {**super().get_params(), "ridge": self.ridge}
