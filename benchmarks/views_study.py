@@ -17,12 +17,12 @@ import os
 
 import gymnasium as gym
 import numpy as np
+from verdict_study import PANES, ROBOTS, auroc, test_cases
 
 import galilai_envs  # noqa: F401
 from galilai_detect import GalilAIDetector
 from galilai_detect.galilai.planner import expand_plan
 from galilai_detect.galilai.statistics import multi_experiment
-from verdict_study import PANES, ROBOTS, auroc, test_cases
 
 SPLITS = 300
 

@@ -55,7 +55,7 @@ def render_rollouts(envs: Sequence[gym.Env | MujocoCopy], actions: np.ndarray, p
     if not copies:
         raise ValueError("nothing to render: no envs given")
     columns = [_frames(c, np.asarray(actions, np.float64), width, height) for c in copies]
-    tiled = [np.concatenate(row, axis=1) for row in zip(*columns)]
+    tiled = [np.concatenate(row, axis=1) for row in zip(*columns, strict=True)]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":

@@ -52,7 +52,7 @@ class MemberwiseEnsemble(torch.nn.Module):
 
         def member() -> torch.nn.Sequential:
             layers: list[torch.nn.Module] = []
-            for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
                 # skip_init: no draw from the global RNG; ``fit`` or ``from_ensemble`` sets weights.
                 layers.append(torch.nn.utils.skip_init(torch.nn.Linear, fan_in, fan_out))
                 if i < len(sizes) - 2:
@@ -80,7 +80,7 @@ class MemberwiseEnsemble(torch.nn.Module):
         with torch.no_grad():
             for m, net in enumerate(ref.members):
                 linears = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
-                for linear, w, b in zip(linears, ensemble.weights, ensemble.biases):
+                for linear, w, b in zip(linears, ensemble.weights, ensemble.biases, strict=True):
                     linear.weight.copy_(w[m].T)
                     linear.bias.copy_(b[m, 0])
                 ref.max_logvar[m].copy_(ensemble.max_logvar[m, 0])
@@ -93,7 +93,7 @@ class MemberwiseEnsemble(torch.nn.Module):
         with torch.no_grad():
             for m, net in enumerate(self.members):
                 linears = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
-                for linear, (w, b) in zip(linears, layers):
+                for linear, (w, b) in zip(linears, layers, strict=True):
                     linear.weight.copy_(w[m].T)
                     linear.bias.copy_(b[m, 0])
                 self.max_logvar[m].fill_(self.init_max_logvar)
@@ -116,7 +116,7 @@ class MemberwiseEnsemble(torch.nn.Module):
         x_raw, delta = torch.cat([s, a], dim=-1), s2 - s
         with torch.no_grad():
             for buf, value in zip((self.input_mean, self.input_std, self.delta_mean,
-                                   self.delta_std), (*mean_std(x_raw), *mean_std(delta))):
+                                   self.delta_std), (*mean_std(x_raw), *mean_std(delta)), strict=True):
                 buf.copy_(value)
         x = (x_raw - self.input_mean) / self.input_std
         y = (delta - self.delta_mean) / self.delta_std

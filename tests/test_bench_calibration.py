@@ -6,8 +6,8 @@ import dataclasses
 
 import gymnasium as gym
 import pytest
-
 from bench_fakes import CALIBRATED, FAKE, keyed, ok_rows, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec, ResultStore, Sweep, load_sweep, run_sweep
 from galilai_detect.bench.runner import DB_NAME
 from galilai_detect.bench.work import probe_env_seed, probe_values

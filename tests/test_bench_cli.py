@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from bench_fakes import FAKE, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec
 from galilai_detect.bench.plots import CURVE_SIZE, DPI, heatmap_size, plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.cli import main
@@ -95,7 +95,7 @@ def test_run_finds_a_detector_module_in_the_working_directory(tmp_path):
         "class Always:\n"
         "    def fit(self, train_envs, seed=None):\n        return self\n"
         "    def detect(self, test_env, seed=None):\n        return Detection(True, 1.0, {})\n")
-    path = tiny_sweep(name="cwd", seeds=1, detectors=[DetectorSpec("my_detectors:Always")]).save(tmp_path / "cwd.toml")
+    tiny_sweep(name="cwd", seeds=1, detectors=[DetectorSpec("my_detectors:Always")]).save(tmp_path / "cwd.toml")
     script = Path(sys.executable).parent / "galilai"
     done = subprocess.run([str(script), "bench", "run", "cwd.toml", "--out", "out", "--workers", "1", "--no-progress"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=300)

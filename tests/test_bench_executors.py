@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
 from bench_fakes import keyed, ok_rows, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec, run_sweep
 
 #: A small real run: 3 training Hoppers, a 4-plan x 2-iteration search, 2 x 2 cells, 2 seeds, and

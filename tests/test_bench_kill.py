@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from bench_fakes import FAKE, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="uses /proc and POSIX signals")
@@ -78,7 +78,7 @@ def _worker_pids(db: Path) -> set[int]:
 def _check_store(db: Path) -> list[tuple]:
     assert _query(db, "PRAGMA integrity_check") == [("ok",)]
     rows = _query(db, "SELECT status, is_ootd, score, traceback, finished_at, wall_time FROM results")
-    for status, is_ootd, score, tb, finished, wall in rows:
+    for status, is_ootd, _score, tb, finished, wall in rows:
         assert finished and wall is not None
         assert (status == "ok" and is_ootd in (0, 1)) or (status == "error" and tb)
     keys = _query(db, "SELECT COUNT(*), COUNT(DISTINCT detector || seed || unseen_value || '/' || seen_value) "

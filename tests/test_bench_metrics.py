@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from galilai_detect.bench.metrics import (
-    METRICS, auroc, average_precision, bootstrap_ci, detector_metrics, fpr_at_tpr, heatmap_counts, rates,
+    METRICS,
+    auroc,
+    average_precision,
+    bootstrap_ci,
+    detector_metrics,
+    fpr_at_tpr,
+    heatmap_counts,
+    rates,
     write_metrics_csv,
 )
 

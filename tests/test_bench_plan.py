@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
 from bench_fakes import BUDGET, FAKE, BudgetFakeDetector, ok_rows, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec, run_sweep
 from galilai_detect.bench import plan as plan_mod
 from galilai_detect.bench.plan import plan_sweep

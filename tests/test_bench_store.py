@@ -8,8 +8,8 @@ import sqlite3
 
 import numpy as np
 import pytest
-
 from bench_fakes import FAKE, keyed, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec, ResultRow, ResultStore, RowStatus, run_sweep
 from galilai_detect.bench.runner import DB_NAME
 from galilai_detect.bench.store import RESULT_COLUMNS, SCHEMA_VERSION
@@ -92,10 +92,11 @@ def test_store_keeps_ok_rows_and_infinite_scores(tmp_path):
         row.pop("id")
         assert not store.write(dict(row, score=123.0))  # ok rows are never overwritten
         assert store.rows(sweep)[0]["score"] == row["score"]
-        for score, back in ((math.inf, math.inf), (-math.inf, -math.inf), (math.nan, None)):
+        stored_as = ((math.inf, math.inf), (-math.inf, -math.inf), (math.nan, None))  # NaN reads back as NULL
+        for score, _ in stored_as:
             assert store.write(dict(row, detector=f"x{score}", score=score))
         got = {r["detector"]: r["score"] for r in store.rows()}
-        assert got["xinf"] == math.inf and got["x-inf"] == -math.inf and got["xnan"] is None
+        assert all(got[f"x{score}"] == back for score, back in stored_as) and got["xnan"] is None
         with pytest.raises(ValueError, match="needs a verdict"):
             store.write(dict(row, detector="y", is_ootd=None))
         with pytest.raises(ValueError, match="no fields"):

@@ -7,10 +7,17 @@ import subprocess
 import sys
 
 import pytest
-
 from bench_fakes import tiny_sweep
+
 from galilai_detect.bench.sweep import (
-    DetectorSpec, Sweep, canonical_json, check_against_env, env_factor_specs, load_sweep, resolve_sweep, shipped_sweeps,
+    DetectorSpec,
+    Sweep,
+    canonical_json,
+    check_against_env,
+    env_factor_specs,
+    load_sweep,
+    resolve_sweep,
+    shipped_sweeps,
 )
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, cell_seed, globals_seed, train_env_seed
 from galilai_detect.registry import make_detector

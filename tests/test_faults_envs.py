@@ -17,10 +17,10 @@ import pytest
 
 import galilai_envs
 from galilai_detect import GalilAIDetector
-from galilai_detect.registry import make_detector
 from galilai_detect.backends import MujocoBackend, ProcessPoolBackend, StepLoopBackend
 from galilai_detect.backends.base import check_compatible, copy_like
 from galilai_detect.galilai.planner import CEMConfig
+from galilai_detect.registry import make_detector
 from galilai_envs.structure import structure_id
 
 TRI, FETCH = "GalilAI/TriFingerPush-v0", "GalilAI/FetchPush-v0"

@@ -20,8 +20,8 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
-
 from bench_fakes import FAKE, tiny_sweep
+
 from galilai_detect.bench import DetectorSpec
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="uses /proc and POSIX signals")

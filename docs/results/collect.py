@@ -109,7 +109,8 @@ def _fmt(v: float, ci: tuple[float, float] | None = None) -> str:
 
 
 def markdown(summaries: list[dict], group: str) -> str:
-    lines = ["| pane | detector | seeds | cells | FPR (ID column) | detection rate | AUROC | FPR@95%TPR | fit (s) | s / detection | worker-minutes |",
+    lines = ["| pane | detector | seeds | cells | FPR (ID column) | detection rate | AUROC | FPR@95%TPR | fit (s) "
+             "| s / detection | worker-minutes |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         ci = s["ci"]

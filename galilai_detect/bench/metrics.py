@@ -118,7 +118,7 @@ def heatmap_counts(unseen: Sequence[float], seen: Sequence[float], flags: Sequen
     row = {float(v): i for i, v in enumerate(seen_values)}
     flagged = np.zeros((len(seen_values), len(unseen_values)), dtype=int)
     total = np.zeros_like(flagged)
-    for u, s, f in zip(unseen, seen, flags):
+    for u, s, f in zip(unseen, seen, flags, strict=True):
         i, j = row[float(s)], col[float(u)]
         total[i, j] += 1
         flagged[i, j] += bool(f)

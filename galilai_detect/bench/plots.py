@@ -53,10 +53,10 @@ def plot_heatmaps(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_va
                   unseen_factor: str = "unseen", seen_factor: str = "seen", title: str = "",
                   dpi: int = DPI) -> Path:
     """Write the heatmaps of ``counts`` (detector -> (flagged, total), shaped seen x unseen)."""
-    from galilai_detect.bench.sweep import is_nominal
-
     import matplotlib
     from matplotlib.patches import Rectangle
+
+    from galilai_detect.bench.sweep import is_nominal
 
     labels = list(counts)
     fig = _figure(heatmap_size(len(labels), len(unseen_values), len(seen_values)), dpi)
@@ -64,7 +64,7 @@ def plot_heatmaps(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_va
     cmap = matplotlib.colormaps["Reds"].with_extremes(bad="#d9d9d9")
     image = None
     id_cols = [j for j, u in enumerate(unseen_values) if is_nominal(u, nominal)]
-    for ax, label in zip(axes[0], labels):
+    for ax, label in zip(axes[0], labels, strict=True):
         flagged, total = counts[label]
         shown = np.where(total > 0, flagged, np.nan).astype(float)
         image = ax.imshow(shown, cmap=cmap, vmin=0, vmax=max(n_seeds, 1), origin="lower", aspect="auto")
@@ -115,7 +115,7 @@ def plot_detection_vs_shift(counts: Mapping[str, tuple[np.ndarray, np.ndarray]],
         k, n = flagged.sum(axis=0)[order], total.sum(axis=0)[order]
         has = n > 0
         rate = np.where(has, k / np.maximum(n, 1), np.nan)
-        lo, hi = np.array([_wilson(int(a), int(b)) for a, b in zip(k, n)]).T
+        lo, hi = np.array([_wilson(int(a), int(b)) for a, b in zip(k, n, strict=True)]).T
         yerr = np.clip([rate[has] - lo[has], hi[has] - rate[has]], 0.0, None)  # clip rounding below 0
         ax.errorbar(shifts[order][has], rate[has], yerr=yerr,
                     marker="o", capsize=3, label=label)

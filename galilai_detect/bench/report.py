@@ -99,7 +99,7 @@ def format_table(metrics: list[DetectorMetrics], n_bootstrap: int = DEFAULT_BOOT
             t = calibration_times.get((m.sweep, m.detector))
             line.append("-" if t is None else f"{t:.2f}")
     widths = [max(len(r[i]) for r in [header] + lines) for i in range(len(header))]
-    fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)).rstrip()  # noqa: E731
     out = [fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in lines]
     out.append(f"[95% percentile bootstrap intervals, {n_bootstrap} resamples of rows; FPR on the "
                "in-distribution column, detection rate off it; scores read one-sided, higher = more OOTD]")

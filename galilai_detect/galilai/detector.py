@@ -410,7 +410,7 @@ class GalilAIDetector(Persistent):
         fitted = self.fitted
         values = []
         held = list(held_out) if held_out is not None else [None] * len(copies)
-        for j, (copy, i) in enumerate(tqdm(list(zip(copies, held)), desc="GalilAI calibrate", leave=False,
+        for j, (copy, i) in enumerate(tqdm(list(zip(copies, held, strict=True)), desc="GalilAI calibrate", leave=False,
                                            disable=not self.progress)):
             probe = fitted.copies[i] if i is not None else copy
             ex = self._examine_copy(probe, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,

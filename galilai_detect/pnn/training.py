@@ -145,7 +145,7 @@ def init_layers(generator: torch.Generator, ensemble_size: int,
     biases, drawn for all members at once, layer by layer, weight before bias.
     """
     layers = []
-    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
         bound = 1.0 / math.sqrt(fan_in)
         w = torch.rand(ensemble_size, fan_in, fan_out, generator=generator) * (2 * bound) - bound
         b = torch.rand(ensemble_size, 1, fan_out, generator=generator) * (2 * bound) - bound
