@@ -13,7 +13,7 @@ import enum
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from typing import Any
+from typing import Any, ClassVar
 
 __all__ = ["RowStatus", "ResultRow", "PassiveRow", "KEY_FIELDS", "PASSIVE_KEY_FIELDS", "utc_now"]
 
@@ -35,8 +35,61 @@ class RowStatus(str, enum.Enum):
     """The fit, the detection or the worker failed; the row holds the traceback."""
 
 
+class _Row:
+    """What both row classes do with their fields: the key, the dict form, the status check.
+
+    A plain base, not a dataclass, so each row class keeps its own fields in its own column order.
+    """
+
+    _key_fields: ClassVar[tuple[str, ...]]
+    # for the type checker only: the subclasses' dataclass fields (a plain base adds no fields)
+    status: RowStatus
+    traceback: str | None
+
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """The values of the row's key fields (:data:`KEY_FIELDS`, :data:`PASSIVE_KEY_FIELDS`)."""
+        return tuple(getattr(self, name) for name in self._key_fields)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a dict, ``status`` as its string."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+        out["status"] = self.status.value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Any:
+        """A row from a dict of its fields (an ``id`` key, the store's row number, is ignored).
+
+        Raises:
+            ValueError: A field is missing (one without a default) or a key is not a field.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = set(data) - names - {"id"}
+        if unknown:
+            raise ValueError(f"a result row has no fields {sorted(unknown)}")
+        required = {f.name for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+        missing = required - set(data)
+        if missing:
+            raise ValueError(f"result row lacks {sorted(missing)}")
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+    def _checked_status(self) -> RowStatus:
+        """Coerce ``status`` to a :class:`RowStatus` (``ValueError`` otherwise); an ``error`` row
+        must carry its traceback."""
+        try:
+            status = RowStatus(self.status)
+        except ValueError:
+            raise ValueError(f"a row's status is 'ok' or 'error', got {self.status!r}") from None
+        object.__setattr__(self, "status", status)
+        if status is RowStatus.ERROR and self.traceback is None:
+            raise ValueError("an error row needs a traceback")
+        return status
+
+
 @dataclass(frozen=True, kw_only=True)
-class ResultRow:
+class ResultRow(_Row):
     """One row of the results store (fields in the table's column order).
 
     Raises:
@@ -98,58 +151,20 @@ class ResultRow:
     finished_at: str
     """When the row was finished: UTC, ISO 8601."""
 
+    _key_fields: ClassVar[tuple[str, ...]] = KEY_FIELDS
+
     def __post_init__(self) -> None:
-        try:
-            status = RowStatus(self.status)
-        except ValueError:
-            raise ValueError(f"a row's status is 'ok' or 'error', got {self.status!r}") from None
-        object.__setattr__(self, "status", status)
+        status = self._checked_status()
         object.__setattr__(self, "in_distribution", bool(self.in_distribution))
         if self.is_ootd is not None:
             object.__setattr__(self, "is_ootd", bool(self.is_ootd))
         if status is RowStatus.OK and self.is_ootd is None:
             raise ValueError("an ok row needs a verdict (is_ootd)")
-        if status is RowStatus.ERROR and self.traceback is None:
-            raise ValueError("an error row needs a traceback")
-
-    @property
-    def key(self) -> tuple[Any, ...]:
-        """The row's :data:`KEY_FIELDS` values."""
-        return tuple(getattr(self, name) for name in KEY_FIELDS)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields as a dict, ``status`` as its string."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out["status"] = self.status.value
-        return out
 
     @property
     def cell(self) -> tuple[float, float]:
         """``(unseen_value, seen_value)``."""
         return (self.unseen_value, self.seen_value)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "ResultRow":
-        """A row from a dict of its fields (an ``id`` key, the store's row number, is ignored).
-
-        Raises:
-            ValueError: A field is missing (one without a default) or a key is not a field.
-        """
-        return _from_dict(cls, data)
-
-
-def _from_dict(cls: Any, data: Mapping[str, Any]) -> Any:
-    """An instance of row class ``cls`` from a dict of its fields (``id`` ignored)."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names - {"id"}
-    if unknown:
-        raise ValueError(f"a result row has no fields {sorted(unknown)}")
-    required = {f.name for f in dataclasses.fields(cls)
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-    missing = required - set(data)
-    if missing:
-        raise ValueError(f"result row lacks {sorted(missing)}")
-    return cls(**{k: v for k, v in data.items() if k in names})
 
 
 #: The fields that identify a passive row (:class:`PassiveRow`).
@@ -157,7 +172,7 @@ PASSIVE_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "factor"
 
 
 @dataclass(frozen=True, kw_only=True)
-class PassiveRow:
+class PassiveRow(_Row):
     """One row of the passive results table: one passive detector, fitted with one seed, watching
     the test episodes of one (factor, shift size) through one aggregate (fields in column order).
 
@@ -249,34 +264,14 @@ class PassiveRow:
     finished_at: str
     """When the row was finished: UTC, ISO 8601."""
 
+    _key_fields: ClassVar[tuple[str, ...]] = PASSIVE_KEY_FIELDS
+
     def __post_init__(self) -> None:
-        try:
-            status = RowStatus(self.status)
-        except ValueError:
-            raise ValueError(f"a row's status is 'ok' or 'error', got {self.status!r}") from None
-        object.__setattr__(self, "status", status)
+        status = self._checked_status()
         if status is RowStatus.OK and self.threshold is None:
             raise ValueError("an ok passive row needs its threshold")
-        if status is RowStatus.ERROR and self.traceback is None:
-            raise ValueError("an error row needs a traceback")
-
-    @property
-    def key(self) -> tuple[Any, ...]:
-        """The row's :data:`PASSIVE_KEY_FIELDS` values."""
-        return tuple(getattr(self, name) for name in PASSIVE_KEY_FIELDS)
 
     @property
     def cell(self) -> tuple[str, str, float, str]:
         """``(factor, shift, shift_value, aggregate)``."""
         return (self.factor, self.shift, self.shift_value, self.aggregate)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields as a dict, ``status`` as its string."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out["status"] = self.status.value
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "PassiveRow":
-        """A row from a dict of its fields (an ``id`` key is ignored); ``ValueError`` if malformed."""
-        return _from_dict(cls, data)
