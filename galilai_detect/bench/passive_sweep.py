@@ -52,7 +52,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.sweep import DetectorSpec, SweepSelection, canonical_json, check_detectors, check_seeds, env_factor_specs
+from galilai_detect.bench.sweep import (
+    DetectorSpec,
+    SweepSelection,
+    canonical_json,
+    check_detectors,
+    check_name_and_env,
+    check_seeds,
+    env_factor_specs,
+)
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
 
@@ -321,10 +329,7 @@ class PassiveSweep(SweepSelection):
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError("a sweep needs a non-empty name")
-        if not isinstance(self.env_id, str) or not self.env_id:
-            raise ValueError(f"sweep {self.name!r}: needs an env id")
+        check_name_and_env(self.name, self.env_id)
         shifts = self.shifts
         if isinstance(shifts, Mapping):
             shifts = tuple(ShiftSpec(f, **_table(v, f"shifts.{f}", {"minor", "severe", "scale"}, {"minor", "severe"}))

@@ -58,7 +58,7 @@ from galilai_envs.factors import env_factor_specs
 if TYPE_CHECKING:
     from galilai_detect.bench.passive_sweep import PassiveSweep
 
-__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "check_detectors", "check_seeds",
+__all__ = ["DetectorSpec", "Sweep", "SweepSelection", "check_name_and_env", "check_detectors", "check_seeds",
            "AnySweep", "PROTOCOLS", "sweep_from_dict", "load_sweep", "shipped_sweeps",
            "resolve_sweep", "canonical_json", "is_nominal",
            "env_factor_specs", "check_against_env"]
@@ -154,6 +154,14 @@ class DetectorSpec:
         if "name" not in data:
             raise ValueError("detector entry: missing 'name'")
         return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
+
+
+def check_name_and_env(name: object, env_id: object) -> None:
+    """``ValueError`` unless a sweep's ``name`` and ``env_id`` are non-empty strings."""
+    if not isinstance(name, str) or not name:
+        raise ValueError("a sweep needs a non-empty name")
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"sweep {name!r}: needs an env id")
 
 
 def check_detectors(sweep_name: str, detectors: Sequence[Any]) -> tuple[DetectorSpec, ...]:
@@ -274,10 +282,7 @@ class Sweep(SweepSelection):
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError("a sweep needs a non-empty name")
-        if not isinstance(self.env_id, str) or not self.env_id:
-            raise ValueError(f"sweep {self.name!r}: needs an env id")
+        check_name_and_env(self.name, self.env_id)
         for what in ("seen_factor", "unseen_factor"):
             if not isinstance(getattr(self, what), str) or not getattr(self, what):
                 raise ValueError(f"sweep {self.name!r}: {what} must be a factor name")
