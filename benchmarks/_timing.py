@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -53,3 +55,28 @@ class PhysicsClock:
 
     def __exit__(self, *exc: object) -> None:
         mj_rollout.Rollout.rollout = self._original
+
+
+@dataclass(frozen=True)
+class FitAndDetect:
+    """Wall and ``mujoco.rollout`` seconds of one fit and one detection, and the detection."""
+
+    fit: float
+    detect: float
+    fit_physics: float
+    detect_physics: float
+    detection: Any
+
+
+def time_fit_and_detect(detector: Any, train: list[gym.Env], test: gym.Env, seed: int = 0) -> FitAndDetect:
+    """``detector.fit(train, seed=seed)`` then ``detector.detect(test)``, each timed on the wall
+    clock and under a :class:`PhysicsClock`."""
+    with PhysicsClock() as fit_clock:
+        t = time.perf_counter()
+        detector.fit(train, seed=seed)
+        fit = time.perf_counter() - t
+    with PhysicsClock() as detect_clock:
+        t = time.perf_counter()
+        detection = detector.detect(test)
+        detect = time.perf_counter() - t
+    return FitAndDetect(fit, detect, fit_clock.seconds, detect_clock.seconds, detection)

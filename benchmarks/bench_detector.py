@@ -19,7 +19,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from _timing import PhysicsClock  # benchmarks/, the script's own directory
+from _timing import time_fit_and_detect  # benchmarks/, the script's own directory
 from mujoco import rollout as mj_rollout
 
 import galilai_envs  # noqa: F401
@@ -59,16 +59,8 @@ def backend_throughput(repeats: int) -> None:
 
 def protocol(backend: str, train: list[gym.Env], test: gym.Env) -> tuple[float, float, float, object]:
     det = GalilAIDetector(backend=backend, progress=False, verdict="paper")  # the speed of one fit and detection
-    with PhysicsClock() as fit_clock:
-        t = time.perf_counter()
-        det.fit(train, seed=0)
-        fit_time = time.perf_counter() - t
-    with PhysicsClock() as detect_clock:
-        t = time.perf_counter()
-        detection = det.detect(test)
-        detect_time = time.perf_counter() - t
-    del fit_clock
-    return fit_time, detect_time, detect_clock.seconds, detection
+    r = time_fit_and_detect(det, train, test)
+    return r.fit, r.detect, r.detect_physics, r.detection
 
 
 def full_protocol(skip_step_loop: bool) -> None:

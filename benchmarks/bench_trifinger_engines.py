@@ -22,7 +22,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from _timing import PhysicsClock  # benchmarks/, the script's own directory
+from _timing import time_fit_and_detect  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401
 from galilai_detect import GalilAIDetector
@@ -76,19 +76,13 @@ def detector_share(n_plans: int, n_iterations: int, n_envs: int) -> None:
     train = [gym.make(TRI, engine="mujoco", do={"block_mass": float(m)}) for m in np.linspace(0.1, 0.9, n_envs)]
     test = gym.make(TRI, engine="mujoco", do={"damping": 1.5})
     det = GalilAIDetector(search={"n_plans": n_plans, "n_iterations": n_iterations}, progress=False, verdict="paper")
-    with PhysicsClock() as fit_clock:
-        t = time.perf_counter()
-        det.fit(train, seed=0)
-        fit = time.perf_counter() - t
-    with PhysicsClock() as detect_clock:
-        t = time.perf_counter()
-        detection = det.detect(test)
-        detect = time.perf_counter() - t
-    total, physics = fit + detect, fit_clock.seconds + detect_clock.seconds
+    r = time_fit_and_detect(det, train, test)
+    fit, detect, detection = r.fit, r.detect, r.detection
+    total, physics = fit + detect, r.fit_physics + r.detect_physics
     print(f"2. GalilAI on the MuJoCo engine ({n_envs} training masses, {n_plans} x {n_iterations} plans per search)")
     print(f"   fit {fit:6.2f} s   detect {detect:6.2f} s   verdict ootd={detection.is_ootd} score={detection.score:.3f}")
-    print(f"   outside mujoco.rollout: fit {100 * (fit - fit_clock.seconds) / fit:.1f}%, "
-          f"detect {100 * (detect - detect_clock.seconds) / detect:.1f}%, "
+    print(f"   outside mujoco.rollout: fit {100 * (fit - r.fit_physics) / fit:.1f}%, "
+          f"detect {100 * (detect - r.detect_physics) / detect:.1f}%, "
           f"together {total - physics:.2f} s of {total:.2f} s = {100 * (total - physics) / total:.1f}%   [{load()}]")
 
 
