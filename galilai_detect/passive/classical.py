@@ -31,6 +31,17 @@ def ledoit_wolf(x: np.ndarray) -> tuple[np.ndarray, float]:
     return (1 - shrinkage) * s + shrinkage * mu * np.eye(p), float(shrinkage)
 
 
+def _whitening(cov: np.ndarray, jitter: float) -> tuple[np.ndarray, np.ndarray]:
+    """The Cholesky factor ``L`` of ``cov + jitter I`` and ``L^-1`` (one matrix-vector product per row online)."""
+    chol = np.linalg.cholesky(cov + jitter * np.eye(len(cov)))
+    return chol, np.linalg.solve(chol, np.eye(len(chol)))
+
+
+def _mahalanobis(chol: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``||L^-1 z||`` per row ``z`` of ``rows``: the Mahalanobis distance without forming the inverse."""
+    return np.sqrt(np.sum(np.linalg.solve(chol, rows.T) ** 2, axis=0))
+
+
 class GaussianDetector(PassiveDetector):
     """Mahalanobis distance of a transition's standardised features to the training Gaussian.
 
@@ -66,16 +77,12 @@ class GaussianDetector(PassiveDetector):
             s = float(self.shrinkage)
             sample = z.T @ z / len(z)
             cov = (1 - s) * sample + s * np.trace(sample) / p * np.eye(p)
-        # A fully degenerate case (every row equal) has a zero covariance: fall back to identity.
-        chol = np.linalg.cholesky(cov + 1e-9 * np.eye(len(cov)))
-        whiten = np.linalg.solve(chol, np.eye(len(chol)))  # L^-1: one matrix-vector product per row online
+        # A fully degenerate case (every row equal) has a zero covariance: the jitter keeps L finite.
+        chol, whiten = _whitening(cov, 1e-9)
         self.mean_, self.std_, self.cholesky_, self.whiten_, self.shrinkage_ = mean, std, chol, whiten, s
 
     def _score(self, transitions: Transitions) -> np.ndarray:
-        z = (transitions.features() - self.mean_) / self.std_
-        # ||L^-1 z||: the Mahalanobis distance without forming the inverse
-        w = np.linalg.solve(self.cholesky_, z.T)
-        return np.sqrt(np.sum(w ** 2, axis=0))
+        return _mahalanobis(self.cholesky_, (transitions.features() - self.mean_) / self.std_)
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
         z = (np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_
@@ -180,33 +187,33 @@ class LinearGaussianDetector(PassiveDetector):
             raise ValueError(f"ridge must be a finite number >= 0, got {ridge!r}")
         self.ridge = float(ridge)
 
-    def _inputs(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        u = (np.concatenate([obs, actions], axis=-1) - self.input_mean_) / self.input_std_
-        return np.concatenate([u, np.ones((*u.shape[:-1], 1))], axis=-1)
+    @staticmethod
+    def _design(u: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """Standardised ``[obs, action]`` rows (or one row) with a constant column for the intercept."""
+        z = (u - mean) / std
+        return np.concatenate([z, np.ones((*z.shape[:-1], 1))], axis=-1)
 
     def _fit(self, transitions: Transitions) -> None:
         u = np.concatenate([transitions.obs, transitions.actions], axis=1)
         d = transitions.next_obs - transitions.obs
         (input_mean, input_std), (delta_mean, delta_std) = standardiser(u), standardiser(d)
-        x = np.concatenate([(u - input_mean) / input_std, np.ones((len(u), 1))], axis=1)
+        x = self._design(u, input_mean, input_std)
         y = (d - delta_mean) / delta_std
         weights = np.linalg.solve(x.T @ x / len(x) + self.ridge * np.eye(x.shape[1]), x.T @ y / len(x))
         r = y - x @ weights
         cov = r.T @ r / len(r)
         # A residual that is exactly zero (a state variable the model predicts perfectly) leaves cov
         # singular: a jitter of 1e-9 of its scale keeps the Cholesky factor finite.
-        chol = np.linalg.cholesky(cov + 1e-9 * max(float(np.trace(cov)) / len(cov), 1e-12) * np.eye(len(cov)))
+        chol, whiten = _whitening(cov, 1e-9 * max(float(np.trace(cov)) / len(cov), 1e-12))
         self.input_mean_, self.input_std_, self.delta_mean_, self.delta_std_ = input_mean, input_std, delta_mean, delta_std
-        self.weights_, self.cholesky_ = weights, chol
-        self.whiten_ = np.linalg.solve(chol, np.eye(len(chol)))  # L^-1, for one row online
+        self.weights_, self.cholesky_, self.whiten_ = weights, chol, whiten
 
     def _residuals(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        return (next_obs - obs - self.delta_mean_) / self.delta_std_ - self._inputs(obs, actions) @ self.weights_
+        x = self._design(np.concatenate([obs, actions], axis=-1), self.input_mean_, self.input_std_)
+        return (next_obs - obs - self.delta_mean_) / self.delta_std_ - x @ self.weights_
 
     def _score(self, transitions: Transitions) -> np.ndarray:
-        r = self._residuals(transitions.obs, transitions.actions, transitions.next_obs)
-        w = np.linalg.solve(self.cholesky_, r.T)
-        return np.sqrt(np.sum(w ** 2, axis=0))
+        return _mahalanobis(self.cholesky_, self._residuals(transitions.obs, transitions.actions, transitions.next_obs))
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
         return float(np.sqrt(np.sum((self.whiten_ @ self._residuals(obs, action, next_obs)) ** 2)))
