@@ -219,8 +219,12 @@ def _median_over_views(terms: np.ndarray) -> float:
     return float(np.median(terms.mean(axis=1)))
 
 
-#: Statistics that compare under the fit's views (the first plans of its search).
-NEEDS_VIEWS = frozenset({"multi_experiment", "multi_experiment_median"})
+#: The statistics that compare under the fit's views (the first plans of its search), each a
+#: reduction of the same per-view terms (:func:`view_terms`).
+_VIEW_REDUCTIONS = {"multi_experiment": _mean_over_views, "multi_experiment_median": _median_over_views}
+
+#: Statistics that compare under the fit's views.
+NEEDS_VIEWS = frozenset(_VIEW_REDUCTIONS)
 
 #: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
 #: of them needs one rollout per env and no second search.
@@ -252,6 +256,5 @@ def available(ex: Examination) -> dict[str, float]:
            if (ex.searched or name in FIRST_STAGE) and name not in NEEDS_VIEWS}
     if ex.view_train is not None:
         terms = view_terms(ex)
-        out["multi_experiment"] = _mean_over_views(terms)
-        out["multi_experiment_median"] = _median_over_views(terms)
+        out.update({name: reduce(terms) for name, reduce in _VIEW_REDUCTIONS.items()})
     return out
