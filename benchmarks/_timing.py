@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -9,6 +10,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from mujoco import rollout as mj_rollout
+
+
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages, for the line beside a benchmark's figures."""
+    return "load average " + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
 
 
 def policy_step_time(env: gym.Env, policy, n: int, seed: int) -> float:

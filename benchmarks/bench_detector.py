@@ -19,7 +19,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from _timing import time_fit_and_detect  # benchmarks/, the script's own directory
+from _timing import load_average, time_fit_and_detect  # benchmarks/, the script's own directory
 from mujoco import rollout as mj_rollout
 
 import galilai_envs  # noqa: F401
@@ -83,8 +83,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--skip-step-loop", action="store_true", help="skip the slow step-loop protocol run")
     args = parser.parse_args()
+    print(f"[{load_average()}]")
     backend_throughput(args.repeats)
     full_protocol(args.skip_step_loop)
+    print(f"[{load_average()}]")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from _timing import time_fit_and_detect  # benchmarks/, the script's own directory
+from _timing import load_average, time_fit_and_detect  # benchmarks/, the script's own directory
 
 import galilai_envs  # noqa: F401
 from galilai_detect import GalilAIDetector
@@ -30,10 +30,6 @@ from galilai_detect.backends import MujocoBackend, ProcessPoolBackend
 
 TRI = "GalilAI/TriFingerPush-v0"
 HOLD, ACTIONS = 33, 6  # the paper's CausalWorld protocol
-
-
-def load() -> str:
-    return "load average " + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
 
 
 def plans(n: int, seed: int = 0) -> np.ndarray:
@@ -69,7 +65,7 @@ def experiments_per_second(n_plans: int, n_envs: int, repeats: int) -> None:
     for name, t in times.items():
         print(f"   {name:9s} {min(t):7.2f} s   {rate[name]:8.1f} experiments/s   "
               f"{rate[name] * ACTIONS * HOLD * 10:10,.0f} physics steps/s")
-    print(f"   mujoco / pybullet: {rate['mujoco'] / rate['pybullet']:.2f}x   [{load()}]")
+    print(f"   mujoco / pybullet: {rate['mujoco'] / rate['pybullet']:.2f}x   [{load_average()}]")
 
 
 def detector_share(n_plans: int, n_iterations: int, n_envs: int) -> None:
@@ -83,7 +79,7 @@ def detector_share(n_plans: int, n_iterations: int, n_envs: int) -> None:
     print(f"   fit {fit:6.2f} s   detect {detect:6.2f} s   verdict ootd={detection.is_ootd} score={detection.score:.3f}")
     print(f"   outside mujoco.rollout: fit {100 * (fit - r.fit_physics) / fit:.1f}%, "
           f"detect {100 * (detect - r.detect_physics) / detect:.1f}%, "
-          f"together {total - physics:.2f} s of {total:.2f} s = {100 * (total - physics) / total:.1f}%   [{load()}]")
+          f"together {total - physics:.2f} s of {total:.2f} s = {100 * (total - physics) / total:.1f}%   [{load_average()}]")
 
 
 def main() -> None:
@@ -91,7 +87,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller batches and search (about a minute)")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    print(f"[{load()}]")
+    print(f"[{load_average()}]")
     if args.quick:
         experiments_per_second(n_plans=4, n_envs=5, repeats=args.repeats)
         detector_share(n_plans=8, n_iterations=3, n_envs=5)
