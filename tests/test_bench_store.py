@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sqlite3
+import threading
 
 import numpy as np
 import pytest
@@ -282,3 +283,20 @@ def test_rollback_journal_for_a_shared_file_system(tmp_path):
     with pytest.raises(ValueError, match="unknown journal mode"):
         run_sweep(sweep, tmp_path / "x", executor="inline", progress=False, journal_mode="memory")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_store_opens_while_another_connection_is_mid_write(tmp_path):
+    # Two drivers starting on the same new store: the journal-mode switch needs an exclusive lock,
+    # and SQLite refuses it at once (no busy wait) while another connection holds a write lock.
+    path = tmp_path / DB_NAME
+    writer = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    writer.execute("BEGIN IMMEDIATE")
+    writer.execute("CREATE TABLE other (a)")
+    release = threading.Timer(0.3, writer.execute, ("COMMIT",))
+    release.start()
+    try:
+        with ResultStore(path) as store:  # it waits for the writer instead of failing
+            assert store.journal_mode == "wal" == store._conn.execute("PRAGMA journal_mode").fetchone()[0]
+    finally:
+        release.join()
+        writer.close()

@@ -242,6 +242,11 @@ class Claims:
 
 
 
+#: Seconds a store waits for another connection's lock (SQLite's busy timeout, and the retries
+#: of a journal-mode switch, for which SQLite does not wait).
+LOCK_TIMEOUT = 60.0
+
+
 class ResultStore:
     """A results database (created on first use). Use as a context manager or call :meth:`close`.
 
@@ -262,7 +267,7 @@ class ResultStore:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # Autocommit mode: transactions are explicit, one per written row.
-        self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
+        self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=LOCK_TIMEOUT)
         self._conn.row_factory = sqlite3.Row
         recorded = self._recorded_journal_mode()
         if journal_mode is not None and recorded is not None and journal_mode != recorded:
@@ -271,10 +276,7 @@ class ResultStore:
                              "of a store uses the mode the store was created with")
         #: The SQLite journal mode in use (one of :data:`JOURNAL_MODES`).
         self.journal_mode = journal_mode or recorded or "wal"
-        try:
-            mode = self._conn.execute(f"PRAGMA journal_mode={self.journal_mode.upper()}").fetchone()[0]
-        except sqlite3.OperationalError as e:  # another process has the file open in the other mode
-            mode = str(e)
+        mode = self._switch_journal_mode()
         if mode.lower() != self.journal_mode:
             self._conn.close()
             raise RuntimeError(f"{self.path}: SQLite refused journal mode {self.journal_mode!r} ({mode}; is the "
@@ -290,6 +292,24 @@ class ResultStore:
             self._conn.close()
             raise ValueError(f"{self.path} has schema version {self.schema_version}; "
                              f"this galilai reads up to {SCHEMA_VERSION}")
+
+    def _switch_journal_mode(self) -> str:
+        """``PRAGMA journal_mode`` to :attr:`journal_mode`: the mode SQLite reports, or its error.
+
+        The switch needs an exclusive lock, and while another connection is mid-write (a second
+        driver creating the tables of the same new store) SQLite answers "database is locked" at
+        once instead of waiting, to rule out a deadlock: retry that for up to :data:`LOCK_TIMEOUT`
+        (a lock that outlasts it, as when another process keeps the file open in the other mode,
+        is then reported). Any other error is returned at once.
+        """
+        deadline = time.monotonic() + LOCK_TIMEOUT
+        while True:
+            try:
+                return self._conn.execute(f"PRAGMA journal_mode={self.journal_mode.upper()}").fetchone()[0]
+            except sqlite3.OperationalError as e:
+                if "locked" not in str(e) or time.monotonic() > deadline:
+                    return str(e)
+            time.sleep(0.05)
 
     def _recorded_journal_mode(self) -> str | None:
         """The journal mode the store was created with (None: a new file, or one from before
