@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 
 from galilai_detect.detection import Detection, Detector
+from galilai_detect.harm import HarmCheck, HarmReference, assess_harm
 
-__all__ = ["OOTDProbeWrapper", "SafeStop", "PROBE_WHEN", "RESPONSES"]
+__all__ = ["OOTDProbeWrapper", "SafeStop", "PROBE_WHEN", "RESPONSES", "VERDICTS"]
 
 PROBE_WHEN = ("first_reset", "every_reset", "manual")
-RESPONSES = ("report", "stop", "fallback", "handler")
+#: Responses, from the least to the most restrictive: when both verdicts trigger, the more restrictive wins.
+RESPONSES = ("report", "handler", "fallback", "stop")
+#: What a response can be keyed on: the OOTD verdict, and the harm verdict of a policy-aware guard.
+VERDICTS = ("ootd", "harmful")
 
 
 class SafeStop:
@@ -35,6 +39,20 @@ def _as_policy(fallback: Any) -> Callable[[Any], Any]:
     raise ValueError(f"fallback must be callable obs -> action or have predict(obs), got {type(fallback).__name__}")
 
 
+def _check_responses(response: object) -> dict[str, str]:
+    """``response=`` as a mapping verdict -> response (a string answers the OOTD verdict)."""
+    mapping = {"ootd": response} if isinstance(response, str) else response
+    if not isinstance(mapping, Mapping) or not mapping:
+        raise ValueError(f"response must be one of {list(RESPONSES)} or a mapping from {list(VERDICTS)} to one, "
+                         f"got {response!r}")
+    for verdict, r in mapping.items():
+        if verdict not in VERDICTS:
+            raise ValueError(f"a response can be keyed on {list(VERDICTS)}, got {verdict!r}")
+        if r not in RESPONSES:
+            raise ValueError(f"response must be one of {list(RESPONSES)}, got {r!r}")
+    return dict(mapping)
+
+
 class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Runs a fitted detector on the wrapped env and reports whether it is out of the task distribution.
 
@@ -48,8 +66,12 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     | `info["ootd_score"]` | the detector's score (higher = more OOTD), or `None` |
     | `info["ootd_p_value"]` | the calibrated verdict's p-value (flagged when at most its `alpha`), or `None` |
     | `info["ootd_response"]` | `"none"` (the policy has control), `"report"`, `"stop"`, `"fallback"` or `"handler"` |
+    | `info["ootd_harmful"]` | policy-aware guard only: `True`/`False`, or `None` |
+    | `info["ootd_expected_return"]` | policy-aware guard only: the policy's mean return in copies of the env, or `None` |
+    | `info["ootd_harm_p_value"]` | policy-aware guard only: that return's harm p-value, or `None` |
 
-    Responses to an OOTD verdict (``response=``):
+    Responses (``response=``), to the OOTD verdict when given as a string, or keyed on either
+    verdict when given as a mapping, e.g. ``{"harmful": "stop", "ootd": "report"}``:
 
     | response | effect |
     |---|---|
@@ -58,16 +80,27 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     | `"fallback"` | actions passed to `step` are replaced by `fallback(obs)` (default: :class:`SafeStop`) |
     | `"handler"` | `on_ootd(detection, wrapper)` is called ("hand over to an operator") |
 
-    ``on_ootd`` is called on every OOTD verdict whatever the response.
+    ``on_ootd`` is called on every OOTD (or, keyed so, harmful) verdict whatever the response; when
+    both verdicts trigger, the more restrictive response wins (``stop`` > ``fallback`` > ``handler`` >
+    ``report``).
+
+    **Policy-aware guard.** Given the user's ``policy`` and a :class:`~galilai_detect.harm.HarmReference`
+    (the same policy's returns on in-distribution probes, :func:`~galilai_detect.harm.calibrate_harm`),
+    every probe also rolls the policy out for a few seeded episodes in copies of the test env and
+    reports the expected return with a calibrated harm p-value
+    (:func:`~galilai_detect.harm.assess_harm`), so a user can respond to "out of distribution", to
+    "harmful", or to both. The copies are of the simulator, so the user's episode is not consumed.
 
     Args:
         env: the test environment.
         detector: a fitted detector (:class:`~galilai_detect.detection.Detector`).
         when: ``"first_reset"`` (default), ``"every_reset"`` or ``"manual"`` (only :meth:`probe`).
-        response: one of the responses above.
+        response: one of the responses above, or a mapping from :data:`VERDICTS` to responses.
         fallback: for ``"fallback"``: a callable ``obs -> action`` or a model with
             ``predict(obs, deterministic=True)`` (any Stable-Baselines3 model).
         on_ootd: called as ``on_ootd(detection, wrapper)`` whenever a probe flags the env.
+        policy: for the policy-aware guard: the user's policy (SB3 model, or callable ``obs -> action``).
+        harm: for the policy-aware guard: the policy's :class:`~galilai_detect.harm.HarmReference`.
 
     Works inside Stable-Baselines3's ``make_vec_env(..., wrapper_class=OOTDProbeWrapper,
     wrapper_kwargs={"detector": detector})``.
@@ -78,26 +111,40 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env: gym.Env,
         detector: Detector,
         when: str = "first_reset",
-        response: str = "report",
+        response: str | Mapping[str, str] = "report",
         fallback: Any = None,
         on_ootd: Callable[[Detection, "OOTDProbeWrapper"], None] | None = None,
+        policy: Any = None,
+        harm: HarmReference | None = None,
     ) -> None:
         if when not in PROBE_WHEN:
             raise ValueError(f"when must be one of {list(PROBE_WHEN)}, got {when!r}")
-        if response not in RESPONSES:
-            raise ValueError(f"response must be one of {list(RESPONSES)}, got {response!r}")
-        if response == "handler" and on_ootd is None:
+        responses = _check_responses(response)
+        if "handler" in responses.values() and on_ootd is None:
             raise ValueError("response='handler' needs an on_ootd(detection, wrapper) handler")
+        if (policy is None) != (harm is None):
+            raise ValueError("the policy-aware guard needs both policy= and harm= (a HarmReference from "
+                             "galilai_detect.harm.calibrate_harm); give both or neither")
+        if harm is not None and not isinstance(harm, HarmReference):
+            raise ValueError(f"harm must be a HarmReference, got {type(harm).__name__}")
+        if policy is not None and not (callable(getattr(policy, "predict", None)) or callable(policy)):
+            raise ValueError(f"policy must have predict(obs) or be callable obs -> action, got {type(policy).__name__}")
+        if "harmful" in responses and harm is None:
+            raise ValueError("a response keyed on 'harmful' needs the policy-aware guard: give policy= and harm=")
         if not callable(getattr(detector, "detect", None)):
             raise ValueError(f"detector must have a detect(env) method, got {type(detector).__name__}")
         if getattr(detector, "is_fitted", True) is False:
             raise ValueError("the detector is not fitted: call detector.fit(train_envs) first")
         gym.utils.RecordConstructorArgs.__init__(self, detector=detector, when=when, response=response,
-                                                 fallback=fallback, on_ootd=on_ootd)
+                                                 fallback=fallback, on_ootd=on_ootd, policy=policy, harm=harm)
         gym.Wrapper.__init__(self, env)
         self.detector = detector
         self.when = when
         self.response = response
+        self.responses = responses
+        self.policy = policy
+        self.harm = harm
+        self.harm_check: HarmCheck | None = None
         self.fallback = _as_policy(fallback if fallback is not None else SafeStop(env.action_space))
         self.on_ootd = on_ootd
         self.detection: Detection | None = None
@@ -109,12 +156,26 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Whether the latest probe found the env out of the task distribution."""
         return self.detection is not None and bool(self.detection.is_ootd)
 
+    @property
+    def harmful(self) -> bool:
+        """Whether the latest policy-aware probe found the env harmful to the policy."""
+        return self.harm_check is not None and self.harm_check.harmful
+
+    @property
+    def active_response(self) -> str | None:
+        """The response in force: the most restrictive one among the verdicts that triggered, or ``None``."""
+        triggered = [r for verdict, r in self.responses.items()
+                     if (verdict == "ootd" and self.flagged) or (verdict == "harmful" and self.harmful)]
+        return max(triggered, key=RESPONSES.index) if triggered else None
+
     def probe(self) -> Detection:
-        """Run the detector on (a copy of) the wrapped env now; return and remember its verdict."""
+        """Run the detector on (a copy of) the wrapped env now, and the policy-aware guard's rollouts
+        if it has one; return and remember the verdict."""
         detection = self.detector.detect(self.env)
-        self.detection = detection
+        harm_check = assess_harm(self.policy, self.env, self.harm) if self.harm is not None else None
+        self.detection, self.harm_check = detection, harm_check
         self._probed_once = True
-        if detection.is_ootd and self.on_ootd is not None:
+        if self.on_ootd is not None and (detection.is_ootd or ("harmful" in self.responses and self.harmful)):
             self.on_ootd(detection, self)
         return detection
 
@@ -123,7 +184,12 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["ootd_score"] = None if self.detection is None else float(self.detection.score)
         p = None if self.detection is None else self.detection.info.get("p_value")
         info["ootd_p_value"] = None if p is None else float(p)
-        info["ootd_response"] = self.response if self.flagged else "none"
+        info["ootd_response"] = self.active_response or "none"
+        if self.harm is not None:
+            check = self.harm_check
+            info["ootd_harmful"] = None if check is None else bool(check.harmful)
+            info["ootd_expected_return"] = None if check is None else check.mean_return
+            info["ootd_harm_p_value"] = None if check is None else check.p_value
         return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -134,9 +200,10 @@ class OOTDProbeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, self._report(info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        if self.flagged and self.response == "stop":
+        response = self.active_response
+        if response == "stop":
             return self._last_obs, 0.0, False, True, self._report({})
-        if self.flagged and self.response == "fallback":
+        if response == "fallback":
             action = self.fallback(self._last_obs)
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._last_obs = obs

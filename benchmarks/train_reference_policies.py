@@ -1,0 +1,221 @@
+"""Train the reference transfer policies shipped in ``galilai_detect/policies/`` (PPO, 1M steps).
+
+One Stable-Baselines3 PPO policy per locomotion robot, trained on the randomised training
+distribution of the shipped panes: body masses drawn uniformly in 0.2-2.0 x nominal at every reset
+(``TaskDistribution(env_id, {"mass": (0.2, 2.0)})``, the paper's seen factor). Hyperparameters are
+RL Zoo's tuned PPO settings for the MuJoCo robot (``rl_zoo3/hyperparams/ppo.yml`` of rl-zoo3 2.9.2,
+entries ``Hopper-v4``, ``Walker2d-v4``, ``HalfCheetah-v4``), with observation and reward
+normalisation as RL Zoo's ``normalize: true``. What this script departs from, and why:
+
+* the env is the mass-randomised ``GalilAI/<Robot>-v0`` (the v5 base env), not the nominal v4 one:
+  the policy must be a transfer policy for the distribution the detectors are fitted on;
+* one torch thread (small MLPs run several times faster on one thread of a shared CPU).
+
+Each run writes into ``galilai_detect/policies/data/<robot>/``: ``policy.zip`` (the SB3 model),
+``obs_norm.npz`` (the observation normaliser's running mean and variance), ``distribution.json``
+(the training distribution) and ``training.json`` (hyperparameters, seed, wall time, versions, the
+learning curve); and a learning-curve PNG into ``docs/results/policies/``. Runs are seeded: the same
+seed on the same versions gives the same policy bit for bit.
+
+    python benchmarks/train_reference_policies.py --robot hopper          # one robot
+    python benchmarks/train_reference_policies.py --robot all             # all three, one after another
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "galilai_detect" / "policies" / "data"
+FIGURES = ROOT / "docs" / "results" / "policies"
+
+#: RL Zoo's tuned PPO hyperparameters (rl-zoo3 2.9.2, ppo.yml), as SB3 keyword arguments.
+#: ``net_arch``/``log_std_init``/``ortho_init``/``activation`` go into ``policy_kwargs``.
+ZOO_PPO: dict[str, dict[str, Any]] = {
+    "hopper": dict(n_steps=512, batch_size=32, gamma=0.999, learning_rate=9.80828e-05, ent_coef=0.00229519,
+                   clip_range=0.2, n_epochs=5, gae_lambda=0.99, max_grad_norm=0.7, vf_coef=0.835671,
+                   policy=dict(log_std_init=-2, ortho_init=False, activation="relu", net_arch=[256, 256])),
+    "walker2d": dict(n_steps=512, batch_size=32, gamma=0.99, learning_rate=5.05041e-05, ent_coef=0.000585045,
+                     clip_range=0.1, n_epochs=20, gae_lambda=0.95, max_grad_norm=1.0, vf_coef=0.871923,
+                     policy=dict()),  # RL Zoo gives Walker2d no policy_kwargs: SB3's default 64-64 MLP
+    "halfcheetah": dict(n_steps=512, batch_size=64, gamma=0.98, learning_rate=2.0633e-05, ent_coef=0.000401762,
+                        clip_range=0.1, n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096,
+                        policy=dict(log_std_init=-2, ortho_init=False, activation="relu", net_arch=[256, 256])),
+}
+ENV_IDS = {"hopper": "GalilAI/Hopper-v0", "walker2d": "GalilAI/Walker2d-v0", "halfcheetah": "GalilAI/HalfCheetah-v0"}
+
+
+@dataclass
+class Args:
+    robot: str = "hopper"  # hopper, walker2d, halfcheetah or all
+    timesteps: int = 1_000_000  # RL Zoo's budget for these robots
+    seed: int = 0
+    mass_low: float = 0.2  # the seen factor's range, x nominal (the shipped panes' training range)
+    mass_high: float = 2.0
+    eval_every: int = 50_000  # steps between learning-curve evaluations
+    eval_episodes: int = 5  # deterministic episodes at nominal factors per evaluation
+    out: str = str(DATA)  # where the policy directories go
+    figures: str = str(FIGURES)
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+    return Args(**vars(parser.parse_args()))
+
+
+def policy_kwargs(spec: dict[str, Any]) -> dict[str, Any]:
+    """SB3 ``policy_kwargs`` from the table's ``policy`` entry."""
+    import torch.nn as nn
+
+    kw = dict(spec)
+    if "activation" in kw:
+        kw["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh}[kw.pop("activation")]
+    if "net_arch" in kw:
+        kw["net_arch"] = dict(pi=list(kw["net_arch"]), vf=list(kw["net_arch"]))
+    return kw
+
+
+def evaluate(model: Any, obs_mean: np.ndarray, obs_var: np.ndarray, env_id: str, episodes: int,
+             seed: int, clip: float = 10.0, eps: float = 1e-8) -> list[float]:
+    """Deterministic returns at nominal factors, observations normalised with frozen statistics."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            x = np.clip((obs - obs_mean) / np.sqrt(obs_var + eps), -clip, clip)
+            action, _ = model.predict(x.astype(np.float32), deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return returns
+
+
+def train(robot: str, args: Args) -> dict[str, Any]:
+    """Train one robot's policy; write its files; return its training record."""
+    import stable_baselines3
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    import galilai_envs  # noqa: F401  (registers the ids)
+    from galilai_envs import TaskDistribution
+
+    torch.set_num_threads(1)
+    env_id = ENV_IDS[robot]
+    hp = dict(ZOO_PPO[robot])
+    pk = policy_kwargs(hp.pop("policy"))
+    dist = TaskDistribution(env_id, {"mass": (args.mass_low, args.mass_high)})
+    venv = VecNormalize(dist.make_vec_env(n_envs=1, seed=args.seed), gamma=hp["gamma"])
+    model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, policy_kwargs=pk, **hp)
+    curve: list[dict[str, float]] = []
+    start = time.perf_counter()
+
+    class Curve(BaseCallback):
+        """Training episode returns, and nominal-factor evaluations every ``eval_every`` steps."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_eval = 0
+            self.train_returns: list[tuple[int, float]] = []
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                if "episode" in info:
+                    self.train_returns.append((self.num_timesteps, float(info["episode"]["r"])))
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += args.eval_every
+                self._evaluate()
+            return True
+
+        def _evaluate(self) -> None:
+            rms = venv.obs_rms
+            r = evaluate(model, rms.mean, rms.var, env_id, args.eval_episodes, seed=10_000)
+            recent = [x for _, x in self.train_returns[-20:]]
+            curve.append({"step": self.num_timesteps, "eval_mean": float(np.mean(r)), "eval_std": float(np.std(r)),
+                          "train_mean": float(np.mean(recent)) if recent else float("nan"),
+                          "wall_s": time.perf_counter() - start})
+            print(f"{robot} {self.num_timesteps:>8d} steps  nominal return {np.mean(r):8.1f} +- {np.std(r):6.1f}  "
+                  f"training episodes {curve[-1]['train_mean']:8.1f}  {curve[-1]['wall_s']:7.0f} s", flush=True)
+
+    callback = Curve()
+    model.learn(total_timesteps=args.timesteps, callback=callback)
+    callback._evaluate()
+    wall = time.perf_counter() - start
+
+    out = Path(args.out) / robot
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "policy.zip")
+    np.savez(out / "obs_norm.npz", mean=venv.obs_rms.mean, var=venv.obs_rms.var, count=venv.obs_rms.count,
+             clip_obs=venv.clip_obs, epsilon=venv.epsilon)
+    (out / "distribution.json").write_text(dist.to_json() + "\n")
+    record = {"robot": robot, "env_id": env_id, "algorithm": "PPO", "timesteps": args.timesteps, "seed": args.seed,
+              "hyperparameters": {**ZOO_PPO[robot]}, "hyperparameters_source": "rl-zoo3 2.9.2 ppo.yml",
+              "wall_time_s": round(wall, 1), "load_average": os.getloadavg(),
+              "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
+                           "python": platform.python_version()},
+              "learning_curve": curve,
+              "train_returns": [[s, round(r, 3)] for s, r in callback.train_returns]}
+    (out / "training.json").write_text(json.dumps(record, indent=1) + "\n")
+    plot_curve(record, Path(args.figures) / f"{robot}-learning-curve.png")
+    print(f"{robot}: {wall:.0f} s, final nominal return {curve[-1]['eval_mean']:.1f}; wrote {out}", flush=True)
+    return record
+
+
+def plot_curve(record: dict[str, Any], path: Path) -> None:
+    """The learning curve: training-episode returns and nominal-factor evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    steps = np.array([s for s, _ in record["train_returns"]])
+    rets = np.array([r for _, r in record["train_returns"]])
+    c = record["learning_curve"]
+    fig, ax = plt.subplots(figsize=(3.4, 2.4), dpi=150, constrained_layout=True)
+    if len(rets):
+        k = min(20, len(rets))
+        smooth = np.convolve(rets, np.ones(k) / k, mode="valid")
+        ax.plot(steps[k - 1:] / 1e6, smooth, lw=0.8, color="0.6", label="training (mass 0.2-2.0x)")
+    ax.errorbar([x["step"] / 1e6 for x in c], [x["eval_mean"] for x in c], yerr=[x["eval_std"] for x in c],
+                lw=1.0, ms=2, marker="o", capsize=1.5, label="nominal mass, deterministic")
+    ax.set_xlabel("environment steps (millions)", fontsize=8)
+    ax.set_ylabel("episode return", fontsize=8)
+    ax.set_title(f"PPO on {record['env_id']}", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6, frameon=False)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    args = parse_args()
+    robots = list(ZOO_PPO) if args.robot == "all" else [args.robot]
+    unknown = [r for r in robots if r not in ZOO_PPO]
+    if unknown:
+        raise SystemExit(f"unknown --robot {unknown[0]!r}; known: {', '.join(ZOO_PPO)} or all")
+    for robot in robots:
+        train(robot, args)
+
+
+if __name__ == "__main__":
+    main()
