@@ -316,7 +316,7 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
     cal_scores = np.asarray(detector.score(cal), dtype=np.float64)
     drift = float(np.quantile(detector.score(drift_set), 0.9))
     aggregates = {"raw": Raw(), f"window {config.window}": WindowMean(config.window), "CUSUM": CUSUM(drift)}
-    calibrations = {a: calibrate_scores(cal_scores, cal, false_alarm_rate=config.alpha, per="episode", aggregate=agg)
+    calibrations = {a: calibrate_scores(cal_scores, cal, alpha=config.alpha, per="episode", aggregate=agg)
                     for a, agg in aggregates.items()}
     null_scores = detector.score(null)
     null_rates = {a: float((first_alarms(null_scores, null, c) >= 0).mean()) for a, c in calibrations.items()}

@@ -115,7 +115,7 @@ def detection(name: str, det, cal: Transitions, drift_set: Transitions, fresh: T
     drift = float(np.quantile(det.score(drift_set), 0.9))  # from episodes kept apart from the calibration's
     aggregates = {"raw": Raw(), "window 5": WindowMean(5), "window 10": WindowMean(10),
                   f"CUSUM (drift {drift:.3g})": CUSUM(drift)}
-    calibrations = {a: calibrate_scores(cal_scores, cal, false_alarm_rate=0.01, per="episode", aggregate=agg)
+    calibrations = {a: calibrate_scores(cal_scores, cal, alpha=0.01, per="episode", aggregate=agg)
                     for a, agg in aggregates.items()}
     fresh_alarms = {a: float((first_alarms(fresh_scores, fresh, c) >= 0).mean()) for a, c in calibrations.items()}
     print(f"  {name}: in-distribution episodes that alarm at all ({len(set(fresh.episode.tolist()))} fresh ones): "

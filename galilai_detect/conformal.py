@@ -1,7 +1,10 @@
-"""Conformal calibration: a verdict whose false-positive rate is held at a chosen ``alpha``.
+"""Split-conformal testing: a verdict whose false-positive rate is held at a chosen ``alpha``.
 
-A detector computes a test statistic for the test env (higher = more OOTD) and compares it
-with the same statistic on ``n`` in-distribution *probe* envs. The conformal p-value
+The one conformal test of the package, used by both families of detectors. An active detector
+computes a test statistic for the test env (higher = more OOTD) and compares it with the same
+statistic on ``n`` in-distribution *probe* envs; a passive detector compares a running statistic
+with a threshold set on in-distribution episodes (:func:`threshold`, the same test written as
+a bound). The conformal p-value
 
     p = (1 + #{probes whose statistic >= the test env's}) / (n + 1)
 
@@ -9,7 +12,9 @@ is at most ``alpha`` with probability at most ``alpha`` when the test env is in 
 exchangeable with the probes (drawn the same way, examined the same way). Flagging ``p <= alpha``
 therefore gives a false-positive rate of at most ``alpha``, whatever the statistic's scale. The
 smallest attainable p-value is ``1 / (n + 1)``: ``alpha = 0.05`` needs at least 19 probes, 0.01
-needs 99 (:func:`min_probes`).
+needs 99 (:func:`min_probes`). Flagging ``p <= alpha`` is the same as flagging a statistic above
+the ``ceil((n + 1)(1 - alpha))``-th smallest probe value (:func:`threshold`), which is how the
+passive detectors' alarms use it.
 
 What the guarantee rests on is the probes. Fresh envs drawn from the training distribution (off
 the training grid, as a real test env would be) are exchangeable with an in-distribution test
@@ -27,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "check_probe_count", "min_probes", "p_value"]
+__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "check_probe_count", "min_probes", "p_value", "threshold"]
 
 #: Where probes come from: drawn from a TaskDistribution, given by the user, or the training envs
 #: held out one at a time.
@@ -46,10 +51,11 @@ def min_probes(alpha: float) -> int:
     return max(1, math.ceil(1.0 / check_alpha(alpha) - 1e-9) - 1)
 
 
-def check_probe_count(n: int, alpha: float) -> None:
-    """``ValueError`` unless ``n`` probes can give a p-value as small as ``alpha``."""
+def check_probe_count(n: int, alpha: float, what: str = "in-distribution probe envs") -> None:
+    """``ValueError`` unless ``n`` probes (``what``: what they are, for the message) can give a
+    p-value as small as ``alpha``."""
     if n < min_probes(alpha):
-        raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} in-distribution probe envs "
+        raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} {what} "
                          f"(the smallest p-value with n probes is 1/(n+1)), got {n}")
 
 
@@ -61,6 +67,27 @@ def p_value(statistic: float, probe_statistics: Sequence[float] | np.ndarray) ->
     if math.isnan(statistic):
         return 1.0  # no evidence
     return float((1 + np.count_nonzero(probes >= statistic)) / (probes.size + 1))
+
+
+def threshold(values: Sequence[float] | np.ndarray, alpha: float, what: str = "in-distribution values") -> float:
+    """The conformal test of :func:`p_value` as a bound: a new value is flagged (``p <= alpha``)
+    exactly when it exceeds the returned one.
+
+    With ``n`` values sorted, that is the ``n + 1 - m``-th smallest, ``m`` the number of counts
+    ``c = 0..n`` of values at or above a new one for which ``(1 + c) / (n + 1) <= alpha`` (so
+    ``ceil((n + 1)(1 - alpha))`` in exact arithmetic): a new value drawn like them exceeds it
+    with probability at most ``alpha``. ``ValueError`` (naming ``what``) for fewer than
+    :func:`min_probes` values, NaN among them, or ``alpha`` outside (0, 1).
+    """
+    alpha = check_alpha(alpha)
+    v = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    if np.isnan(v).any():
+        raise ValueError(f"the {what} hold NaN")
+    n = len(v)
+    check_probe_count(n, alpha, what)
+    # The same division and comparison p_value makes, so the bound and the p-value never disagree.
+    allowed = int(np.count_nonzero((1 + np.arange(n + 1)) / (n + 1) <= alpha))
+    return float(v[n - allowed])
 
 
 @dataclass(frozen=True)
@@ -83,9 +110,7 @@ class Calibration:
         check_alpha(self.alpha)
         if self.source not in PROBE_SOURCES:
             raise ValueError(f"unknown probe source {self.source!r}; known: {PROBE_SOURCES}")
-        if len(self.probe_statistics) < min_probes(self.alpha):
-            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} probes, "
-                             f"got {len(self.probe_statistics)}")
+        check_probe_count(len(self.probe_statistics), self.alpha, "probe statistics")
         if any(math.isnan(s) for s in self.probe_statistics):
             raise ValueError("a probe statistic is NaN")
 
@@ -94,7 +119,7 @@ class Calibration:
         return p_value(statistic, self.probe_statistics)
 
     def is_ootd(self, statistic: float) -> bool:
-        """The verdict: ``p <= alpha``."""
+        """The verdict: ``p <= alpha`` (what every calibrated active detector flags by)."""
         return self.p_value(statistic) <= self.alpha
 
     def to_dict(self) -> dict[str, Any]:

@@ -126,7 +126,7 @@ def test_cell_metrics_count_false_alarms_detections_and_delays():
     scores = np.zeros(40)
     # ep 0: alarm 2 steps after its shift; ep 1: before it; ep 2: on the shifted transition itself
     scores[[0 * 10 + 6, 1 * 10 + 2, 2 * 10 + 6, 3 * 10 + 8]] = 5.0
-    cal = calibrate_scores(np.zeros(190), _episodes(10, [-1] * 19), false_alarm_rate=0.05, aggregate=Raw())
+    cal = calibrate_scores(np.zeros(190), _episodes(10, [-1] * 19), alpha=0.05, aggregate=Raw())
     m = cell_metrics(scores, test, cal)
     assert list(shift_steps(test)) == [4, 4, 6, -1]
     assert m["info"]["first_alarms"] == [6, 2, 6, 8]

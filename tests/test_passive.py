@@ -25,7 +25,7 @@ from galilai_detect.passive import (
     first_alarms,
     window_mean,
 )
-from galilai_detect.passive.calibration import conformal_threshold
+from galilai_detect.conformal import threshold as conformal_threshold
 from galilai_detect.registry import (
     DETECTORS,
     PASSIVE_DETECTORS,
@@ -217,13 +217,13 @@ def test_conformal_threshold_bounds_the_false_alarm_rate():
     assert conformal_threshold(np.arange(99.0), 0.01) == 98.0  # the largest of 99 values
     with pytest.raises(ValueError, match="at least 99"):
         conformal_threshold(np.arange(98.0), 0.01)
-    with pytest.raises(ValueError, match="false_alarm_rate"):
+    with pytest.raises(ValueError, match="alpha"):
         conformal_threshold(np.arange(10.0), 1.5)
 
 
 def test_per_step_calibration_gives_its_false_alarm_rate_on_fresh_in_distribution_episodes(fitted, data):
     det = fitted["gaussian"]
-    cal = calibrate(det, data["held_out"], false_alarm_rate=0.1, per="step")
+    cal = calibrate(det, data["held_out"], alpha=0.1, per="step")
     assert cal.per == "step" and cal.n == len(data["held_out"])
     rate = np.mean(det.score(data["fresh"]) > cal.threshold)
     assert 0.04 <= rate <= 0.18  # 400 correlated steps around 0.1
@@ -232,7 +232,7 @@ def test_per_step_calibration_gives_its_false_alarm_rate_on_fresh_in_distributio
 def test_per_episode_calibration_thresholds_each_episodes_maximum(fitted, data):
     det = fitted["knn"]
     agg = WindowMean(5)
-    cal = calibrate(det, data["held_out"], false_alarm_rate=0.1, per="episode", aggregate=agg)
+    cal = calibrate(det, data["held_out"], alpha=0.1, per="episode", aggregate=agg)
     scores = det.score(data["held_out"])
     maxima = sorted(window_mean(scores[s], 5).max() for s in data["held_out"].episode_slices())
     assert cal.n == 20 and cal.threshold == maxima[18]  # ceil(21 * 0.9) = 19th smallest of 20
@@ -241,7 +241,7 @@ def test_per_episode_calibration_thresholds_each_episodes_maximum(fitted, data):
     with pytest.raises(ValueError, match="episode ids"):
         calibrate(det, Transitions(data["held_out"].obs, data["held_out"].actions, data["held_out"].next_obs))
     with pytest.raises(ValueError, match="at least 9"):
-        calibrate(det, data["held_out"].select(slice(0, 5 * STEPS)), false_alarm_rate=0.1)
+        calibrate(det, data["held_out"].select(slice(0, 5 * STEPS)), alpha=0.1)
     with pytest.raises(ValueError, match="per"):
         calibrate_scores(scores, data["held_out"], per="run")
 
@@ -262,7 +262,7 @@ def test_auroc_matches_the_pairwise_definition():
 
 def test_monitor_alarms_after_a_scheduled_shift_not_before_and_resets(fitted, data):
     det = fitted["gaussian"]
-    cal = calibrate(det, data["held_out"], false_alarm_rate=0.1, per="episode", aggregate=WindowMean(5))
+    cal = calibrate(det, data["held_out"], alpha=0.1, per="episode", aggregate=WindowMean(5))
     env = OODMonitorWrapper(ScheduledIntervention(hopper(), {"gravity_x": 25.0}, at_step=15), det, cal)
     policy = RandomPolicy(env.action_space, seed=0)
     for episode in range(3):
@@ -277,18 +277,18 @@ def test_monitor_alarms_after_a_scheduled_shift_not_before_and_resets(fitted, da
             obs = next_obs
             if terminated or truncated:
                 break
-        alarm = infos[-1]["ood_alarm_step"]
+        alarm = infos[-1]["ootd_alarm_step"]
         assert alarm is not None and 15 <= alarm < STEPS
-        assert [i["ood_alarm"] for i in infos] == [t >= alarm for t in range(len(infos))]  # sticky
-        assert all(i["ood_alarm_step"] == (alarm if t >= alarm else None) for t, i in enumerate(infos))
+        assert [i["ootd_alarm"] for i in infos] == [t >= alarm for t in range(len(infos))]  # sticky
+        assert all(i["ootd_alarm_step"] == (alarm if t >= alarm else None) for t, i in enumerate(infos))
         # the online scores and statistics are the batch ones
         batch = det.score(Transitions(*(np.array(c) for c in zip(*rows, strict=True))))
-        np.testing.assert_allclose([i["ood_score"] for i in infos], batch, rtol=1e-9)
-        np.testing.assert_allclose([i["ood_statistic"] for i in infos], window_mean(batch, 5), rtol=1e-9)
+        np.testing.assert_allclose([i["ootd_score"] for i in infos], batch, rtol=1e-9)
+        np.testing.assert_allclose([i["ootd_statistic"] for i in infos], window_mean(batch, 5), rtol=1e-9)
 
 
 def test_monitor_rejects_what_it_cannot_use(fitted, data):
-    cal = calibrate(fitted["gaussian"], data["held_out"], false_alarm_rate=0.1, aggregate=CUSUM(1.0))
+    cal = calibrate(fitted["gaussian"], data["held_out"], alpha=0.1, aggregate=CUSUM(1.0))
     with pytest.raises(ValueError, match="fitted"):
         OODMonitorWrapper(hopper(), GaussianDetector(), 1.0)
     with pytest.raises(ValueError, match="differs"):
@@ -298,6 +298,6 @@ def test_monitor_rejects_what_it_cannot_use(fitted, data):
     env = OODMonitorWrapper(hopper(), fitted["gaussian"], 0.0)  # a numeric threshold, raw scores
     env.reset(seed=0)
     info = env.step(np.zeros(3))[4]
-    assert info["ood_alarm"] and info["ood_alarm_step"] == 0 and info["ood_statistic"] == info["ood_score"]
+    assert info["ootd_alarm"] and info["ootd_alarm_step"] == 0 and info["ootd_statistic"] == info["ootd_score"]
     env.reset()
     assert env.alarm_step is None

@@ -200,7 +200,7 @@ def test_monitor_scores_through_score_step_or_any_fit_score_detector(fitted):
             action = policy(obs)
             next_obs, *_, info = env.step(action)
             rows.append((obs, action, next_obs))
-            online.append(info["ood_score"])
+            online.append(info["ootd_score"])
             obs = next_obs
         batch = det.score(Transitions(*(np.array(c) for c in zip(*rows, strict=True))))
         np.testing.assert_allclose(online, batch, rtol=1e-5, atol=1e-5)

@@ -46,7 +46,7 @@ from galilai_detect.bench.row import PassiveRow, RowStatus, utc_now
 from galilai_detect.bench.sweep import DetectorSpec
 from galilai_detect.bench.work import globals_seed, package_versions, seed_globals
 from galilai_detect.jsonable import to_jsonable
-from galilai_detect.passive import Calibration, Transitions, calibrate_scores, collect_transitions, first_alarms
+from galilai_detect.passive import AlarmThreshold, Transitions, calibrate_scores, collect_transitions, first_alarms
 from galilai_detect.passive.calibration import aggregate_scores
 from galilai_detect.registry import make_passive_detector, resolve_passive_detector_class
 from galilai_detect.seeding import Stream, derive_seed, float_key
@@ -192,7 +192,7 @@ def matched_negatives(nominal_stats: np.ndarray, nominal: Transitions, shifts: n
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration,
+def cell_metrics(scores: Any, transitions: Transitions, calibration: AlarmThreshold,
                  nominal_scores: Any = None, nominal: Transitions | None = None) -> dict[str, Any]:
     """A row's metrics from one cell's test ``transitions`` (with episode ids and shift labels),
     their per-step ``scores`` and a ``calibration`` (its threshold and aggregate).
@@ -239,7 +239,7 @@ def cell_metrics(scores: Any, transitions: Transitions, calibration: Calibration
         n_episodes=len(alarms), n_steps=len(labels), n_shifted=int(labels.sum()),
         info={"shift_steps": shifts.tolist(), "first_alarms": alarms.tolist(), "delays": delays.tolist(),
               "traces": traces, "calibration_n": calibration.n, "per": calibration.per,
-              "false_alarm_rate_target": calibration.false_alarm_rate},
+              "false_alarm_rate_target": calibration.alpha},
     )
 
 
@@ -316,7 +316,7 @@ class _Fitted:
     params: Any = None
     calibration_scores: np.ndarray | None = None
     calibration_transitions: Transitions | None = None
-    thresholds: dict[str, Calibration] = field(default_factory=dict)
+    thresholds: dict[str, AlarmThreshold] = field(default_factory=dict)
     fit_time: float = 0.0
     calibration_time: float = 0.0
     started_at: str = ""
@@ -362,11 +362,11 @@ def _fit(unit: PassiveUnit, policy: Any) -> _Fitted:
     return out
 
 
-def _threshold(unit: PassiveUnit, fitted: _Fitted, label: str) -> Calibration:
+def _threshold(unit: PassiveUnit, fitted: _Fitted, label: str) -> AlarmThreshold:
     aggregate = next(a for a in unit.aggregates if a.label == label)
     assert fitted.calibration_transitions is not None
     return calibrate_scores(fitted.calibration_scores, fitted.calibration_transitions,
-                            false_alarm_rate=unit.alarm.false_alarm_rate, per=unit.alarm.per,  # type: ignore[arg-type]
+                            alpha=unit.alarm.false_alarm_rate, per=unit.alarm.per,  # type: ignore[arg-type]
                             aggregate=aggregate.build())
 
 

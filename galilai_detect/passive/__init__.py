@@ -10,7 +10,8 @@ calibrated threshold:
   :class:`KNNDetector` (``"knn"``), :class:`LinearGaussianDetector` (``"linear"``), by name through
   :func:`galilai_detect.registry.make_passive_detector`;
 * :class:`Raw`, :class:`WindowMean`, :class:`CUSUM`: streaming aggregates;
-* :func:`calibrate`: a threshold at a false-alarm rate per step or per episode;
+* :func:`calibrate`: an :class:`AlarmThreshold` at a false-alarm rate ``alpha`` per step or per episode
+  (the split-conformal test of :mod:`galilai_detect.conformal`);
 * :class:`OODMonitorWrapper`: the online monitor; :func:`auroc`: per-step quality;
 * :func:`make_policy`, :func:`standing_policy`, :class:`PDPosePolicy`: scripted policies that keep
   a robot in states where a shift shows (:mod:`.policies`).
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean, cusum, window_mean
 from galilai_detect.passive.base import PassiveDetector
-from galilai_detect.passive.calibration import Calibration, calibrate, calibrate_scores, first_alarms
+from galilai_detect.passive.calibration import AlarmThreshold, calibrate, calibrate_scores, first_alarms
 from galilai_detect.passive.classical import GaussianDetector, KNNDetector, LinearGaussianDetector
 from galilai_detect.passive.metrics import auroc
 from galilai_detect.passive.monitor import OODMonitorWrapper
@@ -36,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["Transitions", "RandomPolicy", "collect_transitions", "PassiveDetector", "PEDMDetector",
            "GaussianDetector", "KNNDetector", "LinearGaussianDetector", "Raw", "WindowMean", "CUSUM", "window_mean", "cusum",
-           "Calibration", "calibrate", "calibrate_scores", "first_alarms", "OODMonitorWrapper", "auroc",
+           "AlarmThreshold", "calibrate", "calibrate_scores", "first_alarms", "OODMonitorWrapper", "auroc",
            "POLICIES", "PDPosePolicy", "make_policy", "standing_policy", "random_policy"]
 
 

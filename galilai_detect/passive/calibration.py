@@ -1,28 +1,33 @@
-"""Thresholds at a chosen false-alarm rate, from held-out in-distribution episodes."""
+"""Alarm thresholds at a chosen false-alarm rate ``alpha``, from held-out in-distribution episodes.
+
+The threshold is the split-conformal test of :mod:`galilai_detect.conformal` written as a bound
+(:func:`galilai_detect.conformal.threshold`): a new in-distribution statistic exceeds it with
+probability at most ``alpha``, exactly when its conformal p-value among the calibration values
+would be at most ``alpha``.
+"""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
+from galilai_detect import conformal
 from galilai_detect.passive.aggregates import Aggregate, Raw, as_scores
 from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.transitions import Transitions
 
-__all__ = ["Calibration", "calibrate", "calibrate_scores", "aggregate_scores", "conformal_threshold",
-           "first_alarms"]
+__all__ = ["AlarmThreshold", "calibrate", "calibrate_scores", "aggregate_scores", "first_alarms"]
 
 
 @dataclass(frozen=True)
-class Calibration:
+class AlarmThreshold:
     """A threshold on an aggregated statistic: an alarm is raised when the statistic exceeds it.
 
     Attributes:
         threshold: Alarm when ``statistic > threshold``.
-        false_alarm_rate: The rate it was set for: per step (the fraction of in-distribution
+        alpha: The false-alarm rate it was set for: per step (the fraction of in-distribution
             steps above it) or per episode (of in-distribution episodes that alarm at all).
         per: ``"step"`` or ``"episode"``.
         aggregate: The aggregate the statistic is computed with (:mod:`.aggregates`).
@@ -30,30 +35,10 @@ class Calibration:
     """
 
     threshold: float
-    false_alarm_rate: float
+    alpha: float
     per: Literal["step", "episode"]
     aggregate: Any
     n: int
-
-
-def conformal_threshold(values: np.ndarray, false_alarm_rate: float) -> float:
-    """The smallest of ``values`` that at most ``false_alarm_rate`` of a new exchangeable value exceeds.
-
-    The ``ceil((n + 1)(1 - alpha))``-th smallest of the n values: a new value drawn like them is
-    above it with probability at most alpha (the split-conformal bound). That order statistic
-    exists only for ``n >= 1 / alpha - 1`` (99 values for alpha = 0.01): fewer raise ValueError.
-    """
-    if not (isinstance(false_alarm_rate, (int, float)) and not isinstance(false_alarm_rate, bool)
-            and 0.0 < false_alarm_rate < 1.0):
-        raise ValueError(f"false_alarm_rate must be a number in (0, 1), got {false_alarm_rate!r}")
-    v = np.sort(as_scores(values))
-    n = len(v)
-    rank = math.ceil((n + 1) * (1.0 - false_alarm_rate) - 1e-9)
-    if rank > n:
-        need = math.ceil(1.0 / false_alarm_rate - 1 - 1e-9)
-        raise ValueError(f"a false-alarm rate of {false_alarm_rate} needs at least {need} in-distribution "
-                         f"values to calibrate on, got {n}")
-    return float(v[rank - 1])
 
 
 def aggregate_scores(scores: Any, transitions: Transitions | None, aggregate: Aggregate) -> np.ndarray:
@@ -74,9 +59,10 @@ def aggregate_scores(scores: Any, transitions: Transitions | None, aggregate: Ag
     return out
 
 
-def calibrate_scores(scores: Any, transitions: Transitions, *, false_alarm_rate: float = 0.01,
-                     per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> Calibration:
+def calibrate_scores(scores: Any, transitions: Transitions, *, alpha: float = 0.01,
+                     per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> AlarmThreshold:
     """:func:`calibrate` from scores already computed on ``transitions``."""
+    alpha = conformal.check_alpha(alpha)
     if per not in ("step", "episode"):
         raise ValueError(f"per must be 'step' or 'episode', got {per!r}")
     aggregate = Raw() if aggregate is None else aggregate
@@ -88,13 +74,13 @@ def calibrate_scores(scores: Any, transitions: Transitions, *, false_alarm_rate:
     if len(stats) == 0:
         raise ValueError("no in-distribution transitions to calibrate on")
     values = stats if per == "step" else np.array([stats[s].max() for s in transitions.episode_slices()])
-    return Calibration(conformal_threshold(values, false_alarm_rate), float(false_alarm_rate), per, aggregate,
-                       len(values))
+    what = "in-distribution steps" if per == "step" else "in-distribution episodes"
+    return AlarmThreshold(conformal.threshold(as_scores(values), alpha, what), alpha, per, aggregate, len(values))
 
 
-def calibrate(detector: PassiveDetector, transitions: Transitions, *, false_alarm_rate: float = 0.01,
-              per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> Calibration:
-    """The threshold at which ``detector`` alarms at ``false_alarm_rate`` on in-distribution data.
+def calibrate(detector: PassiveDetector, transitions: Transitions, *, alpha: float = 0.01,
+              per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> AlarmThreshold:
+    """The threshold at which ``detector`` alarms at a rate ``alpha`` on in-distribution data.
 
     ``transitions`` must be held-out in-distribution episodes, not the ones the detector was fitted
     on: a detector scores its own training rows lower than new ones (k-NN finds each at distance
@@ -104,28 +90,27 @@ def calibrate(detector: PassiveDetector, transitions: Transitions, *, false_alar
     all rows (steps within an episode are correlated, so the bound holds on average, not
     exactly). Per episode, it is the conformal quantile of each episode's maximum statistic:
     the probability that a new in-distribution episode raises any alarm is then at most
-    ``false_alarm_rate`` (a sticky alarm is raised when the running statistic first exceeds it).
+    ``alpha`` (a sticky alarm is raised when the running statistic first exceeds it).
 
     Args:
         detector: A fitted passive detector.
         transitions: Held-out in-distribution transitions (with episode ids for per-episode rates
             or any aggregate other than :class:`Raw`).
-        false_alarm_rate: alpha in (0, 1); per episode it needs at least ``1 / alpha - 1``
-            episodes, per step as many rows.
+        alpha: the false-alarm rate, in (0, 1); per episode it needs at least ``1 / alpha - 1``
+            episodes (:func:`galilai_detect.conformal.min_probes`), per step as many rows.
         per: ``"episode"`` or ``"step"``.
         aggregate: :class:`Raw` (default), :class:`WindowMean` or :class:`CUSUM`.
     """
     if per == "episode" and transitions.episode is None:  # fail before scoring
         raise ValueError("per-episode calibration needs transitions with episode ids")
-    return calibrate_scores(detector.score(transitions), transitions, false_alarm_rate=false_alarm_rate,
-                            per=per, aggregate=aggregate)
+    return calibrate_scores(detector.score(transitions), transitions, alpha=alpha, per=per, aggregate=aggregate)
 
 
-def first_alarms(scores: Any, transitions: Transitions, calibration: Calibration) -> np.ndarray:
+def first_alarms(scores: Any, transitions: Transitions, threshold: AlarmThreshold) -> np.ndarray:
     """Per episode, the step index (within the episode) of the first alarm, or -1 for none."""
-    stats = aggregate_scores(scores, transitions, calibration.aggregate)
+    stats = aggregate_scores(scores, transitions, threshold.aggregate)
     out = []
     for s in transitions.episode_slices():
-        above = np.flatnonzero(stats[s] > calibration.threshold)
+        above = np.flatnonzero(stats[s] > threshold.threshold)
         out.append(int(above[0]) if len(above) else -1)
     return np.array(out, dtype=np.int64)

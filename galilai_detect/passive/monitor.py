@@ -10,7 +10,7 @@ import numpy as np
 
 from galilai_detect.passive.aggregates import Aggregate, Raw
 from galilai_detect.passive.base import PassiveDetector
-from galilai_detect.passive.calibration import Calibration
+from galilai_detect.passive.calibration import AlarmThreshold
 from galilai_detect.passive.transitions import Transitions
 
 __all__ = ["OODMonitorWrapper"]
@@ -23,11 +23,11 @@ class OODMonitorWrapper(gym.Wrapper):
     score to the aggregate's running state and compares the statistic with the threshold. The
     step's ``info`` gets:
 
-    * ``"ood_score"``: the detector's score of this transition;
-    * ``"ood_statistic"``: the aggregate's value after it;
-    * ``"ood_alarm"``: True from the first step whose statistic exceeded the threshold to the end
+    * ``"ootd_score"``: the detector's score of this transition;
+    * ``"ootd_statistic"``: the aggregate's value after it;
+    * ``"ootd_alarm"``: True from the first step whose statistic exceeded the threshold to the end
       of the episode (sticky);
-    * ``"ood_alarm_step"``: that step's index in the episode (from 0, as
+    * ``"ootd_alarm_step"``: that step's index in the episode (from 0, as
       :class:`galilai_envs.ScheduledIntervention` counts), or None before any alarm.
 
     ``reset`` clears the aggregate, the alarm and the step count. The wrapper only observes: the
@@ -38,29 +38,29 @@ class OODMonitorWrapper(gym.Wrapper):
     Args:
         env: An env with flat vector observations and actions of the shapes the detector was fitted on.
         detector: A fitted :class:`~galilai_detect.passive.PassiveDetector`.
-        calibration: A :class:`~galilai_detect.passive.Calibration` (its threshold and aggregate are
-            used) or a threshold as a number.
-        aggregate: The aggregate for a numeric threshold (default :class:`Raw`); with a
-            calibration it must be None or the calibration's own.
+        threshold: An :class:`~galilai_detect.passive.AlarmThreshold` (its threshold and aggregate
+            are used, as :func:`~galilai_detect.passive.calibrate` set them) or a threshold as a number.
+        aggregate: The aggregate for a numeric threshold (default :class:`Raw`); with an
+            :class:`~galilai_detect.passive.AlarmThreshold` it must be None or the threshold's own.
 
     Raises:
         ValueError: The detector is not fitted, the threshold is not a finite number, or the
-            aggregate disagrees with the calibration's.
+            aggregate disagrees with the threshold's.
     """
 
-    def __init__(self, env: gym.Env, detector: PassiveDetector, calibration: Calibration | float,
+    def __init__(self, env: gym.Env, detector: PassiveDetector, threshold: AlarmThreshold | float,
                  aggregate: Aggregate | None = None) -> None:
         if not getattr(detector, "is_fitted", False):
             raise ValueError("the detector must be fitted before it monitors an env")
-        if isinstance(calibration, Calibration):
-            if aggregate is not None and aggregate != calibration.aggregate:
-                raise ValueError(f"aggregate {aggregate!r} differs from the calibration's "
-                                 f"{calibration.aggregate!r}: the threshold holds only for the latter")
-            threshold, aggregate = calibration.threshold, calibration.aggregate
-        elif isinstance(calibration, numbers.Real) and not isinstance(calibration, bool) and np.isfinite(calibration):
-            threshold, aggregate = float(calibration), Raw() if aggregate is None else aggregate
+        if isinstance(threshold, AlarmThreshold):
+            if aggregate is not None and aggregate != threshold.aggregate:
+                raise ValueError(f"aggregate {aggregate!r} differs from the threshold's "
+                                 f"{threshold.aggregate!r}: the threshold holds only for the latter")
+            threshold, aggregate = threshold.threshold, threshold.aggregate
+        elif isinstance(threshold, numbers.Real) and not isinstance(threshold, bool) and np.isfinite(threshold):
+            threshold, aggregate = float(threshold), Raw() if aggregate is None else aggregate
         else:
-            raise ValueError(f"calibration must be a Calibration or a finite threshold, got {calibration!r}")
+            raise ValueError(f"threshold must be an AlarmThreshold or a finite number, got {threshold!r}")
         if not callable(getattr(aggregate, "online", None)):
             raise ValueError(f"aggregate must have online(), got {aggregate!r}")
         super().__init__(env)
@@ -96,9 +96,9 @@ class OODMonitorWrapper(gym.Wrapper):
         statistic = self._state.update(score)
         if self._alarm_step is None and statistic > self.threshold:
             self._alarm_step = self._t
-        info["ood_score"] = score
-        info["ood_statistic"] = statistic
-        info["ood_alarm"] = self._alarm_step is not None
-        info["ood_alarm_step"] = self._alarm_step
+        info["ootd_score"] = score
+        info["ootd_statistic"] = statistic
+        info["ootd_alarm"] = self._alarm_step is not None
+        info["ootd_alarm_step"] = self._alarm_step
         self._obs, self._t = next_obs, self._t + 1
         return obs, reward, terminated, truncated, info
