@@ -119,7 +119,7 @@ def test_pybullet_envs_run_in_the_process_pool_like_the_step_loop():
     pytest.importorskip("pybullet")
     from galilai_detect.backends import ProcessPoolBackend
     envs = [gym.make("GalilAI/TriFingerPush-v0", do={"damping": d}) for d in (0.1, 1.5)]
-    assert backend_for(envs[0]) is ProcessPoolBackend and backend_for(envs[0], "pybullet") is ProcessPoolBackend
+    assert backend_for(envs[0]) is ProcessPoolBackend
     acts = np.random.default_rng(2).uniform(-1, 1, (3, 8, 9))
     with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as loop:
         expected = loop.rollout(acts)

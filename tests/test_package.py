@@ -1,8 +1,7 @@
-"""The package's public shape: both detectors at the root, old import paths kept with a warning."""
+"""The package's public shape: both detectors at the root, light imports, no private imports."""
 
 from __future__ import annotations
 
-import importlib
 import subprocess
 import sys
 
@@ -14,31 +13,12 @@ import galilai_detect
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
 
-MOVED = ("planner", "distances", "curiosity", "belief", "verdict")
-
-
 def test_both_detectors_import_from_the_root_and_torch_only_on_demand():
     code = ("import sys, galilai_detect; assert 'torch' not in sys.modules; "
             "from galilai_detect import PNNDetector; from galilai_detect.pnn.detector import PNNDetector as P; "
             "assert PNNDetector is P and 'torch' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
     assert set(galilai_detect.__all__) >= {"GalilAIDetector", "PNNDetector", "Detection", "Detector", "make_detector"}
-
-
-@pytest.mark.parametrize("name", MOVED)
-def test_old_module_paths_warn_and_are_the_new_modules(name):
-    new = importlib.import_module(f"galilai_detect.galilai.{name}")
-    sys.modules.pop(f"galilai_detect.{name}", None)
-    with pytest.warns(DeprecationWarning, match=f"galilai_detect.galilai.{name}"):
-        old = importlib.import_module(f"galilai_detect.{name}")
-    assert old is new
-
-
-def test_old_backend_name_still_resolves():
-    from galilai_detect.backends import ProcessPoolBackend
-    with pytest.warns(DeprecationWarning, match="ProcessPoolBackend"):
-        from galilai_detect.backends import PybulletBackend
-    assert PybulletBackend is ProcessPoolBackend
 
 
 def test_no_module_imports_another_modules_private_names():

@@ -7,9 +7,6 @@ pybullet envs, a Python step loop otherwise (``backend="process"`` parallelises 
 
 from __future__ import annotations
 
-import warnings
-from typing import Any
-
 import gymnasium as gym
 
 from galilai_detect.backends.base import ExperimentBackend, Trajectories
@@ -26,17 +23,15 @@ BACKENDS: dict[str, type[ExperimentBackend]] = {
     ProcessPoolBackend.name: ProcessPoolBackend,
     StepLoopBackend.name: StepLoopBackend,
 }
-#: Names of earlier releases (0.1 called the process pool "pybullet" when it ran pybullet envs).
-_OLD_NAMES = {"pybullet": ProcessPoolBackend.name}
 
 
 def check_backend_name(name: object) -> str | None:
-    """The backend's current name for ``name`` (``None``: pick per env); ``ValueError`` if unknown."""
+    """``name`` checked against :data:`BACKENDS` (``None``: pick per env); ``ValueError`` if unknown."""
     if name is None:
         return None
-    if not isinstance(name, str) or _OLD_NAMES.get(name, name) not in BACKENDS:
+    if not isinstance(name, str) or name not in BACKENDS:
         raise ValueError(f"unknown backend {name!r}; known: {sorted(BACKENDS)}")
-    return _OLD_NAMES.get(name, name)
+    return name
 
 
 def backend_for(env: gym.Env, name: str | None = None) -> type[ExperimentBackend]:
@@ -52,10 +47,3 @@ def backend_for(env: gym.Env, name: str | None = None) -> type[ExperimentBackend
     raise ValueError(f"no experiment backend can run {type(env.unwrapped).__name__} "
                      "(experiments need a continuous Box action space)")
 
-
-def __getattr__(name: str) -> Any:
-    if name == "PybulletBackend":  # 0.1's name of the process pool picked for pybullet envs
-        warnings.warn("PybulletBackend is now ProcessPoolBackend (the same class); the old name goes away in "
-                      "galilai 0.3", DeprecationWarning, stacklevel=2)
-        return ProcessPoolBackend
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
