@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from galilai_detect.pnn import ProbabilisticEnsemble, fit_ensembles
-from galilai_detect.pnn.trainer import ACTIVATION_GRADS
+from galilai_detect.pnn.stacked import ACTIVATION_GRADS
 from galilai_detect.pnn.training import epoch_orders, gaussian_nll, make_adam
 
 ENVS = {"hopper": (12, 3), "walker2d": (18, 6)}  # (state = [qpos, qvel], action) of the MuJoCo backend

@@ -29,9 +29,9 @@ from galilai_detect.pnn.training import (
     init_layers,
     make_adam,
     mean_std,
-    resolve_seed,
     soft_bound_logvar,
 )
+from galilai_detect.seeding import resolve_seed
 
 __all__ = ["MemberwiseEnsemble"]
 
@@ -111,7 +111,7 @@ class MemberwiseEnsemble(torch.nn.Module):
         device = self.input_mean.device
         s, a, s2 = check_transitions(states, actions, next_states, self.state_dim,
                                      self.action_dim, device)
-        generator = torch.Generator().manual_seed(resolve_seed(seed))
+        generator = torch.Generator().manual_seed(resolve_seed(seed) % 2**64)
         n = len(s)
         x_raw, delta = torch.cat([s, a], dim=-1), s2 - s
         with torch.no_grad():

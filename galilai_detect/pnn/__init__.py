@@ -9,9 +9,10 @@ environment set, compared by the KL divergence of their predictions.
 - :func:`gaussian_kl`, :func:`ensemble_kl`, :func:`kl_score`: ``KL(f_test || f_train)``.
 - :func:`transitions_from_rollouts`: rollouts to transition rows.
 
-:mod:`galilai_detect.pnn.training` holds the pieces of training (checks, normalisation, loss),
-:mod:`galilai_detect.pnn.trainer` the training loop (a hand-written backward); the tests check
-the batched ensemble against the same model written member by member and trained by autograd.
+:mod:`galilai_detect.pnn.training` holds the pieces any trainer of an ensemble uses (checks,
+normalisation, initial weights, minibatch orders, loss); :mod:`galilai_detect.pnn.stacked` the
+loop that trains stacked ensembles with them (a hand-written backward). The tests check the
+batched ensemble against the same model written member by member and trained by autograd.
 """
 
 from .data import transitions_from_rollouts

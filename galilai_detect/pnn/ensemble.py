@@ -6,7 +6,7 @@ next-state *change* ``delta = s' - s``; members are reported as next-state Gauss
 batched forward (``torch.baddbmm``), so training M members costs one forward and one backward
 per minibatch instead of M of each; :func:`fit_ensembles` stacks the members of several
 ensembles the same way. The training loop, with its backward pass written out, is
-:mod:`galilai_detect.pnn.trainer`.
+:mod:`galilai_detect.pnn.stacked`.
 
 The design follows the PETS line of models (Chua et al. 2018) as mbrl-lib implements it: each
 member's log-variance is soft-clamped with softplus between a learned upper and lower bound
@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from galilai_detect.jsonable import to_jsonable
-from galilai_detect.pnn.trainer import StackedParameters, check_finite_losses, train_stacked
+from galilai_detect.pnn.stacked import StackedParameters, check_finite_losses, train_stacked
 from galilai_detect.pnn.training import (
     ACTIVATIONS,
     check_fit_arguments,
@@ -36,9 +36,9 @@ from galilai_detect.pnn.training import (
     epoch_orders,
     init_layers,
     mean_std,
-    resolve_seed,
     soft_bound_logvar,
 )
+from galilai_detect.seeding import resolve_seed
 
 __all__ = ["ProbabilisticEnsemble", "fit_ensembles", "moment_match"]
 
@@ -409,7 +409,7 @@ def fit_ensembles(
         except (TypeError, ValueError) as exc:
             prefix = "" if len(models) == 1 else f"model {k}: "
             raise ValueError(f"{prefix}{exc}") from None
-    seeds = [resolve_seed(seed) for seed in seeds]
+    seeds = [resolve_seed(seed) % 2**64 for seed in seeds]  # torch's generators take 64 bits (explicit seeds are below)
 
     losses: list[list[float]] = [[] for _ in models]
     by_length: dict[int, list[int]] = {}

@@ -77,8 +77,8 @@ def check_fit_arguments(epochs: Any, batch_size: Any, lr: Any, seed: Any) -> Non
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     if not isinstance(lr, (int, float)) or isinstance(lr, bool) or not (math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr must be a positive finite number, got {lr!r}")
-    if seed is not None and (not _is_int(seed) or seed < 0):
-        raise ValueError(f"seed must be None or a non-negative int, got {seed!r}")
+    if seed is not None and (not _is_int(seed) or not 0 <= seed < 2**64):
+        raise ValueError(f"seed must be None or a non-negative int below 2**64 (torch's generators), got {seed!r}")
 
 
 def _is_int(value: Any) -> bool:
@@ -197,9 +197,3 @@ def make_adam(params: list[Tensor], lr: float) -> torch.optim.Optimizer:
     except (RuntimeError, TypeError, ValueError):
         return torch.optim.Adam(params, lr=lr)
 
-
-def resolve_seed(seed: int | None) -> int:
-    """``seed``, or fresh OS entropy when None (no global RNG is read or advanced)."""
-    if seed is not None:
-        return int(seed)
-    return int(np.random.SeedSequence().entropy % (2**63))
