@@ -1,4 +1,4 @@
-"""Per-step detection quality without extra dependencies."""
+"""Per-step detection quality of passive detectors, with checked inputs."""
 
 from __future__ import annotations
 
@@ -15,21 +15,16 @@ def auroc(scores: Any, labels: Any) -> float:
     """Area under the ROC curve of ``scores`` for boolean ``labels`` (True = anomalous).
 
     The Mann-Whitney form: the probability that a random positive scores above a random negative,
-    ties counting one half (average ranks), as ``sklearn.metrics.roc_auc_score`` computes it.
+    ties counting one half (average ranks), as ``sklearn.metrics.roc_auc_score`` computes it;
+    the benchmark's :func:`galilai_detect.bench.metrics.auroc`, with its inputs checked (finite
+    scores, boolean labels of their shape, both classes present: ``ValueError`` otherwise).
     """
     x = as_scores(scores)
     y = np.asarray(labels)
     if y.shape != x.shape or y.dtype != np.bool_:
         raise ValueError(f"labels must be booleans of shape {x.shape}, got {y.dtype} {y.shape}")
-    n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
+    if y.all() or not y.any():
         raise ValueError("AUROC needs both positive and negative labels")
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x))
-    sorted_x = x[order]
-    # average rank of every run of ties (1-based)
-    starts = np.flatnonzero(np.concatenate([[True], sorted_x[1:] != sorted_x[:-1]]))
-    ends = np.concatenate([starts[1:], [len(x)]])
-    run_rank = (starts + ends + 1) / 2.0
-    ranks[order] = np.repeat(run_rank, ends - starts)
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    from galilai_detect.bench.metrics import auroc as mann_whitney  # the one AUROC of the package
+
+    return mann_whitney(x, y)
