@@ -16,6 +16,7 @@ with 19 probes (averaged over random splits of the in-distribution envs into pro
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -26,7 +27,7 @@ import numpy as np
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
-from galilai_detect.galilai.statistics import STATISTICS
+from galilai_detect.galilai.statistics import STATISTICS, Examination
 from galilai_detect.galilai.verdict import is_alone
 
 ROBOTS = {"hopper": "GalilAI/Hopper-v0", "walker2d": "GalilAI/Walker2d-v0", "halfcheetah": "GalilAI/HalfCheetah-v0"}
@@ -38,6 +39,12 @@ PANES = {
 }
 SHIFTS = (-0.5, -0.25, 0.25, 0.5)
 PREFIXES = (50, 100, 200, 400)
+
+
+def truncated(ex: Examination, n_plans: int) -> Examination:
+    """The examination a second search of only its first ``n_plans`` plans would have given."""
+    return dataclasses.replace(ex, isolation=ex.isolation[:n_plans], labels=ex.labels[:n_plans],
+                               rewards=ex.rewards[:n_plans], plans=ex.plans[:n_plans])
 
 
 def off_grid(rng: np.random.Generator, low: float, high: float, grid: np.ndarray) -> float:
@@ -89,7 +96,7 @@ def run(args: argparse.Namespace) -> None:
                         for n in PREFIXES:
                             if n > len(ex.rewards):
                                 continue
-                            e = ex.truncated(n)
+                            e = truncated(ex, n)
                             labels = e.labels[e.best]
                             row["prefix"][n] = {"paper": bool(is_alone(labels, len(labels) - 1)),
                                                 **{k: fn(e) for k, fn in STATISTICS.items()}}

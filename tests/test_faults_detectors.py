@@ -1,5 +1,5 @@
 """Fault injection into both detectors: diverging physics in a training, test or probe env, user
-bugs in an env, and bad constructor arguments.
+bugs in an env, bad constructor arguments and settings whose cost has no bound.
 
 No causal factor within its bounds makes a MuJoCo robot diverge, so divergence is provoked the way
 a broken model would cause it: the actuator gear of the env's compiled model is scaled (x1e6
@@ -23,7 +23,9 @@ from gymnasium import spaces
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
-from galilai_detect.backends import StepLoopBackend
+from galilai_detect.active import MAX_DEFAULT_PROBES, THREADS_PER_CORE, max_threads
+from galilai_detect.backends import BACKENDS, StepLoopBackend
+from galilai_envs.distribution import TaskDistribution
 
 ROBOTS = ("Hopper", "Walker2d", "HalfCheetah")
 TINY = CEMConfig(n_plans=4, n_iterations=2, n_actions=2, hold=5)
@@ -214,7 +216,7 @@ def test_cem_config_refuses_bad_fields(field, value):
     ({"search": "fast"}, "CEMConfig"), ({"k": 0}, "k must"), ({"k": 2.5}, "k must"),
     ({"epsilon": math.nan}, "epsilon"), ({"belief": "epsilon"}, "epsilon"), ({"n_threads": 0}, "n_threads"),
     ({"backend": "gpu"}, "unknown backend"), ({"progress": "yes"}, "progress"), ({"distance": 3}, "distance"),
-    ({"n_probes": 19.5}, "n_probes"), ({"statistic": None}, "statistic"),
+    ({"n_probes": 19.5}, "n_probes"), ({"statistic": None}, "statistic"), ({"n_threads": 10**9}, "n_threads"),
 ])
 def test_galilai_refuses_bad_arguments_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -227,7 +229,45 @@ def test_galilai_refuses_bad_arguments_at_construction(kwargs, match):
     ({"threshold": math.nan}, "threshold"), ({"calibration_seeds": 0}, "calibration_seeds"),
     ({"calibration_envs": 0}, "calibration_envs"), ({"search": {"widen": math.nan}}, "widen"),
     ({"backend": "gpu"}, "unknown backend"), ({"n_threads": -1}, "n_threads"), ({"n_probes": 5}, "probes"),
+    ({"n_threads": 10**9}, "n_threads"),
 ])
 def test_pnn_refuses_bad_arguments_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
         PNNDetector(**kwargs)
+
+
+# -- settings whose cost is unbounded: refused before anything is allocated -------------------------
+@pytest.mark.parametrize("kind,kw", [("galilai", {"statistic": "multi_experiment"}),
+                                     ("galilai", {"statistic": "isolation"}), ("pnn", {})])
+def test_an_alpha_that_would_draw_billions_of_probes_is_refused_unless_n_probes_says_so(kind, kw, monkeypatch):
+    made = []
+    monkeypatch.setattr(TaskDistribution, "probe_envs", lambda self, n, *a, **k: made.append(n) or [])
+    with pytest.raises(ValueError, match="n_probes") as info:
+        DETECTORS[kind](verdict="calibrated", alpha=1e-9, **kw)
+    assert "probe envs" in str(info.value) and f"{MAX_DEFAULT_PROBES:,}" in str(info.value)
+    assert not made
+    explicit = DETECTORS[kind](verdict="calibrated", alpha=1e-9, n_probes=10**9, **kw)  # the user means it
+    assert explicit.probe_count == 10**9
+    DETECTORS[kind](verdict="paper", alpha=1e-9)  # the paper's verdict draws no probes
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_n_threads_is_bounded_by_the_machine_and_the_bound_is_stated(kind):
+    DETECTORS[kind](n_threads=max_threads())
+    with pytest.raises(ValueError, match=f"n_threads={max_threads() + 1} is more than {max_threads()}"):
+        DETECTORS[kind](n_threads=max_threads() + 1)
+    assert max_threads() >= THREADS_PER_CORE * (os.cpu_count() or 1)
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_a_state_asking_for_too_many_threads_is_refused_before_any_backend_starts(fitted, kind, monkeypatch):
+    detector = fitted[kind, "paper"]
+    state = detector.get_state()
+    state.params["n_threads"] = max_threads() + 1
+    started = []
+    for cls in BACKENDS.values():
+        monkeypatch.setattr(cls, "__init__", lambda self, *a, _init=cls.__init__, **k: started.append(self) or
+                            _init(self, *a, **k))
+    with pytest.raises(ValueError, match="n_threads"):
+        type(detector).from_state(state)
+    assert not started

@@ -24,6 +24,7 @@ import torch
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
+from galilai_detect.active import max_threads
 from galilai_detect.backends import MujocoBackend
 from galilai_detect.persistence import CorruptDetectorError, load_detector
 
@@ -319,3 +320,11 @@ def test_a_model_file_of_another_mass_is_refused_even_with_its_hash_recomputed(g
     rehash(d, "train_1.mjb")
     err = refused(d, "training env #1")  # the replay of the learned experiment
     assert "verify=False" in str(err)
+
+
+@pytest.mark.parametrize("which", ["galilai", "pnn"])
+def test_a_detector_json_asking_for_more_threads_than_the_machine_allows_is_refused(which, galilai_save, pnn_save,
+                                                                                   copy_of):
+    d = copy_of({"galilai": galilai_save, "pnn": pnn_save}[which])
+    edit_json(d, lambda m: m["params"].update(n_threads=max_threads() + 1))
+    refused(d, "n_threads")

@@ -167,11 +167,11 @@ class _Design:
 
 
 def _galilai_design(det: Any) -> _Design:
-    from galilai_detect.galilai.detector import VIEWS
-    from galilai_detect.galilai.statistics import FIRST_STAGE
+    from galilai_detect.galilai.statistics import statistic_entry
+    from galilai_detect.galilai.views import FIRST_PLANS
 
-    fit_k = _linear_points(det.search.n_iterations, math.ceil(VIEWS / det.search.n_plans))
-    second_stat = det.statistic not in FIRST_STAGE
+    fit_k = _linear_points(det.search.n_iterations, math.ceil(FIRST_PLANS / det.search.n_plans))
+    second_stat = statistic_entry(det.statistic).second_search
     second_detect = det.verdict == "paper" or second_stat  # a second search per detection
     full_j = det.detect_search.n_iterations
     det_k = _linear_points(full_j, 1) if second_detect else (full_j, full_j)

@@ -19,15 +19,14 @@ ones, not to be on any particular scale.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Examination", "STATISTICS", "FIRST_STAGE", "StatisticFn", "isolation", "isolation_margin",
+__all__ = ["Examination", "Statistic", "STATISTICS", "StatisticFn", "isolation", "isolation_margin",
            "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median",
-           "view_terms", "NEEDS_VIEWS", "resolve_statistic", "available"]
+           "view_terms", "statistic_entry", "resolve_statistic", "available"]
 
 _TINY = 1e-12
 
@@ -48,7 +47,7 @@ class Examination:
         rewards: ``(plans,)`` every plan's curiosity reward, in evaluation order.
         plans: ``(plans, n_actions, action_dim)`` the second search's plans, in evaluation order.
         view_train: ``(views, n_train, frames, obs_dim)`` the training envs under the fit's further
-            experiments (see :class:`~galilai_detect.galilai.detector.Views`), or ``None``.
+            experiments (see :class:`~galilai_detect.galilai.views.Views`), or ``None``.
         view_test: ``(views, frames, obs_dim)`` the test env under them (NaN where it diverged).
     """
 
@@ -62,11 +61,6 @@ class Examination:
     plans: np.ndarray
     view_train: np.ndarray | None = None
     view_test: np.ndarray | None = None
-
-    def truncated(self, n_plans: int) -> "Examination":
-        """The examination a second search of only its first ``n_plans`` plans would have given."""
-        return dataclasses.replace(self, isolation=self.isolation[:n_plans], labels=self.labels[:n_plans],
-                                   rewards=self.rewards[:n_plans], plans=self.plans[:n_plans])
 
     @property
     def searched(self) -> bool:
@@ -219,42 +213,66 @@ def _median_over_views(terms: np.ndarray) -> float:
     return float(np.median(terms.mean(axis=1)))
 
 
-#: The statistics that compare under the fit's views (the first plans of its search), each a
-#: reduction of the same per-view terms (:func:`view_terms`).
-_VIEW_REDUCTIONS = {"multi_experiment": _mean_over_views, "multi_experiment_median": _median_over_views}
+@dataclass(frozen=True)
+class Statistic:
+    """One entry of the catalogue: a statistic and what computing it needs.
 
-#: Statistics that compare under the fit's views.
-NEEDS_VIEWS = frozenset(_VIEW_REDUCTIONS)
+    Calling the entry computes the statistic. ``second_search``: it reads the second search (a
+    detection or a probe that uses it searches again on the belief set, seconds instead of one
+    rollout); ``views``: it compares under the fit's views, as a reduction (``reduce``) of the
+    per-view terms (:func:`view_terms`), which :func:`available` computes once for all of them.
+    """
 
-#: Statistics of the learned experiment alone: a detection (and a calibration probe) that uses one
-#: of them needs one rollout per env and no second search.
-FIRST_STAGE = frozenset({"nearest_ratio", "interpolation", "local_interpolation"}) | NEEDS_VIEWS
+    name: str
+    fn: StatisticFn
+    second_search: bool = False
+    reduce: Callable[[np.ndarray], float] | None = None
 
-#: By name: what ``GalilAIDetector(statistic=...)`` accepts.
-STATISTICS: dict[str, StatisticFn] = {
-    "isolation": isolation,
-    "isolation_margin": isolation_margin,
-    "nearest_ratio": nearest_ratio,
-    "interpolation": interpolation,
-    "local_interpolation": local_interpolation,
-    "multi_experiment": multi_experiment,
-    "multi_experiment_median": multi_experiment_median,
-}
+    @property
+    def views(self) -> bool:
+        """Whether the statistic compares under the fit's views."""
+        return self.reduce is not None
+
+    def __call__(self, ex: Examination) -> float:
+        return self.fn(ex)
+
+    def applies(self, ex: Examination) -> bool:
+        """Whether ``ex`` holds what the statistic needs (the second search; the views)."""
+        return (ex.searched or not self.second_search) and (not self.views or ex.view_train is not None)
 
 
-def resolve_statistic(name: str) -> StatisticFn:
-    """The statistic called ``name``; ``ValueError`` naming the known ones otherwise."""
-    if name not in STATISTICS:
+def _catalogue(*entries: Statistic) -> dict[str, Statistic]:
+    return {entry.name: entry for entry in entries}
+
+
+#: By name: what ``GalilAIDetector(statistic=...)`` accepts; each entry says what it needs.
+STATISTICS: dict[str, Statistic] = _catalogue(
+    Statistic("isolation", isolation, second_search=True),
+    Statistic("isolation_margin", isolation_margin, second_search=True),
+    Statistic("nearest_ratio", nearest_ratio),
+    Statistic("interpolation", interpolation),
+    Statistic("local_interpolation", local_interpolation),
+    Statistic("multi_experiment", multi_experiment, reduce=_mean_over_views),
+    Statistic("multi_experiment_median", multi_experiment_median, reduce=_median_over_views),
+)
+
+
+def statistic_entry(name: str) -> Statistic:
+    """The catalogue's entry called ``name``; ``ValueError`` naming the known ones otherwise."""
+    if not isinstance(name, str) or name not in STATISTICS:
         raise ValueError(f"unknown statistic {name!r}; known: {sorted(STATISTICS)}")
     return STATISTICS[name]
 
 
+def resolve_statistic(name: str) -> StatisticFn:
+    """The statistic called ``name`` (its function); ``ValueError`` naming the known ones otherwise."""
+    return statistic_entry(name).fn
+
+
 def available(ex: Examination) -> dict[str, float]:
-    """Every statistic the examination can give (the second search's only if it ran); the views'
-    terms, the costliest part, are computed once for both statistics that use them."""
-    out = {name: fn(ex) for name, fn in STATISTICS.items()
-           if (ex.searched or name in FIRST_STAGE) and name not in NEEDS_VIEWS}
-    if ex.view_train is not None:
-        terms = view_terms(ex)
-        out.update({name: reduce(terms) for name, reduce in _VIEW_REDUCTIONS.items()})
-    return out
+    """Every statistic the examination can give (:meth:`Statistic.applies`), in catalogue order;
+    the views' terms, the costliest part, are computed once for every statistic that uses them."""
+    entries = [entry for entry in STATISTICS.values() if entry.applies(ex)]
+    terms = view_terms(ex) if any(entry.views for entry in entries) else None
+    return {entry.name: entry.reduce(terms) if entry.reduce is not None and terms is not None else entry(ex)
+            for entry in entries}

@@ -1,7 +1,8 @@
 """``PNNDetector``: the paper's probabilistic-ensemble baseline.
 
 Data: the transitions of the first-round experiments in the training envs (every plan GalilAI's
-first CEM search evaluates); for a test env, the same action sequences rolled out there. One
+first CEM search evaluates: :func:`~galilai_detect.galilai.search.learn_experiment`, with the same
+seed); for a test env, the same action sequences rolled out there. One
 ensemble is fitted on the training transitions, one on the test env's; the score is
 ``KL(f_test || f_train)`` averaged over the test transitions' inputs.
 
@@ -24,19 +25,20 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories, check_backend_name
+from galilai_detect.active import ActiveDetector
+from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
 from galilai_detect.backends.base import copy_like, signature_mismatch
-from galilai_detect.checks import check_bool, check_int, check_optional_int, is_int, is_real
-from galilai_detect.conformal import Calibration, check_alpha, check_probe_count, min_probes
+from galilai_detect.checks import check_int, is_int, is_real
+from galilai_detect.conformal import Calibration, check_probe_count
 from galilai_detect.detection import Detection, check_stable, unstable_detection
-from galilai_detect.galilai.detector import VERDICTS, GalilAIDetector, search_config
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
-from galilai_detect.persistence import DetectorState, Persistent, check_number, state_array, state_value
+from galilai_detect.galilai.search import learn_experiment, search_config, training_copies
+from galilai_detect.persistence import DetectorState, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
 from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
-from galilai_detect.seeding import Stream, derive_seed, resolve_seed
+from galilai_detect.seeding import Stream, derive_seed
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["PNNDetector"]
@@ -44,7 +46,7 @@ __all__ = ["PNNDetector"]
 _MODEL = "model."  # prefix of the ensemble's tensors among the state's arrays
 
 
-class PNNDetector(Persistent):
+class PNNDetector(ActiveDetector):
     """Out-of-task-distribution detection by comparing learnt dynamics models (the PNN baseline).
 
     Args:
@@ -68,7 +70,8 @@ class PNNDetector(Persistent):
             of probes over ``calibration_seeds`` seeds (by default the training envs themselves).
         alpha: the calibrated verdict's false-positive rate, in (0, 1).
         n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
-            (default: the fewest ``alpha`` allows, 19 for 0.05).
+            (default: the fewest ``alpha`` allows, 19 for 0.05; more than
+            :data:`~galilai_detect.active.MAX_DEFAULT_PROBES` only when given).
 
     With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
     ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
@@ -83,12 +86,9 @@ class PNNDetector(Persistent):
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
                  n_probes: int | None = None) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
-        if not isinstance(verdict, str) or verdict not in VERDICTS:
-            raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
-        alpha = check_alpha(alpha)
-        n_probes = check_optional_int("n_probes", n_probes)
-        if n_probes is not None and n_probes < min_probes(alpha):
-            raise ValueError(f"alpha={alpha} needs at least {min_probes(alpha)} probes, n_probes={n_probes}")
+        super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
+                         progress=progress)
+        self._check_probe_budget()
         if threshold is not None and not is_real(threshold):
             raise ValueError(f"threshold must be a finite number or None, got {threshold!r}")
         if not is_int(calibration_seeds) or calibration_seeds < (0 if threshold is not None else 1):
@@ -97,20 +97,12 @@ class PNNDetector(Persistent):
         check_int("calibration_envs", calibration_envs)
         hidden = check_hyperparameters(1, 1, ensemble_size, hidden_sizes, "silu", 0.5, -10.0, 0.0)
         check_fit_arguments(epochs, batch_size, lr, None)
-        check_backend_name(backend)
         self.search = search_config(search) or CEMConfig()
         self.model_params = {"ensemble_size": int(ensemble_size), "hidden_sizes": hidden}
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
         self.calibration_seeds = int(calibration_seeds)
         self.calibration_envs = int(calibration_envs)
         self.threshold = None if threshold is None else float(threshold)
-        self.verdict = verdict
-        self.alpha = alpha
-        self.n_probes = n_probes
-        self.calibration: Calibration | None = None
-        self.backend = backend
-        self.n_threads = check_optional_int("n_threads", n_threads)
-        self.progress = check_bool("progress", progress)
         self.plans: np.ndarray | None = None  # (n, n_actions, action_dim): the experiments
         self.hold: int | None = None
         self.model: ProbabilisticEnsemble | None = None
@@ -119,8 +111,7 @@ class PNNDetector(Persistent):
         self._signature: tuple | None = None
         self._seed = 0
 
-    @property
-    def is_fitted(self) -> bool:
+    def _is_fitted(self) -> bool:
         return self.model is not None
 
     # -- data ------------------------------------------------------------------------------------
@@ -184,49 +175,34 @@ class PNNDetector(Persistent):
                 every experiment, named), or a probe env that diverged (named); the detector is
                 left as it was.
         """
-        saved = dict(vars(self))
-        try:
-            return self._fit(train_envs, seed, probe_envs)
-        except BaseException:
-            vars(self).clear()
-            vars(self).update(saved)
-            raise
+        return self._run_fit(train_envs, seed, probe_envs)
 
-    def _fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None,
-             probe_envs: Sequence[gym.Env] | None) -> "PNNDetector":
-        seed = resolve_seed(seed)
-        dist = train_envs if isinstance(train_envs, TaskDistribution) else None
-        train_envs = list(dist.grid_envs() if dist is not None else train_envs)
-        source = "user"
-        if probe_envs is None and dist is not None and self.verdict == "calibrated":
-            probe_envs = dist.probe_envs(self.n_probes or min_probes(self.alpha), seed=derive_seed(seed, Stream.CALIBRATE))
-            source = "distribution"
+    def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
+             **options: Any) -> None:
         if probe_envs is not None:
             check_probe_count(len(probe_envs), self.alpha)
+        backend_cls, copies = training_copies(train_envs, self.backend)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
         # GalilAI's first search with the same seed: both detectors see the same experiments.
-        fitted = GalilAIDetector(search=self.search, backend=self.backend, n_threads=self.n_threads,
-                                 progress=self.progress, verdict="paper").fit(train_envs, seed,
-                                                                              on_rollout=rollouts.append).fitted
-        search = fitted.experiment.search
-        assert search.plans is not None
+        experiment = learn_experiment(backend_cls, copies, train_envs, self.search, seed, n_threads=self.n_threads,
+                                      progress=self.progress, on_rollout=rollouts.append)
         obs, valid, initial = (np.concatenate([getattr(t, f) for t in rollouts]) for f in ("obs", "valid", "initial"))
         # The fit made sure the learned plan kept every training env stable: one plan at least is kept.
         keep = valid.all(axis=1)
         self._seed = seed
-        self._backend_cls = fitted.backend
-        self._signature = fitted.signature()
-        self.plans = search.plans.reshape(-1, *search.plans.shape[2:])[keep]
-        self.hold = fitted.experiment.hold
+        self._backend_cls = backend_cls
+        self._signature = backend_cls.signature(copies[0])
+        self.plans = experiment.evaluated_plans[keep]
+        self.hold = experiment.hold
         data = self._to_transitions(Trajectories(obs[keep], valid[keep], initial[keep]))
         self.model = self._fit_model(data, derive_seed(seed, Stream.FIT))
-        self.calibration = None
+        self._calibration = None
         if probe_envs is not None:
+            assert source is not None
             self._calibrate(probe_envs, source)
         elif self.verdict == "paper" and (self.threshold is None or self.calibration_scores):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
-            self._paper_threshold([fitted.copies[i] for i in probes], [train_envs[i] for i in probes])
-        return self
+            self._paper_threshold([copies[i] for i in probes], [train_envs[i] for i in probes])
 
     def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> "PNNDetector":
         """Calibrate the verdict on in-distribution probe ``envs``; return ``self``.
@@ -240,12 +216,10 @@ class PNNDetector(Persistent):
                 a probe whose simulation diverged under the experiments (named; the calibration in
                 force is kept).
         """
-        return self._calibrate(envs, "user", seeds)
+        return self._run_calibrate(envs, seeds=seeds)
 
-    def _calibrate(self, envs: Sequence[gym.Env], source: str, seeds: int | None = None) -> "PNNDetector":
-        self._require_fitted()
+    def _calibrate(self, envs: list[gym.Env], source: str, seeds: int | None = None, **options: Any) -> None:
         assert self._backend_cls is not None
-        envs = list(envs)
         if self.verdict == "calibrated":
             check_probe_count(len(envs), self.alpha)
         assert self._signature is not None
@@ -253,13 +227,12 @@ class PNNDetector(Persistent):
         if self.verdict == "paper":
             spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
             self._paper_threshold([copies[int(i)] for i in spread], [envs[int(i)] for i in spread], seeds)
-            return self
+            return
         data = self._probe_transitions(copies, envs)
         scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, 0, j))
                   for j, d in enumerate(tqdm(data, desc="PNN calibrate", leave=False, disable=not self.progress))]
-        self.calibration = Calibration("kl", self.alpha, tuple(scores), source)
+        self._calibration = Calibration("kl", self.alpha, tuple(scores), source)
         self.calibration_scores = scores
-        return self
 
     def _paper_threshold(self, copies: list[Any], envs: Sequence[gym.Env], seeds: int | None = None) -> None:
         """The paper's threshold: the mean KL of ``copies`` (of ``envs``) over held-out seeds."""
@@ -281,29 +254,24 @@ class PNNDetector(Persistent):
         experiment (none of which made a training env diverge) is flagged with score ``inf`` and
         ``unstable=True``, as :class:`~galilai_detect.GalilAIDetector` flags it.
         """
-        self._require_fitted()
-        if self.verdict == "calibrated" and self.calibration is None:
-            raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
-                               f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
+        return super().detect(test_env, seed)
+
+    def _detect(self, test_env: gym.Env, seed: int | None) -> Detection:
         traj = self._rollout([self._test_copy(test_env)])
         info: dict[str, Any] = {"verdict": self.verdict, "calibration_scores": list(self.calibration_scores),
                                 **({"alpha": self.alpha} if self.verdict == "calibrated" else {"threshold": self.threshold})}
+        calibration = self._calibration
         if not traj.valid.all():
-            p = self.calibration.p_value(float("inf")) if self.calibration is not None else None
+            p = calibration.p_value(float("inf")) if calibration is not None else None
             return unstable_detection("kl", p, n_transitions=0, **info)
         data = self._to_transitions(traj)
         score = self._score(data, derive_seed(self._seed if seed is None else seed, Stream.DETECT))
         info.update(statistic="kl", n_transitions=int(len(data[0])), unstable=False)
         if self.verdict == "calibrated":
-            assert self.calibration is not None
-            p = self.calibration.p_value(score)
-            return Detection(bool(p <= self.alpha), score, {**info, "p_value": p})
+            assert calibration is not None
+            return Detection(calibration.is_ootd(score), score, {**info, "p_value": calibration.p_value(score)})
         assert self.threshold is not None
         return Detection(bool(score > self.threshold), score, {**info, "p_value": None})
-
-    def _require_fitted(self) -> None:
-        if self.model is None:
-            raise RuntimeError("call fit(train_envs) before detect, calibrate or save: the PNN detector is not fitted")
 
     # -- state and persistence (no pickle: JSON and .npz, as for GalilAI) -------------------------
     def get_params(self) -> dict[str, Any]:
@@ -319,7 +287,7 @@ class PNNDetector(Persistent):
         assert self.model is not None and self.plans is not None and self._backend_cls is not None
         model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
-                "calibration": self.calibration.to_dict() if self.calibration is not None else None,
+                "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "calibration_scores": self.calibration_scores, "calibration_size": len(self.calibration_scores),
                 "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
@@ -334,12 +302,7 @@ class PNNDetector(Persistent):
                 model tensors of other shapes or not finite, a threshold that is NaN, infinite,
                 missing for the paper's verdict or not the mean of its calibration scores).
         """
-        if state.backend not in BACKENDS:
-            raise ValueError(f"unknown backend {state.backend!r}; known: {sorted(BACKENDS)}")
-        try:
-            det = cls(**state.params)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"invalid parameters: {exc}") from exc
+        det = cls._from_params(state)
         m = state.meta
         hold, seed = state_value(m, "hold", int), state_value(m, "seed", int)
         if seed < 0 or hold < 1:
@@ -400,7 +363,7 @@ class PNNDetector(Persistent):
         det._backend_cls = BACKENDS[state.backend]
         det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in signature)
         det.calibration_scores = scores
-        det.calibration = calibration
+        det._calibration = calibration
         return det
 
     def __repr__(self) -> str:

@@ -1,0 +1,227 @@
+"""The base of the active detectors (GalilAI and the PNN): what they share, written once.
+
+An active detector acts in black-box copies of the training envs, and its calibrated verdict is a
+split-conformal test (:mod:`galilai_detect.conformal`) among in-distribution probe envs. The
+public methods live here and check their arguments once; a subclass implements the private hooks:
+
+| public | hook | what the subclass does |
+|---|---|---|
+| `fit(train_envs, seed, probe_envs=...)` | `_fit(train_envs, probe_envs, source, seed, **options)` | learn from the training envs (a list: a `TaskDistribution` is already its grid here) and calibrate on the probes |
+| `calibrate(envs)` | `_calibrate(envs, source, **options)` | set the verdict from probe envs |
+| `detect(test_env, seed)` | `_detect(test_env, seed)` | examine the test env and give the verdict |
+| `is_fitted` | `_is_fitted` | whether `fit` has run |
+
+Shared here: the checks of ``verdict``, ``alpha``, ``n_probes``, ``backend``, ``n_threads`` and
+``progress`` (and the bounds on what they may cost: :data:`MAX_DEFAULT_PROBES`,
+:func:`max_threads`), the step from a :class:`~galilai_envs.TaskDistribution` to its training grid
+and probes, the error of a calibrated verdict without probes, and the one rule for a failure: a
+``fit`` or ``calibrate`` that raises leaves the detector exactly as it was.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, TypeVar
+
+import gymnasium as gym
+
+from galilai_detect.backends import BACKENDS, check_backend_name
+from galilai_detect.checks import check_bool, check_optional_int
+from galilai_detect.conformal import Calibration, check_alpha, min_probes
+from galilai_detect.detection import Detection
+from galilai_detect.persistence import DetectorState, Persistent
+from galilai_detect.seeding import Stream, derive_seed, resolve_seed
+from galilai_envs.distribution import TaskDistribution
+
+__all__ = ["ActiveDetector", "VERDICTS", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
+           "check_threads"]
+
+#: ``verdict=`` values: a conformal test at a false-positive rate ``alpha``, or the paper's rule.
+VERDICTS = ("calibrated", "paper")
+#: The most probe envs a default probe count may plan: each probe is one detection (a fit of a
+#: small alpha would otherwise make billions of envs). Above it, pass ``n_probes`` explicitly.
+MAX_DEFAULT_PROBES = 10_000
+#: ``n_threads`` is at most :func:`max_threads`: this many per core, and never less than
+#: :data:`MIN_MAX_THREADS` (so a save made on a larger machine still loads on a smaller one).
+THREADS_PER_CORE = 8
+MIN_MAX_THREADS = 64
+
+D = TypeVar("D", bound="ActiveDetector")
+
+
+def max_threads() -> int:
+    """The most workers ``n_threads`` may ask for on this machine (each costs a simulator's memory)."""
+    return max(MIN_MAX_THREADS, THREADS_PER_CORE * (os.cpu_count() or 1))
+
+
+def check_threads(n_threads: Any) -> int | None:
+    """``n_threads`` as a positive int or ``None``; ``ValueError`` above :func:`max_threads`."""
+    n_threads = check_optional_int("n_threads", n_threads)
+    if n_threads is not None and n_threads > max_threads():
+        raise ValueError(f"n_threads={n_threads} is more than {max_threads()} (the most this machine allows: "
+                         f"{THREADS_PER_CORE} per core, at least {MIN_MAX_THREADS}); each worker holds a copy of "
+                         "the simulator: pass fewer, or None for one per core")
+    return n_threads
+
+
+class ActiveDetector(Persistent, ABC):
+    """What GalilAI and the PNN share: public methods here, private hooks in the subclasses.
+
+    Args:
+        verdict: one of :data:`VERDICTS`.
+        alpha: the calibrated verdict's false-positive rate, in (0, 1).
+        n_probes: probe envs ``fit`` draws from a :class:`~galilai_envs.TaskDistribution`
+            (default :attr:`probe_count`); at least ``min_probes(alpha)``.
+        backend: force an experiment backend by name (default: the fastest that runs the env).
+        n_threads: workers of the experiment backend (default: every core), at most :func:`max_threads`.
+        progress: show progress bars.
+
+    Raises:
+        ValueError: any argument out of its range, and (calibrated verdict) an ``alpha`` whose
+            default probe count exceeds :data:`MAX_DEFAULT_PROBES` unless ``n_probes`` is given;
+            all before anything is allocated.
+    """
+
+    def __init__(self, *, verdict: str, alpha: float, n_probes: int | None, backend: str | None,
+                 n_threads: int | None, progress: bool) -> None:
+        if not isinstance(verdict, str) or verdict not in VERDICTS:
+            raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
+        self.verdict = verdict
+        self.alpha = check_alpha(alpha)
+        self.n_probes = check_optional_int("n_probes", n_probes)
+        if self.n_probes is not None and self.n_probes < min_probes(self.alpha):
+            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} probes, "
+                             f"n_probes={self.n_probes}")
+        check_backend_name(backend)
+        self.backend = backend
+        self.n_threads = check_threads(n_threads)
+        self.progress = check_bool("progress", progress)
+        self._calibration: Calibration | None = None
+
+    def _check_probe_budget(self) -> None:
+        """``ValueError`` when a calibrated verdict's default probe count is more than
+        :data:`MAX_DEFAULT_PROBES`; subclasses call it once the settings it depends on are set."""
+        if self.verdict != "calibrated" or self.n_probes is not None:
+            return
+        count = self._default_probe_count()
+        if count > MAX_DEFAULT_PROBES:
+            raise ValueError(f"alpha={self.alpha} means {count:,} probe envs when fitting a TaskDistribution (one "
+                             f"detection each), more than {MAX_DEFAULT_PROBES:,}: pass n_probes explicitly (at least "
+                             f"{min_probes(self.alpha):,}) if you mean it, or use a larger alpha")
+
+    # -- public API ------------------------------------------------------------------------------
+    @property
+    def is_fitted(self) -> bool:
+        return self._is_fitted()
+
+    @property
+    def calibration(self) -> Calibration | None:
+        """The probe statistics of the calibrated verdict (``None`` until calibrated)."""
+        return self._calibration
+
+    @property
+    def probe_count(self) -> int:
+        """Probes ``fit`` draws from a :class:`~galilai_envs.TaskDistribution`: ``n_probes``, or the
+        detector's default (the fewest ``alpha`` allows unless the detector says otherwise)."""
+        return self.n_probes if self.n_probes is not None else self._default_probe_count()
+
+    def fit(self: D, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
+            probe_envs: Sequence[gym.Env] | None = None) -> D:
+        """Learn from ``train_envs`` (a list, or a :class:`~galilai_envs.TaskDistribution`: its
+        grid, and with the calibrated verdict probes drawn off it), then calibrate; return ``self``.
+
+        A fit that raises leaves the detector as it was (fitted as before, or unfitted).
+        """
+        return self._run_fit(train_envs, seed, probe_envs)
+
+    def calibrate(self: D, envs: Sequence[gym.Env]) -> D:
+        """Calibrate the fitted detector's verdict on in-distribution probe ``envs``; return ``self``.
+
+        A calibration that raises (too few probes, a probe that diverged) keeps the one in force.
+        """
+        return self._run_calibrate(envs)
+
+    def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
+        """The verdict on ``test_env`` (``RuntimeError`` before :meth:`fit`, or with the calibrated
+        verdict before any calibration)."""
+        self._require_fitted()
+        if self.verdict == "calibrated" and self._calibration is None:
+            raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
+                               f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
+        return self._detect(test_env, seed)
+
+    # -- what the public methods share ------------------------------------------------------------
+    def _run_fit(self: D, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None,
+                 probe_envs: Sequence[gym.Env] | None, **options: Any) -> D:
+        seed = resolve_seed(seed)
+        with self._unchanged_on_failure():
+            envs, probes, source = self._grid_and_probes(train_envs, probe_envs, seed)
+            self._fit(envs, probes, source, seed, **options)
+        return self
+
+    def _run_calibrate(self: D, envs: Sequence[gym.Env], **options: Any) -> D:
+        self._require_fitted()
+        with self._unchanged_on_failure():
+            self._calibrate(list(envs), "user", **options)
+        return self
+
+    def _grid_and_probes(self, train_envs: Sequence[gym.Env] | TaskDistribution,
+                         probe_envs: Sequence[gym.Env] | None,
+                         seed: int) -> tuple[list[gym.Env], list[gym.Env] | None, str | None]:
+        """The training envs (a distribution's grid), the probes and where they come from: the
+        user's, or (calibrated verdict) :attr:`probe_count` drawn from the distribution off its grid."""
+        dist = train_envs if isinstance(train_envs, TaskDistribution) else None
+        envs = list(dist.grid_envs() if dist is not None else train_envs)
+        if probe_envs is not None:
+            return envs, list(probe_envs), "user"
+        if dist is not None and self.verdict == "calibrated":
+            return envs, dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE)), "distribution"
+        return envs, None, None
+
+    @contextmanager
+    def _unchanged_on_failure(self) -> Iterator[None]:
+        """Restore every attribute of the detector if the block raises (the fit or calibration in
+        force stays; hooks assign new objects, never change the old ones in place)."""
+        saved = dict(vars(self))
+        try:
+            yield
+        except BaseException:
+            vars(self).clear()
+            vars(self).update(saved)
+            raise
+
+    def _require_fitted(self) -> None:
+        if not self._is_fitted():
+            raise RuntimeError(f"call fit(train_envs) first: the {type(self).__name__} is not fitted")
+
+    @classmethod
+    def _from_params(cls: type[D], state: DetectorState) -> D:
+        """An unfitted detector of ``state``'s parameters (``ValueError`` for an unknown backend or
+        parameters the constructor refuses): the first step of every ``from_state``."""
+        if state.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {state.backend!r}; known: {sorted(BACKENDS)}")
+        try:
+            return cls(**state.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"invalid parameters: {exc}") from exc
+
+    # -- hooks -------------------------------------------------------------------------------------
+    def _default_probe_count(self) -> int:
+        """Probes drawn from a distribution when ``n_probes`` is not given."""
+        return min_probes(self.alpha)
+
+    @abstractmethod
+    def _is_fitted(self) -> bool: ...
+
+    @abstractmethod
+    def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
+             **options: Any) -> None: ...
+
+    @abstractmethod
+    def _calibrate(self, envs: list[gym.Env], source: str, **options: Any) -> None: ...
+
+    @abstractmethod
+    def _detect(self, test_env: gym.Env, seed: int | None) -> Detection: ...
