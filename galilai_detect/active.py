@@ -6,7 +6,7 @@ public methods live here and check their arguments once; a subclass implements t
 
 | public | hook | what the subclass does |
 |---|---|---|
-| `fit(train_envs, seed, probe_envs=...)` | `_fit(train_envs, probe_envs, source, seed, **options)` | learn from the training envs (a list: a `TaskDistribution` is already its grid here) and calibrate on the probes |
+| `fit(train_envs, seed, probe_envs)` | `_fit(train_envs, probe_envs, source, seed)` | learn, then calibrate |
 | `calibrate(envs)` | `_calibrate(envs, source, **options)` | set the verdict from probe envs |
 | `detect(test_env, seed)` | `_detect(test_env, seed)` | examine the test env and give the verdict |
 | `is_fitted` | `_is_fitted` | whether `fit` has run |

@@ -7,11 +7,11 @@ import sys
 
 import gymnasium as gym
 import numpy as np
-import pytest
 
 import galilai_detect
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
+
 
 def test_both_detectors_import_from_the_root_and_torch_only_on_demand():
     code = ("import sys, galilai_detect; assert 'torch' not in sys.modules; "

@@ -7,7 +7,7 @@ One module per stage of the data flow, and one per responsibility of the detecto
 | `planner` | the cross-entropy method over piecewise-constant action sequences |
 | `distances` | pairwise distances between the envs' observation trajectories |
 | `curiosity` | the curiosity reward of the best bipartition of those trajectories |
-| `search` | the search over a set of envs (CEM scored by curiosity); `learn_experiment`, the fit's first search, which the PNN baseline shares |
+| `search` | the search over a set of envs (CEM scored by curiosity); `learn_experiment`, the fit's first search (the PNN's too) |
 | `views` | the fit's views: its search's first 40 plans, rolled out again in the training envs |
 | `belief` | the belief set: the training envs near the test env under the experiment |
 | `examination` | `Examiner`: everything a detection computes before its verdict |
