@@ -15,7 +15,7 @@ from galilai_detect.galilai.curiosity import (
     candidate_bipartitions,
 )
 from galilai_detect.galilai.distances import euclidean, resolve_distance, standardized_euclidean
-from galilai_detect.galilai.verdict import is_alone, isolation_mask
+from galilai_detect.galilai.verdict import is_alone, isolation_masks
 
 
 def paper_reward(d: np.ndarray, c1: list[int], c2: list[int]) -> float:
@@ -96,9 +96,8 @@ def test_verdict_is_alone():
     assert is_alone(np.array([0, 0, 0, 1]), 3)
     assert not is_alone(np.array([0, 1, 0, 1]), 3)
     assert not is_alone(np.array([0, 0, 1, 0]), 3)
-    mask = isolation_mask(4, 3)
-    assert mask.tolist() == [[False, False, False, True]]
-    assert isolation_mask(3, 0).tolist() == [[False, True, True]]
+    assert isolation_masks(4)[3].tolist() == [False, False, False, True]
+    assert isolation_masks(3)[0].tolist() == [False, True, True]
 
 
 def test_euclidean_distance_matches_a_direct_computation():
