@@ -15,11 +15,11 @@ import gymnasium as gym
 from galilai_envs.distribution import TaskDistribution
 from galilai_envs.factors import CausalFactorsMixin, FactorSpec, factor_table
 from galilai_envs.locomotion import CausalHalfCheetahEnv, CausalHopperEnv, CausalWalker2dEnv
-from galilai_envs.wrappers import ScheduledIntervention
+from galilai_envs.wrappers import CheckedReset, ScheduledIntervention
 
 __all__ = [
     "CausalFactorsMixin", "FactorSpec", "factor_table", "ENV_IDS", "TaskDistribution",
-    "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv", "ScheduledIntervention",
+    "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv", "ScheduledIntervention", "CheckedReset",
 ]
 __version__ = "0.1.0"
 
@@ -34,7 +34,10 @@ _REGISTRY = {
     "GalilAI/FetchPush-v0": ("galilai_envs.fetch:CausalFetchPushEnv", 50),  # as FetchPush-v4
 }
 ENV_IDS = tuple(_REGISTRY)
+#: Outermost on every id (``gym.make`` applies a spec's additional wrappers last): reset options
+#: are checked before ``TimeLimit`` and the others record a reset (see :class:`CheckedReset`).
+_CHECKED_RESET = gym.envs.registration.WrapperSpec("CheckedReset", "galilai_envs.wrappers:CheckedReset", {})
 
 for _id, (_entry, _steps) in _REGISTRY.items():
     if _id not in gym.registry:  # re-importing (e.g. in a subprocess) must not warn
-        gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps)
+        gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps, additional_wrappers=(_CHECKED_RESET,))

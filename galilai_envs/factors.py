@@ -331,6 +331,13 @@ class CausalFactorsMixin:
         return info
 
     # -- mid-episode interventions --------------------------------------------------------------
+    def check_reset_options(self, options: object) -> None:
+        """Raise the ``ValueError`` that ``reset(options=options)`` would raise; change nothing.
+
+        :class:`~galilai_envs.wrappers.CheckedReset`, outermost on every registered env, calls it
+        so that a refused reset is refused before Gymnasium's wrappers count it as a reset."""
+        self._check_options(options)
+
     def check_intervention(self, do: object) -> dict[str, float]:
         """``do`` validated as :meth:`intervene` (and ``reset(options={"do": ...})``) validate it:
         the values as floats, or the same ``ValueError``. Changes nothing."""

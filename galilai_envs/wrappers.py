@@ -9,7 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ScheduledIntervention"]
+__all__ = ["CheckedReset", "ScheduledIntervention"]
 
 
 def _check_step(at_step: object) -> tuple[int, int]:
@@ -23,6 +23,29 @@ def _check_step(at_step: object) -> tuple[int, int]:
             and at_step[0] <= at_step[1]):
         return int(at_step[0]), int(at_step[1])
     raise ValueError(f"at_step must be a step number >= 0 or a (low, high) range of them, low <= high; got {at_step!r}")
+
+
+class CheckedReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Checks ``reset``'s options before any inner wrapper sees the reset.
+
+    ``gym.make`` puts ``TimeLimit``, ``OrderEnforcing`` and the passive env checker around an env,
+    and each records a reset (zeroes its step count, marks the env reset, spends its one check of
+    the first reset) before passing it on. An env that then refuses the reset's options would
+    leave them counting a reset that never happened: the episode truncated at the wrong step, or
+    ``step`` allowed after a refused first reset. Every ``GalilAI/*`` id is registered with this
+    wrapper outermost: it asks the env (``check_reset_options``, a pure check) first, so a refused
+    reset raises the env's own ``ValueError`` and leaves every layer as it was.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        if not callable(getattr(env.unwrapped, "check_reset_options", None)):
+            raise ValueError(f"{type(env.unwrapped).__name__} has no causal factors whose reset options to check")
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        self.env.unwrapped.check_reset_options(options)  # type: ignore[attr-defined]  # raises before any layer changes
+        return self.env.reset(seed=seed, options=options)
 
 
 class ScheduledIntervention(gym.Wrapper):

@@ -7,6 +7,7 @@ Fetch take 0.2-0.3 s to build); construction-time errors necessarily build their
 from __future__ import annotations
 
 import copy
+import math
 import importlib.util
 import pickle
 from collections.abc import Callable, Iterator
@@ -266,3 +267,70 @@ def test_detect_names_another_robot_of_equal_spaces(name):
     detector.fit([gym.make("GalilAI/Walker2d-v0", do={"mass": m}) for m in (0.8, 1.2)], seed=0)
     with pytest.raises(ValueError, match="another robot than the training envs"):
         detector.detect(walker_and_cheetah()[1])
+
+
+# -- a refused reset changes no layer ---------------------------------------------------------------
+
+def wrapper_state(env: gym.Env) -> list[tuple[str, object]]:
+    """What Gymnasium's wrappers keep between calls: the step count, the reset flag, the checker's flags."""
+    state, layer = [], env
+    while isinstance(layer, gym.Wrapper):
+        for name in ("_elapsed_steps", "_has_reset", "checked_reset", "checked_step"):
+            if name in vars(layer):
+                state.append((f"{type(layer).__name__}.{name}", vars(layer)[name]))
+        layer = layer.env
+    return state
+
+
+#: The six env variants: each registered id, and TriFinger on its MuJoCo engine too.
+VARIANTS = [pytest.param(p.values[0], {}, id=p.values[0].split("/")[1], marks=p.marks) for p in IDS] + [
+    pytest.param(TRI, {"engine": "mujoco"}, id="TriFingerPush-v0-mujoco")]
+
+
+@pytest.fixture(scope="module")
+def variant() -> Iterator[Callable[[str, dict], gym.Env]]:
+    """``variant(env_id, kwargs)``: one ``gym.make(env_id, **kwargs)`` per variant for the module."""
+    built: dict[tuple, gym.Env] = {}
+
+    def get(env_id: str, kwargs: dict) -> gym.Env:
+        key = (env_id, tuple(sorted(kwargs.items())))
+        if key not in built:
+            built[key] = gym.make(env_id, **kwargs)
+        return built[key]
+
+    yield get
+    for env in built.values():
+        env.close()
+
+
+@pytest.mark.parametrize("options", [{"do": {"mass": math.nan}}, {"undo": "yes"}, {"bogus": 1}, "do"],
+                         ids=["nan-do", "bad-undo", "unknown-key", "not-a-dict"])
+@pytest.mark.parametrize(("env_id", "kwargs"), VARIANTS)
+def test_a_refused_reset_leaves_every_wrapper_as_it_was(env_id, kwargs, options, variant):
+    env = variant(env_id, kwargs)
+    a0, a1, _ = plan(env)
+    env.reset(seed=0)
+    env.step(a0)
+    before, factors = wrapper_state(env), env.unwrapped.causal_factors
+    assert ("TimeLimit._elapsed_steps", 1) in before
+    if options == {"do": {"mass": math.nan}}:
+        options = {"do": {first_factor(env_id): math.nan}}
+    with pytest.raises(ValueError):
+        env.reset(options=options)
+    assert wrapper_state(env) == before and env.unwrapped.causal_factors == factors
+    env.step(a1)
+    assert ("TimeLimit._elapsed_steps", 2) in wrapper_state(env)  # the episode's count goes on
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), VARIANTS)
+def test_a_refused_first_reset_still_needs_a_reset_before_step(env_id, kwargs):
+    env = gym.make(env_id, **kwargs)
+    fresh = wrapper_state(env)
+    with pytest.raises(ValueError, match="must be finite"):
+        env.reset(options={"do": {first_factor(env_id): math.nan}})
+    assert wrapper_state(env) == fresh
+    with pytest.raises(gym.error.ResetNeeded):  # not a TypeError from deep inside the env
+        env.step(plan(env)[0])
+    env.reset(seed=0)  # and the first reset that succeeds runs the passive checker's checks
+    assert all(v is True for k, v in wrapper_state(env) if k.endswith(("_has_reset", "checked_reset")))
+    env.close()
