@@ -104,5 +104,22 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "Calibration":
-        return cls(str(data["statistic"]), float(data["alpha"]),
-                   tuple(float(s) for s in data["probe_statistics"]), str(data["source"]))
+        """The calibration :meth:`to_dict` gave; ``ValueError`` for anything else (a statistic that
+        is a boolean, a string other than ``"inf"`` or ``"-inf"``, or not a number, say)."""
+        statistic, alpha, source, probes = (data["statistic"], data["alpha"], data["source"],
+                                            data["probe_statistics"])
+        if not isinstance(statistic, str) or not isinstance(source, str):
+            raise ValueError(f"statistic and source must be strings, got {statistic!r} and {source!r}")
+        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
+            raise ValueError(f"alpha must be a number, got {alpha!r}")
+        if not isinstance(probes, (list, tuple)):
+            raise ValueError(f"probe_statistics must be a list, got {probes!r}")
+        values = []
+        for s in probes:
+            if isinstance(s, str) and s in ("inf", "-inf"):
+                values.append(float(s))
+            elif isinstance(s, (int, float)) and not isinstance(s, bool):
+                values.append(float(s))
+            else:
+                raise ValueError(f"a probe statistic must be a number (or 'inf', '-inf'), got {s!r}")
+        return cls(statistic, float(alpha), tuple(values), source)

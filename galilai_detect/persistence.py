@@ -5,19 +5,37 @@ from one (``from_state(state)``); this module writes that state to a directory a
 
 | file | content |
 |---|---|
-| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, the manifest |
+| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, the training envs' signature, the manifest |
 | `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
 | the backend's files | the training envs' copies, where kept and storable (MuJoCo: `train_<i>.mjb`, `train_<i>.npz`) |
 
 The manifest (``detector.json["manifest"]``) holds ``files``, the SHA-256 of every other file
-(``{name: hex digest}``), and ``arrays``, for each array its ``shape``, ``dtype`` (numpy's
-``dtype.str``) and the SHA-256 of its C-ordered bytes. Loading trusts nothing it reads:
+(``{name: hex digest}``), ``arrays``, for each array its ``shape``, ``dtype`` (numpy's
+``dtype.str``) and the SHA-256 of its C-ordered bytes, and ``"detector.json"``, the SHA-256 of
+``detector.json``'s own object without that entry, serialised as canonical JSON
+(``json.dumps(obj, sort_keys=True, separators=(",", ":"))``). The hashes are of the bytes this save
+wrote, each file read back and compared after it was written.
 
-1. every file the manifest lists must exist and match its hash, every array its shape, dtype and
-   hash (a truncated, tampered or missing file is refused before it is parsed);
+A save is written into a new hidden sibling directory (``.NAME.saving-<pid>-<random>``) and only
+then renamed into place, replacing the previous save at once (on Linux the two directories are
+swapped atomically), so a save that fails part-way (a full disk, ``kill -9``) leaves the previous
+save as it was. A directory that holds anything but a save's files is not replaced. What a killed
+save left beside it is removed by the next save to the same path.
+
+The training envs' *signature* (what their backend compares before running envs together: spaces,
+control timing such as ``frame_skip``, the robot's structure id) is stored too, and checked
+against the copies at every load, ``verify=False`` or not: a save is never loaded onto another
+robot.
+
+Loading trusts nothing it reads:
+
+1. ``detector.json`` must match its own hash, every file the manifest lists must exist and match
+   its hash, every array its shape, dtype and hash (a truncated, tampered or missing file, or a
+   hand edit of ``detector.json``, is refused before it is parsed);
 2. the detector's ``from_state`` checks what the content means (shapes consistent with the
    number of training envs, finite values, labels in range, valid parameters and thresholds), so
-   a hand-edited ``detector.json`` whose hashes were recomputed is refused too;
+   a hand-edited ``detector.json`` whose hashes were recomputed is refused too; the copies
+   must have the stored signature;
 3. the detector's ``check_copies()``, where it has one, replays what the fit recorded on the
    training envs' copies (GalilAI: the learned experiment, one rollout per env) and refuses
    copies that do not reproduce it: training envs passed to ``load`` other than the fit's (or in
@@ -28,15 +46,22 @@ Whatever is wrong, loading raises one :class:`CorruptDetectorError` (a ``ValueEr
 
 A detector whose backend cannot store its copies (the step loop, the process pool) needs the
 training envs again at load time, in the same order. Format version 3 added the manifest and the
-checks; directories of earlier versions are refused (fit and save again): loading them would mean
-trusting them unchecked.
+checks, version 4 the signature and the hash of ``detector.json``; directories of earlier versions
+are refused (fit and save again): loading them would mean trusting them unchecked.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import hashlib
+import io
 import json
 import math
+import os
+import shutil
+import sys
+import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -47,13 +72,13 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = ["DetectorState", "StatefulDetector", "Persistent", "CorruptDetectorError", "save_detector",
-           "load_detector", "array_digest", "file_digest", "state_value", "state_array", "check_number", "FORMAT",
-           "FORMAT_VERSION"]
+           "load_detector", "array_digest", "file_digest", "meta_digest", "npz_bytes", "write_checked", "state_value",
+           "state_array", "check_number", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "galilai-detector"
-#: 3: a manifest of hashes, and checked loading (2: one layout for every detector; 1: GalilAI and
-#: the PNN each had their own).
-FORMAT_VERSION = 3
+#: 4: the training envs' signature and the hash of detector.json itself; 3: a manifest of hashes,
+#: and checked loading (2: one layout for every detector; 1: GalilAI and the PNN each had their own).
+FORMAT_VERSION = 4
 META_FILE = "detector.json"
 ARRAYS_FILE = "arrays.npz"
 
@@ -186,29 +211,177 @@ def check_number(value: Any, what: str, finite: bool = True) -> float:
     return value
 
 
+def meta_digest(meta: Mapping[str, Any]) -> str:
+    """The manifest's hash of ``detector.json``: SHA-256 of its object without the entry
+    ``manifest["detector.json"]``, as canonical JSON (sorted keys, no spaces)."""
+    body = dict(meta)
+    manifest = body.get("manifest")
+    if isinstance(manifest, Mapping):
+        body["manifest"] = {k: v for k, v in manifest.items() if k != META_FILE}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def jsonable_signature(signature: Sequence[Any]) -> list[Any]:
+    """A backend signature as it reads back from JSON (tuples become lists)."""
+    return json.loads(json.dumps(list(signature)))
+
+
 # -- saving ----------------------------------------------------------------------------------------
+#: The prefix of the directory a save is written into before it replaces ``NAME``: ``.NAME`` + this.
+_SAVING = ".saving-"
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """``arrays`` as the bytes of an ``.npz`` archive (what ``np.savez`` writes)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def write_checked(path: Path, data: bytes) -> str:
+    """Write ``data`` to the new file ``path``, flushed to disk, read back and compared; its SHA-256.
+
+    Raises ``OSError`` for a write that failed or a file that does not read back as ``data``."""
+    with open(path, "xb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    digest = hashlib.sha256(data).hexdigest()
+    if file_digest(path) != digest:
+        raise OSError(errno.EIO, f"{path.name} does not read back as the {len(data)} bytes written to it", str(path))
+    return digest
+
+
+def _is_save_file(name: str) -> bool:
+    from galilai_detect.backends import BACKENDS
+
+    return name in (META_FILE, ARRAYS_FILE) or any(cls.is_copy_file(name) for cls in BACKENDS.values())
+
+
+def _check_replaceable(path: Path) -> None:
+    """``FileExistsError`` unless ``path`` is missing, or a directory that holds only a save's files."""
+    if not path.exists():
+        return
+    if not path.is_dir():
+        raise FileExistsError(errno.EEXIST, "cannot save a detector there: it is a file, not a directory", str(path))
+    for entry in path.iterdir():
+        if not (entry.is_file() and _is_save_file(entry.name)):
+            raise FileExistsError(errno.EEXIST, f"cannot save a detector there: it holds {entry.name!r}, which no "
+                                  "save writes, and a save replaces the whole directory (save into a new or empty "
+                                  "directory, or over an earlier save)", str(path))
+
+
+def _remove_leftovers(path: Path) -> None:
+    """Remove what saves to ``path`` that were killed left beside it (their process is gone)."""
+    prefix = f".{path.name}{_SAVING}"
+    for entry in path.parent.glob(f"{prefix}*"):
+        pid = entry.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:  # the save's process is gone: what it left is garbage
+            shutil.rmtree(entry, ignore_errors=True)
+        except OSError:  # alive (another user's, say): leave it
+            pass
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the directories ``a`` and ``b`` atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False
+    where the system cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # a system that cannot open directories
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _replace_directory(path: Path, files: Mapping[str, bytes]) -> None:
+    """Make ``path`` a directory of exactly ``files`` (name -> bytes, written in order), all at once:
+    written into a new sibling, then renamed over ``path``; on any failure ``path`` is as it was."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _check_replaceable(path)
+    _remove_leftovers(path)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}{_SAVING}{os.getpid()}-", dir=path.parent))
+    try:
+        for name, data in files.items():
+            write_checked(staging / name, data)
+        _fsync_dir(staging)
+        if not path.exists():
+            os.rename(staging, path)
+        elif _exchange(staging, path):  # staging now holds the previous save
+            shutil.rmtree(staging)
+        else:  # two renames: the previous save is out of place only between them
+            previous = staging.with_name(staging.name + "-previous")
+            os.rename(path, previous)
+            try:
+                os.rename(staging, path)
+            except BaseException:
+                os.rename(previous, path)
+                raise
+            shutil.rmtree(previous)
+        _fsync_dir(path.parent)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
 def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
     """Write ``detector.get_state()`` to the directory ``path`` (created if needed).
 
-    ``detector.json`` is written last, so an interrupted save into a directory that held another
-    save leaves files that no longer match its manifest: loading refuses them.
+    The save is written beside ``path`` and renamed into place once complete, so a previous save
+    at ``path`` is replaced whole or not at all (see the module's docstring).
+
+    Raises:
+        FileExistsError: ``path`` is a file, or a directory holding files that are not a save's.
+        OSError: a file could not be written (the disk is full, say), or does not read back as
+            written; the previous save, if any, is unchanged.
     """
     from galilai_detect.backends import BACKENDS
 
     state = detector.get_state()
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
+    if path.is_symlink():
+        path = path.resolve()
+    _check_replaceable(path)  # before any work
     backend_cls = BACKENDS[state.backend] if state.copies else None
-    stored = backend_cls is not None and backend_cls.save_copies(state.copies, path)
+    copy_files = backend_cls.dump_copies(state.copies) if backend_cls is not None else None
+    stored = copy_files is not None
+    if backend_cls is not None and stored and sorted(copy_files) != sorted(backend_cls.copy_files(len(state.copies))):
+        raise ValueError(f"the {backend_cls.name!r} backend dumped {sorted(copy_files)}, not the files it reads back")
     arrays = {k: np.asarray(v) for k, v in state.arrays.items()}
-    np.savez(path / ARRAYS_FILE, **arrays)
-    files = [ARRAYS_FILE, *(backend_cls.copy_files(len(state.copies)) if backend_cls is not None and stored else [])]
-    manifest = {"files": {name: file_digest(path / name) for name in files},
+    files = {ARRAYS_FILE: npz_bytes(arrays), **(copy_files or {})}
+    manifest = {"files": {name: hashlib.sha256(data).hexdigest() for name, data in files.items()},
                 "arrays": {k: array_digest(a) for k, a in arrays.items()}}
+    signature = jsonable_signature(backend_cls.signature(state.copies[0])) if backend_cls is not None else None
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "detector": state.detector, "params": state.params,
             "meta": state.meta, "backend": state.backend, "n_copies": len(state.copies), "copies_stored": stored,
-            "manifest": manifest}
-    (path / META_FILE).write_text(json.dumps(meta, indent=2))
+            "signature": signature, "manifest": manifest}
+    meta = json.loads(json.dumps(meta))  # as loading will read it (tuples as lists, keys as strings)
+    meta["manifest"][META_FILE] = meta_digest(meta)
+    files[META_FILE] = json.dumps(meta, indent=2).encode()
+    _replace_directory(path, files)
     return path
 
 
@@ -257,6 +430,18 @@ def _read_arrays(path: Path, entries: Mapping[str, Any]) -> dict[str, np.ndarray
     return arrays
 
 
+def _check_signatures(backend_cls: type[Any], copies: Sequence[Any], stored_signature: list[Any],
+                      stored: bool) -> None:
+    """``ValueError`` naming the first copy whose signature is not the one the save recorded."""
+    from galilai_detect.backends.base import signature_mismatch
+
+    for i, c in enumerate(copies):
+        signature = jsonable_signature(backend_cls.signature(c))
+        if signature != stored_signature:
+            what = f"training env #{i}" + ("" if stored else " passed to load")
+            raise ValueError(signature_mismatch(signature, stored_signature, what, "the envs it was fitted on"))
+
+
 def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True) -> Any:
     """Read a detector written by :func:`save_detector`, of whatever kind it is, checked.
 
@@ -273,8 +458,10 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
     Raises:
         FileNotFoundError: no ``detector.json`` at ``path``.
         ValueError: a save of another format version, or missing ``train_envs`` the save needs.
-        CorruptDetectorError: anything wrong with the files or their content, or training envs
-            whose rollouts differ from the fit's (the message names the first such env).
+        CorruptDetectorError: anything wrong with the files or their content, training envs of
+            another signature than the fit's (spaces, control timing, robot; checked even with
+            ``verify=False``), or training envs whose rollouts differ from the fit's (the message
+            names the first such env).
     """
     from galilai_detect.backends import BACKENDS
     from galilai_detect.registry import resolve_detector_class
@@ -294,6 +481,8 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
         raise ValueError(f"{meta_file} is not a saved detector of format version {FORMAT_VERSION} "
                          f"(found {meta.get('format')!r} version {meta.get('version')!r}; fit and save it again)")
     with _reading(path):
+        if state_value(meta, "manifest", dict, META_FILE).get(META_FILE) != meta_digest(meta):
+            raise ValueError(f"{META_FILE} does not match its hash in the manifest (edited since it was saved)")
         n = state_value(meta, "n_copies", int, META_FILE)
         stored = state_value(meta, "copies_stored", bool, META_FILE)
         backend = state_value(meta, "backend", str, META_FILE)
@@ -309,6 +498,7 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
         copies: list[Any] = []
         if backend_cls is not None:
             copies = backend_cls.load_copies(path, n) if stored else [backend_cls.copy_env(e) for e in train_envs or ()]
+            _check_signatures(backend_cls, copies, state_value(meta, "signature", list, META_FILE), stored)
         arrays = _read_arrays(path, entries)
         state = DetectorState(state_value(meta, "detector", str, META_FILE), state_value(meta, "params", dict, META_FILE),
                               state_value(meta, "meta", dict, META_FILE), arrays, backend, copies)

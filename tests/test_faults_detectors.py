@@ -231,3 +231,82 @@ def test_galilai_refuses_bad_arguments_at_construction(kwargs, match):
 def test_pnn_refuses_bad_arguments_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
         PNNDetector(**kwargs)
+
+
+# -- passive monitoring: no silent NaN -------------------------------------------------------------
+PASSIVE = {"gaussian": {}, "knn": {}, "linear": {},
+           "pedm": {"ensemble_size": 2, "hidden_sizes": (16,), "epochs": 2}}
+
+
+def passive_rows(n: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Transitions of a noisy linear system: obs (n, 3), actions (n, 2)."""
+    rng = np.random.default_rng(seed)
+    obs, actions = rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 2))
+    next_obs = obs + 0.1 * actions @ np.ones((2, 3)) + 0.01 * rng.normal(size=(n, 3))
+    return obs, actions, next_obs
+
+
+@pytest.mark.parametrize("name", ["gaussian", "knn", "linear"])
+def test_nan_written_into_the_callers_arrays_after_construction_never_reaches_a_fit(name):
+    from galilai_detect.passive import Transitions
+    from galilai_detect.registry import make_passive_detector
+
+    obs, actions, next_obs = passive_rows()
+    rows = Transitions(obs, actions, next_obs)
+    clean = make_passive_detector(name, PASSIVE[name]).fit(Transitions(*passive_rows())).score(rows)
+    obs[5] = np.nan  # the caller reuses its buffers
+    next_obs[7, 1] = np.nan
+    detector = make_passive_detector(name, PASSIVE[name]).fit(rows)
+    scores = detector.score(rows)
+    assert np.isfinite(scores).all()
+    np.testing.assert_array_equal(scores, clean)
+    with pytest.raises(ValueError, match="read-only"):
+        rows.obs[0] = np.nan  # and the rows themselves cannot be changed behind the detector's back
+
+
+@pytest.mark.parametrize("name", list(PASSIVE))
+def test_a_detector_never_returns_nan_scores(name, monkeypatch):
+    from galilai_detect.passive import Transitions
+    from galilai_detect.registry import make_passive_detector
+
+    detector = make_passive_detector(name, PASSIVE[name]).fit(Transitions(*passive_rows()))
+    rows = Transitions(*passive_rows(10, seed=1))
+    monkeypatch.setattr(type(detector), "_score", lambda self, t: np.full(len(t), np.nan))  # a broken score
+    with pytest.raises(ValueError, match=f"{type(detector).__name__} gave NaN scores for 10 of 10 rows"):
+        detector.score(rows)
+
+
+@pytest.mark.parametrize("kind", ["error", "nll"])
+def test_pedm_scores_finite_inputs_far_out_without_overflow(kind):
+    from galilai_detect.passive import PEDMDetector, Transitions
+
+    detector = PEDMDetector(**{**PASSIVE["pedm"], "score": kind}).fit(Transitions(*passive_rows()))
+    obs, actions, next_obs = passive_rows(4, seed=1)
+    obs[1] *= 1e20
+    next_obs[2] += 1e20
+    obs[3] = 1e300  # beyond what float64 arithmetic holds: reported as infinitely unlikely
+    rows = Transitions(obs, actions, next_obs)
+    scores = detector.score(rows)
+    assert not np.isnan(scores).any() and np.isfinite(scores[:3]).all() and scores[3] == np.inf, scores
+    assert min(scores[1], scores[2]) > 1e3 * scores[0]
+    steps = [detector.score_step(o, a, n) for o, a, n in zip(obs, actions, next_obs, strict=True)]
+    assert not np.isnan(steps).any() and steps[3] == np.inf
+    np.testing.assert_allclose(steps[:3], scores[:3], rtol=1e-4)
+
+
+@pytest.mark.parametrize("aggregate", ["Raw()", "WindowMean(3)", "CUSUM(1.0)"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_online_aggregates_refuse_what_the_batch_ones_refuse(aggregate, bad):
+    from galilai_detect.passive import CUSUM, Raw, WindowMean  # noqa: F401  (named by the parameter)
+
+    spec = eval(aggregate)
+    scores = [5.0, 190.0, bad, 2.0]
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        spec.apply(scores)
+    state = spec.online()
+    before = [state.update(s) for s in scores[:2]]
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        state.update(bad)
+    # the refused score changed nothing: the alarm-worthy 190 is still in the statistic
+    assert state.update(2.0) == spec.apply([5.0, 190.0, 2.0])[-1]
+    assert before == list(spec.apply(scores[:2]))

@@ -269,6 +269,58 @@ def test_detect_names_another_robot_of_equal_spaces(name):
         detector.detect(walker_and_cheetah()[1])
 
 
+# -- envs stepped otherwise ------------------------------------------------------------------------
+
+def hoppers(*frame_skips: int) -> list[gym.Env]:
+    return [gym.make("GalilAI/Hopper-v0", frame_skip=f) for f in frame_skips]
+
+
+@pytest.mark.parametrize("cls", BACKENDS, ids=lambda c: c.name)
+def test_every_backend_refuses_envs_of_another_frame_skip(cls):
+    four, five = (cls.copy_env(e) for e in hoppers(4, 5))
+    with pytest.raises(ValueError, match=r"control timing \(frame_skip 4 vs frame_skip 5"):
+        check_compatible(cls, [four, five])
+    with pytest.raises(ValueError, match=r"probe env #0 differs from the training envs in its control timing"):
+        copy_like(cls, hoppers(5), cls.signature(four))
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "step_loop", "process"])
+def test_fit_refuses_training_envs_of_mixed_frame_skip_on_every_backend(backend, monkeypatch):
+    def no_rollout(self, actions):
+        raise AssertionError("a rollout ran before the envs were checked")
+
+    for cls in BACKENDS:
+        monkeypatch.setattr(cls, "rollout", no_rollout)
+    detector = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), backend=backend, n_threads=1,
+                               progress=False, verdict="paper")
+    with pytest.raises(ValueError, match="control timing"):
+        detector.fit(hoppers(4, 4, 5), seed=0)
+
+
+@pytest.mark.parametrize("backend", ["step_loop", "process"])
+def test_detect_refuses_a_test_env_of_another_frame_skip_on_every_backend(backend):
+    detector = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1, n_actions=2, hold=5), backend=backend,
+                               n_threads=1, progress=False, verdict="paper")
+    detector.fit([gym.make("GalilAI/Hopper-v0", do={"mass": m}) for m in (0.8, 1.2)], seed=0)
+    with pytest.raises(ValueError, match="the test env is stepped otherwise than the training envs: frame_skip 5 "
+                                         "vs frame_skip 4"):
+        detector.detect(hoppers(5)[0])
+
+
+@pytest.mark.skipif(not HAVE_MANIPULATION, reason="the manipulation extra is not installed")
+def test_trifinger_on_pybullet_refuses_another_action_repeat():
+    envs = [gym.make(TRI, action_repeat=r) for r in (10, 5)]
+    try:
+        ten, five = (ProcessPoolBackend.copy_env(e) for e in envs)
+        with pytest.raises(ValueError, match=r"control timing \(action_repeat 10 vs action_repeat 5"):
+            check_compatible(ProcessPoolBackend, [ten, five])
+        with pytest.raises(ValueError, match="control timing"):
+            copy_like(ProcessPoolBackend, envs[1:], ProcessPoolBackend.signature(ten))
+    finally:
+        for e in envs:
+            e.close()
+
+
 # -- a refused reset changes no layer ---------------------------------------------------------------
 
 def wrapper_state(env: gym.Env) -> list[tuple[str, object]]:

@@ -9,9 +9,13 @@ semantic checks of the detector can catch it.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import shutil
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,6 +26,7 @@ import numpy as np
 import pytest
 import torch
 
+import galilai_detect
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
 from galilai_detect.backends import MujocoBackend
@@ -86,7 +91,17 @@ def read_json(d: Path) -> dict[str, Any]:
     return json.loads((d / "detector.json").read_text())
 
 
-def write_json(d: Path, meta: dict[str, Any]) -> None:
+def meta_digest(meta: dict[str, Any]) -> str:
+    """The manifest's hash of ``detector.json``: its object less this entry, as canonical JSON."""
+    body = json.loads(json.dumps(meta))
+    body["manifest"].pop("detector.json", None)
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def write_json(d: Path, meta: dict[str, Any], recompute: bool = True) -> None:
+    """Write ``detector.json``; with ``recompute``, its own hash in the manifest too (a careful forger)."""
+    if recompute and isinstance(meta.get("manifest"), dict):
+        meta["manifest"]["detector.json"] = meta_digest(meta)
     (d / "detector.json").write_text(json.dumps(meta))
 
 
@@ -112,10 +127,10 @@ def edit_arrays(d: Path, recompute: bool = True, **changes: Callable[[np.ndarray
         rehash(d, "arrays.npz")
 
 
-def edit_json(d: Path, fn: Callable[[dict[str, Any]], None]) -> None:
+def edit_json(d: Path, fn: Callable[[dict[str, Any]], None], recompute: bool = True) -> None:
     meta = read_json(d)
     fn(meta)
-    write_json(d, meta)
+    write_json(d, meta, recompute)
 
 
 def refused(d: Path, match: str = "", envs: list[gym.Env] | None = None) -> CorruptDetectorError:
@@ -134,7 +149,8 @@ def first_model_tensor(d: Path) -> str:
 # -- the manifest ----------------------------------------------------------------------------------
 def test_a_save_lists_every_file_and_array_with_its_hash(galilai_save, pnn_save):
     meta = read_json(galilai_save)
-    assert meta["version"] == 3
+    assert meta["version"] == 4
+    assert meta["manifest"]["detector.json"] == meta_digest(meta)
     files = meta["manifest"]["files"]
     assert set(files) == {"arrays.npz"} | {f"train_{i}.{ext}" for i in range(3) for ext in ("mjb", "npz")}
     assert all(sha256(galilai_save / name) == digest for name, digest in files.items())
@@ -148,10 +164,11 @@ def test_a_save_lists_every_file_and_array_with_its_hash(galilai_save, pnn_save)
     assert isinstance(load_detector(pnn_save), PNNDetector)
 
 
-def test_format_version_2_is_refused_with_the_way_out(galilai_save, copy_of):
+@pytest.mark.parametrize("version", [2, 3])
+def test_an_earlier_format_version_is_refused_with_the_way_out(version, galilai_save, copy_of):
     d = copy_of(galilai_save)
-    edit_json(d, lambda m: m.update(version=2))
-    with pytest.raises(ValueError, match="version 2; fit and save it again"):
+    edit_json(d, lambda m: m.update(version=version))
+    with pytest.raises(ValueError, match=f"version {version}; fit and save it again"):
         load_detector(d)
 
 
@@ -319,3 +336,138 @@ def test_a_model_file_of_another_mass_is_refused_even_with_its_hash_recomputed(g
     rehash(d, "train_1.mjb")
     err = refused(d, "training env #1")  # the replay of the learned experiment
     assert "verify=False" in str(err)
+
+
+# -- saving over a save ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def other_save(tmp_path_factory) -> Path:
+    """Another GalilAI fit (other masses, another seed): what a new save writes over an old one."""
+    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5).fit(train_envs((0.6, 1.1, 1.4)), seed=1)
+    return det.save(tmp_path_factory.mktemp("saves") / "other")
+
+
+def same_save(a: Path, b: Path) -> bool:
+    """The two directories hold the same files, byte for byte."""
+    names = sorted(p.name for p in a.iterdir())
+    return names == sorted(p.name for p in b.iterdir()) and all(
+        (a / n).read_bytes() == (b / n).read_bytes() for n in names)
+
+
+def siblings(d: Path) -> list[str]:
+    return sorted(p.name for p in d.parent.iterdir() if p.name != d.name)
+
+
+def test_a_save_that_fails_at_the_array_write_keeps_the_previous_save(galilai_save, other_save, copy_of,
+                                                                    monkeypatch):
+    d = copy_of(galilai_save)
+    before = siblings(d)
+    new = load_detector(other_save)
+    real = np.savez
+
+    def disk_full(file, *args, **arrays):
+        if "trajectories" not in arrays:  # the copies' own .npz files: written
+            return real(file, *args, **arrays)
+        if hasattr(file, "write"):
+            file.write(b"PK\x03\x04 half an archive")
+        else:
+            Path(file).write_bytes(b"PK\x03\x04 half an archive")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        new.save(d)
+    monkeypatch.undo()
+    assert same_save(d, galilai_save) and siblings(d) == before  # the old save, and no stray directory
+    assert isinstance(load_detector(d), GalilAIDetector)
+    new.save(d)  # and a save that succeeds replaces it whole
+    assert same_save(d, other_save) and siblings(d) == before
+
+
+KILLED_SAVE = """
+import os, signal, sys
+from galilai_detect import persistence
+
+def killed(path):  # the first file this save wrote is complete: die as kill -9 would kill it
+    os.kill(os.getpid(), signal.SIGKILL)
+
+detector = persistence.load_detector(sys.argv[1])
+persistence.file_digest = killed
+detector.save(sys.argv[2])
+"""
+
+
+def test_a_save_killed_part_way_keeps_the_previous_save(galilai_save, other_save, copy_of):
+    d = copy_of(galilai_save)
+    before = siblings(d)
+    env = {**os.environ, "PYTHONPATH": str(Path(galilai_detect.__file__).parents[1])}
+    done = subprocess.run([sys.executable, "-c", KILLED_SAVE, str(other_save), str(d)], env=env, cwd=d.parent,
+                          capture_output=True, timeout=120)
+    assert done.returncode == -9, done.stderr.decode()
+    assert same_save(d, galilai_save)
+    assert isinstance(load_detector(d), GalilAIDetector)
+    load_detector(other_save).save(d)  # the next save replaces it and removes what the killed one left
+    assert same_save(d, other_save) and siblings(d) == before
+
+
+def test_saving_refuses_to_replace_a_directory_of_other_files(other_save, tmp_path):
+    d = tmp_path / "mine"
+    d.mkdir()
+    (d / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        load_detector(other_save).save(d)
+    assert [p.name for p in d.iterdir()] == ["notes.txt"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    load_detector(other_save).save(empty)  # an empty directory is taken
+    assert same_save(empty, other_save)
+
+
+def test_a_model_file_mujoco_could_not_write_fails_the_save(galilai_save, other_save, copy_of, monkeypatch, capfd):
+    d = copy_of(galilai_save)
+    new = load_detector(other_save)
+
+    def cannot_write(model, filename=None, buffer=None):  # what MuJoCo does when it cannot write: warn, return
+        print(f"WARNING: Could not save model to '{filename}'")
+
+    monkeypatch.setattr(mujoco, "mj_saveModel", cannot_write)
+    with pytest.raises(OSError, match="train_0.mjb"):
+        new.save(d)
+    monkeypatch.undo()
+    assert same_save(d, galilai_save)  # no manifest of stale model files
+
+
+# -- what the save holds besides its files ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def walker_save(tmp_path_factory) -> Path:
+    envs = [gym.make("GalilAI/Walker2d-v0", do={"mass": m}) for m in MASSES]
+    det = GalilAIDetector(search=TINY, backend="step_loop", progress=False, verdict="paper").fit(envs, seed=0)
+    return det.save(tmp_path_factory.mktemp("saves") / "walker")
+
+
+def test_a_save_is_refused_onto_another_robot_even_unverified(walker_save):
+    # HalfCheetah stepped like Walker2d: the same spaces and bounds, another robot
+    cheetahs = [gym.make("GalilAI/HalfCheetah-v0", frame_skip=4, do={"mass": m}) for m in MASSES]
+    with pytest.raises(ValueError, match=CORRUPT + ".*training env #0 passed to load is another robot than the envs it was fitted on"):
+        load_detector(walker_save, cheetahs, verify=False)
+    walkers = [gym.make("GalilAI/Walker2d-v0", do={"mass": m}) for m in MASSES]
+    assert load_detector(walker_save, walkers, verify=False).is_fitted
+
+
+@pytest.mark.parametrize("which,edit", [
+    ("pnn", lambda m: m["meta"].update(hold=m["meta"]["hold"] // 2)),
+    ("galilai", lambda m: (m["params"].update(alpha=0.25), m["meta"]["calibration"].update(alpha=0.25))),
+    ("galilai", lambda m: m["meta"]["calibration"].update(
+        probe_statistics=[True] * len(m["meta"]["calibration"]["probe_statistics"]))),
+    ("galilai", lambda m: m["params"].update(k=2)),
+], ids=["pnn-hold", "both-alphas", "probe-statistics-true", "galilai-k"])
+def test_an_edited_detector_json_is_refused(which, edit, galilai_save, pnn_save, copy_of):
+    d = copy_of(galilai_save if which == "galilai" else pnn_save)
+    edit_json(d, edit, recompute=False)
+    refused(d, "detector.json does not match its hash in the manifest")
+
+
+def test_probe_statistics_that_are_not_numbers_are_refused_even_with_the_hash_recomputed(galilai_save, copy_of):
+    d = copy_of(galilai_save)
+    edit_json(d, lambda m: m["meta"]["calibration"].update(
+        probe_statistics=[True] * len(m["meta"]["calibration"]["probe_statistics"])))
+    refused(d, "probe statistic")

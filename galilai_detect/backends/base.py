@@ -11,7 +11,27 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch"]
+__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch",
+           "control_timing", "TIMING_ATTRIBUTES"]
+
+#: The attributes that say how many simulator steps one env step takes, in the order they are
+#: looked for: Gymnasium's MuJoCo envs (``frame_skip``), TriFinger on pybullet (``action_repeat``),
+#: Gymnasium-Robotics' envs (``n_substeps``).
+TIMING_ATTRIBUTES = ("frame_skip", "action_repeat", "n_substeps")
+
+
+def control_timing(env: Any) -> tuple[str, int] | None:
+    """How ``env`` (or its unwrapped base) steps its simulator per env step, as ``(attribute,
+    value)`` for the first of :data:`TIMING_ATTRIBUTES` it has, or ``None`` if it has none.
+
+    Every backend's signature holds it, so envs stepped differently are never run together nor
+    compared, whichever backend runs them."""
+    base = getattr(env, "unwrapped", env)
+    for name in TIMING_ATTRIBUTES:
+        value = getattr(base, name, None)
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            return (name, int(value))
+    return None
 
 
 @dataclass(frozen=True)
@@ -73,8 +93,9 @@ class ExperimentBackend(ABC):
     @staticmethod
     @abstractmethod
     def signature(copy: Any) -> tuple:
-        """What must agree between copies run together (spaces, sizes, the robot's
-        :func:`~galilai_envs.structure.structure_id`); compared for errors."""
+        """What must agree between copies run together, compared for errors: spaces and sizes,
+        then the control timing (:func:`control_timing`), then the robot's
+        :func:`~galilai_envs.structure.structure_id`, always the last two entries."""
 
     @property
     @abstractmethod
@@ -86,19 +107,36 @@ class ExperimentBackend(ABC):
         """Apply each of ``actions`` ``(plans, steps, action_dim)`` to every copy."""
 
     @classmethod
-    def save_copies(cls, copies: Sequence[Any], directory: Path) -> bool:
-        """Write ``copies`` into ``directory`` for :meth:`load_copies`; False if this backend cannot.
+    def dump_copies(cls, copies: Sequence[Any]) -> dict[str, bytes] | None:
+        """The files that store ``copies`` for :meth:`load_copies`, ``{name: bytes}``, each checked
+        to be what it should be; ``None`` if this backend cannot store copies.
 
         Backends whose copies are live simulators (a pybullet client, a Python env object) cannot
         store them without pickle: a saved detector then needs the training envs again.
         """
-        return False
+        return None
+
+    @classmethod
+    def save_copies(cls, copies: Sequence[Any], directory: Path) -> bool:
+        """Write :meth:`dump_copies` into ``directory``; False if this backend cannot store copies."""
+        from galilai_detect.persistence import write_checked
+
+        files = cls.dump_copies(copies)
+        for name, data in (files or {}).items():
+            write_checked(directory / name, data)
+        return files is not None
 
     @classmethod
     def copy_files(cls, n: int) -> list[str]:
-        """The names of the files :meth:`save_copies` writes for ``n`` copies and :meth:`load_copies`
+        """The names of the files :meth:`dump_copies` gives for ``n`` copies and :meth:`load_copies`
         reads: a saved detector's manifest hashes them, and loading checks them before parsing."""
         return []
+
+    @classmethod
+    def is_copy_file(cls, name: str) -> bool:
+        """Whether ``name`` is the name of one of :meth:`copy_files` for some count (a save may
+        replace a directory holding such files)."""
+        return False
 
     @classmethod
     def load_copies(cls, directory: Path, n: int) -> list[Any]:
@@ -146,25 +184,45 @@ def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], sig
                              f"{backend_cls.name!r} backend of the training envs")
         c = backend_cls.copy_env(env)
         if backend_cls.signature(c) != signature:
-            raise ValueError(f"{what} #{i} differs from the training envs in its spaces or robot structure: "
+            raise ValueError(f"{what} #{i} differs from the training envs in its "
+                             f"{signature_difference(backend_cls.signature(c), signature)}: "
                              f"{backend_cls.signature(c)} vs {signature}")
         copies.append(c)
     return copies
 
 
-def signature_mismatch(test: tuple, train: tuple, what: str = "the test env") -> str:
-    """Why ``what``'s signature ``test`` differs from the training envs' ``train``: its spaces and
-    sizes, or (with equal spaces) the robot itself. Every backend's signature ends with the robot's
-    structure id."""
+def _timing(signature: tuple) -> str:
+    timing = signature[-2]
+    return "no declared timing" if timing is None else f"{timing[0]} {timing[1]}"
+
+
+def signature_difference(a: tuple, b: tuple) -> str:
+    """What differs between two signatures, in words: the robot, the control timing, or the spaces."""
+    if a[:-1] == b[:-1]:
+        return f"robot structure (structure id {a[-1]} vs {b[-1]})"
+    if a[:-2] == b[:-2]:
+        return f"control timing ({_timing(a)} vs {_timing(b)}: one env step is another number of simulator steps)"
+    return f"spaces ({a} vs {b})"
+
+
+def signature_mismatch(test: tuple, train: tuple, what: str = "the test env", against: str = "the training envs") -> str:
+    """Why ``what``'s signature ``test`` differs from ``train``, that of ``against``: the spaces and
+    sizes, the control timing, or (with equal spaces and timing) the robot itself. Every backend's
+    signature ends with the control timing and the robot's structure id."""
     if test[:-1] == train[:-1]:
-        return (f"{what} is another robot than the training envs (structure id {test[-1]} vs {train[-1]}): "
+        return (f"{what} is another robot than {against} (structure id {test[-1]} vs {train[-1]}): "
                 "same spaces, other bodies, joints or actuators")
-    return f"{what}'s spaces differ from the training envs': {test} vs {train}"
+    if test[:-2] == train[:-2]:
+        return (f"{what} is stepped otherwise than {against}: {_timing(test)} vs {_timing(train)} (one env step "
+                "is another number of simulator steps, so the same actions make another experiment)")
+    return f"{what}'s spaces differ from those of {against}: {test} vs {train}"
 
 
 def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any], what: str = "environments") -> None:
-    """Raise ``ValueError`` unless all copies share one signature (spaces, sizes, robot structure)."""
+    """Raise ``ValueError`` unless all copies share one signature (spaces, sizes, control timing,
+    robot structure)."""
     signatures = [backend_cls.signature(c) for c in copies]
     for i, s in enumerate(signatures[1:], start=1):
         if s != signatures[0]:
-            raise ValueError(f"{what} differ in their spaces or robot structure: #0 has {signatures[0]}, #{i} has {s}")
+            raise ValueError(f"{what} differ in their {signature_difference(signatures[0], s)}: "
+                             f"#0 has {signatures[0]}, #{i} has {s}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from mujoco import rollout as mj_rollout
 
 from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
+from galilai_detect.persistence import npz_bytes
 from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.perception import held_steps
 from galilai_envs.structure import mujoco_structure_id
@@ -22,6 +24,34 @@ from galilai_envs.structure import mujoco_structure_id
 __all__ = ["MujocoCopy", "MujocoBackend"]
 
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
+#: The names of a copy's files: ``train_<i>.mjb`` and ``train_<i>.npz``.
+_COPY_FILE = re.compile(r"train_\d+\.(mjb|npz)")
+#: The first int32 of every MJB file (MuJoCo's ``ID`` in its binary model format).
+_MJB_MAGIC = 54321
+
+
+def model_bytes(model: mujoco.MjModel, name: str = "the model") -> bytes:
+    """``model`` as MuJoCo's binary model file, checked to read back as the same model.
+
+    ``mj_saveModel`` only warns when it cannot write a file: serialised to memory and read back
+    here, a model that was not written raises ``OSError`` naming ``name`` instead."""
+    buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    try:
+        mujoco.mj_saveModel(model, None, buffer)
+    except Exception as exc:  # mujoco.FatalError: a buffer MuJoCo cannot write
+        raise OSError(f"could not write {name}: MuJoCo's mj_saveModel failed ({exc})") from exc
+    data = buffer.tobytes()
+    if len(data) < 4 or int(np.frombuffer(data[:4], np.int32)[0]) != _MJB_MAGIC:
+        raise OSError(f"could not write {name}: MuJoCo's mj_saveModel wrote no model")
+    try:
+        back = mujoco.MjModel.from_binary_path(name, {name: data})
+    except Exception as exc:
+        raise OSError(f"could not write {name}: the model MuJoCo wrote does not read back ({exc})") from exc
+    again = np.zeros(mujoco.mj_sizeModel(back), np.uint8)
+    mujoco.mj_saveModel(back, None, again)
+    if again.tobytes() != data:
+        raise OSError(f"could not write {name}: the model MuJoCo wrote reads back as another model")
+    return data
 
 
 @dataclass
@@ -88,17 +118,24 @@ class MujocoBackend(ExperimentBackend):
                           np.asarray(box.high, np.float64).copy(), float(getattr(base, "sensor_rate", 1.0)))
 
     @classmethod
-    def save_copies(cls, copies: Sequence[MujocoCopy], directory: Path) -> bool:
-        """Each copy as ``train_<i>.mjb`` (MuJoCo's binary model) and ``train_<i>.npz`` (state, timing)."""
+    def dump_copies(cls, copies: Sequence[MujocoCopy]) -> dict[str, bytes]:
+        """Each copy as ``train_<i>.mjb`` (MuJoCo's binary model, checked to read back as the copy's
+        model) and ``train_<i>.npz`` (state, timing)."""
+        files = {}
         for i, c in enumerate(copies):
-            mujoco.mj_saveModel(c.model, str(directory / f"train_{i}.mjb"))
-            np.savez(directory / f"train_{i}.npz", initial_state=c.initial_state, frame_skip=c.frame_skip,
-                     action_low=c.action_low, action_high=c.action_high, sensor_rate=c.sensor_rate)
-        return True
+            files[f"train_{i}.mjb"] = model_bytes(c.model, f"train_{i}.mjb")
+            files[f"train_{i}.npz"] = npz_bytes({"initial_state": c.initial_state, "frame_skip": c.frame_skip,
+                                                 "action_low": c.action_low, "action_high": c.action_high,
+                                                 "sensor_rate": c.sensor_rate})
+        return files
 
     @classmethod
     def copy_files(cls, n: int) -> list[str]:
         return [f"train_{i}.{ext}" for i in range(n) for ext in ("mjb", "npz")]
+
+    @classmethod
+    def is_copy_file(cls, name: str) -> bool:
+        return _COPY_FILE.fullmatch(name) is not None
 
     @classmethod
     def load_copies(cls, directory: Path, n: int) -> list[MujocoCopy]:
@@ -134,8 +171,8 @@ class MujocoBackend(ExperimentBackend):
     def signature(copy_: MujocoCopy) -> tuple:
         m = copy_.model
         # The robot's structure too: equal sizes and bounds do not make the same robot.
-        return ("mujoco", m.nq, m.nv, m.nu, m.na, copy_.frame_skip,
-                tuple(copy_.action_low.tolist()), tuple(copy_.action_high.tolist()), mujoco_structure_id(m))
+        return ("mujoco", m.nq, m.nv, m.nu, m.na, tuple(copy_.action_low.tolist()), tuple(copy_.action_high.tolist()),
+                ("frame_skip", copy_.frame_skip), mujoco_structure_id(m))
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
+from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, control_timing
 from galilai_detect.backends.step_loop import StepLoopBackend
 from galilai_envs.structure import structure_id
 
@@ -30,14 +30,16 @@ __all__ = ["PickledCopy", "ProcessPoolBackend"]
 
 @dataclass(frozen=True)
 class PickledCopy:
-    """A black-box copy of an env: its pickle (the env's own serialisation), its spaces and its
-    robot's :func:`~galilai_envs.structure.structure_id` (``None`` if the env has none)."""
+    """A black-box copy of an env: its pickle (the env's own serialisation), its spaces, its
+    robot's :func:`~galilai_envs.structure.structure_id` (``None`` if the env has none) and its
+    :func:`~galilai_detect.backends.base.control_timing`."""
 
     blob: bytes
     action_low: tuple[float, ...]
     action_high: tuple[float, ...]
     obs_dim: int
     structure_id: str | None = None
+    timing: tuple[str, int] | None = None
 
 
 _WORKER: StepLoopBackend | None = None
@@ -94,11 +96,11 @@ class ProcessPoolBackend(ExperimentBackend):
             raise ValueError(f"experiments need a continuous (Box) action space, got {base.action_space}")
         a = base.action_space
         return PickledCopy(pickle.dumps(base), tuple(np.ravel(a.low).tolist()), tuple(np.ravel(a.high).tolist()),
-                           spaces.flatdim(base.observation_space), structure_id(base))
+                           spaces.flatdim(base.observation_space), structure_id(base), control_timing(base))
 
     @staticmethod
     def signature(copy_: PickledCopy) -> tuple:
-        return ("process", copy_.action_low, copy_.action_high, copy_.obs_dim, copy_.structure_id)
+        return ("process", copy_.action_low, copy_.action_high, copy_.obs_dim, copy_.timing, copy_.structure_id)
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
+from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, control_timing
 from galilai_envs.structure import structure_id
 
 __all__ = ["StepLoopBackend"]
@@ -66,7 +66,7 @@ class StepLoopBackend(ExperimentBackend):
     def signature(copy_: gym.Env) -> tuple:
         a = copy_.action_space
         return ("step_loop", a.shape, tuple(np.ravel(a.low).tolist()), tuple(np.ravel(a.high).tolist()),
-                spaces.flatdim(copy_.observation_space), structure_id(copy_))
+                spaces.flatdim(copy_.observation_space), control_timing(copy_), structure_id(copy_))
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:

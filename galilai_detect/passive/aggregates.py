@@ -3,7 +3,8 @@
 A raw per-step score alarms fast but falsely often; aggregating over steps trades delay for fewer
 false alarms. Each aggregate is a small frozen spec with a pure ``apply(scores)`` over one
 episode's score sequence and an ``online()`` state that gives the same numbers one score at a
-time (the monitor's use):
+time (the monitor's use). Both refuse a NaN or infinite score with a ``ValueError`` (the online
+state unchanged by it):
 
 * :class:`Raw`: the score itself (no delay added).
 * :class:`WindowMean`: the mean of the last ``window`` scores (fewer at an episode's start). A
@@ -71,7 +72,8 @@ def _check_drift(drift: Any) -> None:
 
 
 class OnlineAggregate(Protocol):
-    """The running state of an aggregate: ``update(score) -> statistic``; ``reset()`` for a new episode."""
+    """The running state of an aggregate: ``update(score) -> statistic`` (``ValueError`` for a NaN or
+    infinite score, as ``apply`` raises); ``reset()`` for a new episode."""
 
     def update(self, score: float) -> float: ...
 
@@ -86,9 +88,20 @@ class Aggregate(Protocol):
     def online(self) -> OnlineAggregate: ...
 
 
+def _online_score(score: Any) -> float:
+    """One score for an online state, refused where :func:`as_scores` refuses it in a batch."""
+    try:
+        value = float(score)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"a score must be a number: {e}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"scores contain NaN or infinite values: got {value!r} (the state is unchanged)")
+    return value
+
+
 class _RawState:
     def update(self, score: float) -> float:
-        return float(score)
+        return _online_score(score)
 
     def reset(self) -> None:
         pass
@@ -99,7 +112,7 @@ class _WindowState:
         self.values: deque[float] = deque(maxlen=window)
 
     def update(self, score: float) -> float:
-        self.values.append(float(score))
+        self.values.append(_online_score(score))
         return math.fsum(self.values) / len(self.values)
 
     def reset(self) -> None:
@@ -111,7 +124,7 @@ class _CusumState:
         self.drift, self.s = float(drift), 0.0
 
     def update(self, score: float) -> float:
-        self.s = max(0.0, self.s + float(score) - self.drift)
+        self.s = max(0.0, self.s + _online_score(score) - self.drift)
         return self.s
 
     def reset(self) -> None:

@@ -19,6 +19,9 @@ class PassiveDetector(ABC):
     ``score(transitions)`` gives a float64 array of one score per row, higher = more anomalous,
     computed for all rows at once (a row's score never depends on the other rows);
     ``score_step(obs, action, next_obs)`` gives one transition's score, the online monitor's call.
+    Inputs are checked finite where they enter a fit or a score, and a score is never NaN (a
+    ``ValueError`` instead); it may be ``inf`` for a transition so far out that the detector's
+    arithmetic overflows.
     Subclasses implement :meth:`_fit` and :meth:`_score`, and may override :meth:`_score_step`
     with a cheaper path for one row; the shared checks live here, so bad input raises a
     ``ValueError`` before anything changes.
@@ -45,6 +48,7 @@ class PassiveDetector(ABC):
         """Learn in-distribution transitions (refitting starts over); returns ``self``."""
         if not isinstance(transitions, Transitions):
             raise ValueError(f"fit needs Transitions, got {type(transitions).__name__}")
+        _check_finite(transitions, "fit")
         if len(transitions) < self.min_transitions:
             raise ValueError(f"{type(self).__name__} needs at least {self.min_transitions} transitions "
                              f"to fit, got {len(transitions)}")
@@ -64,7 +68,17 @@ class PassiveDetector(ABC):
                              f"({self.obs_dim}, {self.action_dim})")
         if len(transitions) == 0:
             return np.zeros(0)
-        return np.asarray(self._score(transitions), dtype=np.float64).reshape(len(transitions))
+        _check_finite(transitions, "score")
+        scores = np.asarray(self._score(transitions), dtype=np.float64).reshape(len(transitions))
+        self._check_scores(scores)
+        return scores
+
+    def _check_scores(self, scores: np.ndarray) -> None:
+        """``ValueError`` for NaN scores (of finite rows: the detector's arithmetic failed)."""
+        nan = np.isnan(scores)
+        if nan.any():
+            raise ValueError(f"{type(self).__name__} gave NaN scores for {int(nan.sum())} of {len(scores)} rows "
+                             f"(first: row {int(np.argmax(nan))}), whose inputs are finite")
 
     def score_step(self, obs: Any, action: Any, next_obs: Any) -> float:
         """The score of one transition, as :meth:`score` gives it for a one-row batch.
@@ -81,7 +95,10 @@ class PassiveDetector(ABC):
                              f"detector was fitted on obs {self.obs_dim}, action {self.action_dim}")
         if not np.isfinite(np.concatenate((o, a, n))).all():  # one check: this runs at every monitored step
             raise ValueError("the transition contains NaN or infinite values")
-        return float(self._score_step(o, a, n))
+        score = float(self._score_step(o, a, n))
+        if score != score:  # NaN
+            self._check_scores(np.array([score]))
+        return score
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
         """One checked row (1-D float64 arrays); by default a one-row :meth:`_score`."""
@@ -96,6 +113,14 @@ class PassiveDetector(ABC):
     def get_params(self) -> dict[str, Any]:
         """The constructor arguments (what a results row records)."""
         return {"seed": self.seed}
+
+
+def _check_finite(transitions: Transitions, call: str) -> None:
+    """``ValueError`` unless every value of ``transitions`` is finite (they are checked when built and
+    read-only, so this holds unless someone forced their arrays writeable)."""
+    for name in ("obs", "actions", "next_obs"):
+        if not np.isfinite(getattr(transitions, name)).all():
+            raise ValueError(f"{call} got transitions whose {name} contains NaN or infinite values")
 
 
 def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

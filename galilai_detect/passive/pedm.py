@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -48,6 +49,8 @@ class PEDMDetector(PassiveDetector):
     the model's own weights and normalisation buffers, under ``torch.inference_mode``. One row
     (:meth:`score_step`, the online monitor's call) runs through a float32 numpy copy of the
     weights instead: for a single row torch's per-call overhead costs more than the arithmetic.
+    Rows whose float32 score overflows (finite inputs far beyond the training data, such as 1e20)
+    are scored again in float64; a row beyond even float64's range scores ``inf``, never NaN.
 
     Args:
         ensemble_size: Members M.
@@ -88,9 +91,26 @@ class PEDMDetector(PassiveDetector):
 
     def _score(self, transitions: Transitions) -> np.ndarray:
         assert self.model is not None
-        m = self.model
-        x = torch.from_numpy(np.concatenate([transitions.obs, transitions.actions], axis=1).astype(np.float32))
-        delta = torch.from_numpy((transitions.next_obs - transitions.obs).astype(np.float32))
+        x = np.concatenate([transitions.obs, transitions.actions], axis=1)
+        with np.errstate(over="ignore"):  # beyond float32: inf, and such rows are scored again below
+            delta = transitions.next_obs - transitions.obs
+            out = self._forward(self.model, torch.from_numpy(x.astype(np.float32)),
+                                torch.from_numpy(delta.astype(np.float32)))
+        far = ~np.isfinite(out)
+        if far.any():  # inputs so far out that float32 overflowed: the same model in float64
+            out[far] = self._forward(self._float64_model(), torch.from_numpy(x[far]), torch.from_numpy(delta[far]))
+            # Finite inputs beyond even float64's range: infinitely unlikely, never NaN.
+            out[np.isnan(out)] = np.inf
+        return out
+
+    def _float64_model(self) -> ProbabilisticEnsemble:
+        assert self.model is not None
+        if getattr(self, "_model64", (None, None))[0] is not self.model:
+            self._model64 = (self.model, copy.deepcopy(self.model).double())
+        return self._model64[1]
+
+    def _forward(self, m: ProbabilisticEnsemble, x: torch.Tensor, delta: torch.Tensor) -> np.ndarray:
+        """The scores of rows ``x = [obs, action]``, ``delta = next_obs - obs`` under ``m``, in ``x``'s dtype."""
         out = np.empty(len(x))
         log_m = math.log(m.ensemble_size)
         with torch.inference_mode():
@@ -108,7 +128,11 @@ class PEDMDetector(PassiveDetector):
         return out
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
-        return self._rows.score(np.concatenate([obs, action]), next_obs - obs, self.score_kind)
+        score = self._rows.score(np.concatenate([obs, action]), next_obs - obs, self.score_kind)
+        if math.isfinite(score):
+            return score
+        # float32 overflowed: the batch path, which scores such a row in float64
+        return float(self._score(Transitions(obs[None], action[None], next_obs[None]))[0])
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),

@@ -12,16 +12,21 @@ import numpy as np
 __all__ = ["Transitions", "RandomPolicy", "collect_transitions"]
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 def _matrix(x: Any, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=np.float64)
+    try:  # a copy of its own: the caller may go on writing into its buffers
+        a = np.array(x, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{name} must be a numeric array of shape (N, dim): {e}") from None
     if a.ndim != 2:
         raise ValueError(f"{name} must have shape (N, dim), got {a.shape}")
     if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or infinite values")
-    return a
+    return _frozen(a)
 
 
 def _vector(x: Any, name: str, n: int, dtype: type) -> np.ndarray | None:
@@ -33,15 +38,19 @@ def _vector(x: Any, name: str, n: int, dtype: type) -> np.ndarray | None:
     if dtype is bool:
         if a.dtype != np.bool_:
             raise ValueError(f"{name} must be booleans, got dtype {a.dtype}")
-        return a
+        return _frozen(a.copy())
     if not np.issubdtype(a.dtype, np.integer):
         raise ValueError(f"{name} must be integers, got dtype {a.dtype}")
-    return a.astype(np.int64)
+    return _frozen(a.astype(np.int64))
 
 
 @dataclass(frozen=True, eq=False)
 class Transitions:
     """N transitions ``(obs, action, next_obs)`` as float64 arrays, rows in time order.
+
+    The arrays are copies of those given, and read-only: what the caller writes into its own
+    buffers afterwards (a NaN, say) never reaches a fit or a score, and these rows cannot be
+    changed once checked.
 
     Args:
         obs: Shape (N, obs_dim).
