@@ -5,7 +5,7 @@ from one (``from_state(state)``); this module writes that state to a directory a
 
 | file | content |
 |---|---|
-| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, the training envs' signature, the manifest |
+| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, signature, manifest |
 | `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
 | the backend's files | the training envs' copies, where kept and storable (MuJoCo: `train_<i>.mjb`, `train_<i>.npz`) |
 
@@ -59,9 +59,9 @@ import io
 import json
 import math
 import os
+import secrets
 import shutil
 import sys
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -274,7 +274,9 @@ def _check_replaceable(path: Path) -> None:
 def _remove_leftovers(path: Path) -> None:
     """Remove what saves to ``path`` that were killed left beside it (their process is gone)."""
     prefix = f".{path.name}{_SAVING}"
-    for entry in path.parent.glob(f"{prefix}*"):
+    for entry in path.parent.iterdir():
+        if not entry.name.startswith(prefix):
+            continue
         pid = entry.name[len(prefix):].split("-", 1)[0]
         if not pid.isdigit() or int(pid) == os.getpid():
             continue
@@ -317,13 +319,25 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _new_sibling(path: Path) -> Path:
+    """A new empty directory ``.NAME.saving-<pid>-<random>`` beside ``path``, of the permissions a
+    plain ``mkdir`` gives (``tempfile.mkdtemp`` would make it private to its owner)."""
+    while True:
+        staging = path.parent / f".{path.name}{_SAVING}{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            staging.mkdir()
+            return staging
+        except FileExistsError:
+            continue
+
+
 def _replace_directory(path: Path, files: Mapping[str, bytes]) -> None:
     """Make ``path`` a directory of exactly ``files`` (name -> bytes, written in order), all at once:
     written into a new sibling, then renamed over ``path``; on any failure ``path`` is as it was."""
     path.parent.mkdir(parents=True, exist_ok=True)
     _check_replaceable(path)
     _remove_leftovers(path)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}{_SAVING}{os.getpid()}-", dir=path.parent))
+    staging = _new_sibling(path)
     try:
         for name, data in files.items():
             write_checked(staging / name, data)
@@ -331,7 +345,7 @@ def _replace_directory(path: Path, files: Mapping[str, bytes]) -> None:
         if not path.exists():
             os.rename(staging, path)
         elif _exchange(staging, path):  # staging now holds the previous save
-            shutil.rmtree(staging)
+            shutil.rmtree(staging, ignore_errors=True)
         else:  # two renames: the previous save is out of place only between them
             previous = staging.with_name(staging.name + "-previous")
             os.rename(path, previous)
@@ -340,7 +354,7 @@ def _replace_directory(path: Path, files: Mapping[str, bytes]) -> None:
             except BaseException:
                 os.rename(previous, path)
                 raise
-            shutil.rmtree(previous)
+            shutil.rmtree(previous, ignore_errors=True)
         _fsync_dir(path.parent)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
