@@ -17,21 +17,24 @@ same bits on every platform, process and thread count.
 | `CELL` | the harness: a cell's seed, from its two factor values | the values' float bits |
 | `GLOBALS` | the harness: Python's, NumPy's and torch's global generators before a fit | none |
 | `PROBES` | the harness: the calibration probe envs of a seed (their values; reset seed of probe *j*) | none; *j* |
-| `PASSIVE` | the harness's passive sweeps: training, calibration and test episodes, the detector's seed | 0, 1, 3; 2 and the cell |
+| `PASSIVE` | the harness's passive sweeps: training, calibration and test episodes, the detector's seed | a sub-stream (`galilai_detect.bench.seeds.PassiveStream`), then the cell |
 
 APIs that take an integer (``env.reset(seed=...)``, ``torch.Generator.manual_seed``, a
 detector's ``fit(seed=...)``) get :func:`derive_seed`, 32 bits drawn from the sequence; NumPy
-code takes :func:`make_rng`.
+code takes :func:`make_rng`. Key entries come from integers, from floats (:func:`float_key`: their
+bits) and from names (:func:`text_key`: the first 32 bits of their SHA-256); the harness's seeds
+of both protocols are all built this way (:mod:`galilai_detect.bench.seeds`).
 """
 
 from __future__ import annotations
 
 import enum
+import hashlib
 import struct
 
 import numpy as np
 
-__all__ = ["Stream", "seed_sequence", "derive_seed", "make_rng", "resolve_seed", "float_key"]
+__all__ = ["Stream", "seed_sequence", "derive_seed", "make_rng", "resolve_seed", "float_key", "text_key"]
 
 
 class Stream(enum.IntEnum):
@@ -82,3 +85,9 @@ def float_key(value: float) -> tuple[int, int]:
     """The IEEE-754 bits of ``value`` as two 32-bit key entries (equal floats, equal keys)."""
     low, high = struct.unpack("<II", struct.pack("<d", float(value) + 0.0))  # + 0.0: -0.0 keys as 0.0
     return low, high
+
+
+def text_key(text: str) -> int:
+    """A key entry for a name: the first four bytes of its UTF-8 SHA-256, little-endian (equal
+    names, equal keys; a name's key does not depend on the process, unlike ``hash``)."""
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")

@@ -1,26 +1,51 @@
-"""The benchmark harness: the paper's heatmap protocol as sweeps, run into a SQLite store.
+"""The benchmark harness: sweeps of detectors over test envs, run into a SQLite store, reported.
 
-* :mod:`~galilai_detect.bench.sweep`: :class:`Sweep` (files and dataclasses), the shipped sweeps;
-* :mod:`~galilai_detect.bench.work`: work units and what a worker does with one (fit, then detect);
-* :mod:`~galilai_detect.bench.row`: :class:`ResultRow`, what one cell gives, and :class:`RowStatus`;
+Two protocols (:mod:`~galilai_detect.bench.protocol`, :mod:`~galilai_detect.bench.protocols`):
+the paper's heatmaps of active detectors (:mod:`~galilai_detect.bench.active_protocol`) and
+passive detectors watching episodes shifted mid-way (:mod:`~galilai_detect.bench.passive_protocol`).
+
+* :mod:`~galilai_detect.bench.sweep`: sweep files and the shipped sweeps; the sweeps themselves
+  in :mod:`~galilai_detect.bench.sweep_base` (what both share), :mod:`~galilai_detect.bench.active_sweep`
+  (:class:`Sweep`) and :mod:`~galilai_detect.bench.passive_sweep` (:class:`PassiveSweep`);
+* :mod:`~galilai_detect.bench.work`, :mod:`~galilai_detect.bench.passive_work`: work units and
+  what a worker does with one; :mod:`~galilai_detect.bench.seeds`: every seed they derive;
+  :mod:`~galilai_detect.bench.provenance`: what a row records of its worker;
+* :mod:`~galilai_detect.bench.row`: :class:`ResultRow`, :class:`PassiveRow` and their base;
 * :mod:`~galilai_detect.bench.executors`: inline, local process pool, Ray;
 * :mod:`~galilai_detect.bench.runner`: :func:`run_sweep`, the driver;
 * :mod:`~galilai_detect.bench.lease`: the claims that let several drivers share one store;
 * :mod:`~galilai_detect.bench.store`: :class:`ResultStore`, one row per (sweep, cell, detector, seed);
-* :mod:`~galilai_detect.bench.metrics`, :mod:`~galilai_detect.bench.plots`,
-  :mod:`~galilai_detect.bench.report`: counts, rates, AUROC/AP/FPR@95TPR, heatmaps, CSV;
-* :mod:`~galilai_detect.bench.passive_sweep`, :mod:`~galilai_detect.bench.passive_work`,
-  :mod:`~galilai_detect.bench.passive_report`: passive sweeps (``protocol = "passive"``), the
-  mid-episode protocol of passive detectors, their rows (:class:`PassiveRow`) and report lines.
+* :mod:`~galilai_detect.bench.report` (:mod:`~galilai_detect.bench.active_report`,
+  :mod:`~galilai_detect.bench.passive_report`), :mod:`~galilai_detect.bench.metrics`,
+  :mod:`~galilai_detect.bench.plots`, :mod:`~galilai_detect.bench.tables`: metrics, tables,
+  heatmaps, CSV; :mod:`~galilai_detect.bench.plan`: what a sweep will cost.
 
-Command line: ``galilai bench list | run | report``.
+Command line: ``galilai bench list | run | plan | report``. The names below are imported on
+first use, so importing the package (as the command line does) loads none of the harness.
 """
 
-from galilai_detect.bench.passive_sweep import PassiveSweep
-from galilai_detect.bench.row import PassiveRow, ResultRow, RowStatus
-from galilai_detect.bench.runner import RunSummary, run_sweep
-from galilai_detect.bench.store import ResultStore
-from galilai_detect.bench.sweep import DetectorSpec, Sweep, load_sweep, resolve_sweep, shipped_sweeps
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from galilai_detect.bench.passive_sweep import PassiveSweep
+    from galilai_detect.bench.row import PassiveRow, ResultRow, RowStatus
+    from galilai_detect.bench.runner import RunSummary, run_sweep
+    from galilai_detect.bench.store import ResultStore
+    from galilai_detect.bench.sweep import DetectorSpec, Sweep, load_sweep, resolve_sweep, shipped_sweeps
+
+#: Where each public name lives.
+_HOMES = {"Sweep": "sweep", "PassiveSweep": "passive_sweep", "DetectorSpec": "sweep", "load_sweep": "sweep",
+          "resolve_sweep": "sweep", "shipped_sweeps": "sweep", "ResultStore": "store", "ResultRow": "row",
+          "PassiveRow": "row", "RowStatus": "row", "run_sweep": "runner", "RunSummary": "runner"}
 
 __all__ = ["Sweep", "PassiveSweep", "DetectorSpec", "load_sweep", "resolve_sweep", "shipped_sweeps", "ResultStore",
            "ResultRow", "PassiveRow", "RowStatus", "run_sweep", "RunSummary"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        return getattr(importlib.import_module(f"galilai_detect.bench.{_HOMES[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

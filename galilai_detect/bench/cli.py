@@ -8,17 +8,14 @@ errors (rerun the same command to retry them), 2 for bad arguments, 130 when int
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import warnings
-from typing import TYPE_CHECKING
+from typing import Any
 
-if TYPE_CHECKING:
-    from galilai_detect.bench.sweep import Sweep
-
-from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS
-from galilai_detect.bench.store import JOURNAL_MODES
+# Only the constants of the options: the harness itself is imported by the command that runs
+# (`galilai envs` and `galilai --help` load none of it).
+from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, JOURNAL_MODES
 
 __all__ = ["add_bench_parser"]
 
@@ -28,32 +25,21 @@ def _show_warning(message: Warning | str, *_: object, **__: object) -> None:
 
 
 def _list(args: argparse.Namespace) -> int:
+    from galilai_detect.bench.protocols import protocol_of
     from galilai_detect.bench.sweep import shipped_sweeps
 
     sweeps = shipped_sweeps()
     width = max(len(n) for n in sweeps)
     for name, s in sweeps.items():
-        if getattr(s, "protocol", "active") == "passive":
-            ep = s.episodes
-            print(f"{name.ljust(width)}  {s.env_id:24s} passive: {', '.join(f.factor for f in s.shifts)} shifted "
-                  f"(minor, severe) at steps {ep.shift_step[0]}-{ep.shift_step[1]}; {ep.train}/{ep.calibration}/"
-                  f"{ep.test} episodes of {ep.steps} steps, {len(s.seeds)} seeds; "
-                  f"{','.join(d.key for d in s.detectors)}")
-            if args.verbose and s.description:
-                print(f"{'':{width}}  {s.description}")
-            continue
-        grid = f"{len(s.seen_test_values)} x {len(s.unseen_values)}"
-        dets = ",".join(d.key for d in s.detectors)
-        probes = f", {s.probes} probes" if s.probes else ""
-        print(f"{name.ljust(width)}  {s.env_id:24s} {s.unseen_factor} unseen, {s.seen_factor} seen; "
-              f"{grid} cells, {len(s.seeds)} seeds{probes}; {dets}")
+        print(f"{name.ljust(width)}  {protocol_of(s).describe(s)}")
         if args.verbose and s.description:
             print(f"{'':{width}}  {s.description}")
     return 0
 
 
-def _sweep_of(args: argparse.Namespace) -> "Sweep":
+def _sweep_of(args: argparse.Namespace) -> Any:
     """The sweep ``args`` name, with ``--seeds`` and ``--probes`` applied (``ValueError`` if bad)."""
+    from galilai_detect.bench.protocols import protocol_of
     from galilai_detect.bench.sweep import resolve_sweep
 
     # Detectors named "module:Class" are imported here and in the local workers (spawned with
@@ -64,10 +50,7 @@ def _sweep_of(args: argparse.Namespace) -> "Sweep":
     if args.seeds is not None:
         sweep = sweep.select(n_seeds=args.seeds)
     if args.probes is not None:
-        if getattr(sweep, "protocol", "active") == "passive":
-            raise ValueError(f"--probes is for active sweeps; {sweep.name} is passive (its [episodes] calibration "
-                             "sets the calibration episodes)")
-        sweep = dataclasses.replace(sweep, probes=args.probes)
+        sweep = protocol_of(sweep).with_probes(sweep, args.probes)
     return sweep
 
 
@@ -103,10 +86,12 @@ def _run(args: argparse.Namespace) -> int:
 
 def _plan(args: argparse.Namespace) -> int:
     from galilai_detect.bench.plan import plan_sweep
+    from galilai_detect.bench.protocols import protocol_of
 
     try:
         sweep = _sweep_of(args)
-        if args.stored is None and getattr(sweep, "protocol", "active") == "active":
+        protocol_of(sweep).check_plannable(sweep)
+        if args.stored is None:
             print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
                           cells_per_unit=args.cells_per_unit)

@@ -38,8 +38,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from galilai_detect.bench.row import ResultRow
-from galilai_detect.bench.work import WorkUnit, run_unit
+from galilai_detect.bench.protocol import WorkUnitLike
+from galilai_detect.bench.protocols import run_unit
+from galilai_detect.bench.row import Row
 
 __all__ = ["Executor", "InlineExecutor", "LocalExecutor", "RayExecutor", "make_executor",
            "CellResult", "UnitDone", "UnitFailed", "UnitLost", "EXECUTORS", "watch_driver", "ORPHAN_CHECK_SECONDS"]
@@ -56,7 +57,7 @@ class CellResult:
     """A cell of unit ``unit_id`` is finished: its row."""
 
     unit_id: int
-    row: ResultRow
+    row: Row
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,7 @@ class Executor(ABC):
     workers: int = 1
 
     @abstractmethod
-    def submit(self, unit: WorkUnit) -> None:
+    def submit(self, unit: WorkUnitLike) -> None:
         """Queue ``unit``; it runs when a worker is free."""
 
     @abstractmethod
@@ -120,10 +121,10 @@ class InlineExecutor(Executor):
     name = "inline"
 
     def __init__(self) -> None:
-        self._backlog: collections.deque[WorkUnit] = collections.deque()
-        self._current: tuple[int, Iterator[ResultRow]] | None = None
+        self._backlog: collections.deque[WorkUnitLike] = collections.deque()
+        self._current: tuple[int, Iterator[Row]] | None = None
 
-    def submit(self, unit: WorkUnit) -> None:
+    def submit(self, unit: WorkUnitLike) -> None:
         self._backlog.append(unit)
 
     def poll(self, timeout: float) -> list[Event]:
@@ -276,19 +277,16 @@ class LocalExecutor(Executor):
     """A pool of ``workers`` processes on this machine.
 
     Args:
-        workers: Processes (default: the number of CPUs).
-        context: ``multiprocessing`` start method, ``"spawn"`` (default) or ``"forkserver"``.
+        workers: Processes (default: the number of CPUs), started with ``spawn`` (a forked worker
+            that runs torch after the driver did can hang).
     """
 
     name = "local"
 
-    def __init__(self, workers: int | None = None, context: str = "spawn") -> None:
-        if context not in ("spawn", "forkserver"):
-            raise ValueError("the local executor starts workers with 'spawn' or 'forkserver' (a forked "
-                             "worker that runs torch after the driver did can hang)")
+    def __init__(self, workers: int | None = None) -> None:
         self.workers = max(1, int(workers or os.cpu_count() or 1))
-        self._ctx = multiprocessing.get_context(context)
-        self._backlog: collections.deque[WorkUnit] = collections.deque()
+        self._ctx = multiprocessing.get_context("spawn")
+        self._backlog: collections.deque[WorkUnitLike] = collections.deque()
         self._pool: list[_Worker] = []
         self._closed = False
         self._failed_starts = 0
@@ -309,7 +307,7 @@ class LocalExecutor(Executor):
         child.close()  # only the worker holds its end: its death is then an EOF here
         return _Worker(process, parent)
 
-    def submit(self, unit: WorkUnit) -> None:
+    def submit(self, unit: WorkUnitLike) -> None:
         self._backlog.append(unit)
         self._dispatch()
 
@@ -399,7 +397,7 @@ class LocalExecutor(Executor):
 
 
 # -- Ray -------------------------------------------------------------------------------------------
-def _ray_unit(unit: WorkUnit) -> Iterator[ResultRow]:
+def _ray_unit(unit: WorkUnitLike) -> Iterator[Row]:
     yield from run_unit(unit)
 
 
@@ -436,10 +434,10 @@ class RayExecutor(Executor):
         # a task failed because of its node, not its cell (small rows travel inside Ray's replies,
         # so a dead node loses only the rows it had not yet sent, and the cell in flight)
         self._lost = (ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError)
-        self._backlog: collections.deque[WorkUnit] = collections.deque()
+        self._backlog: collections.deque[WorkUnitLike] = collections.deque()
         self._running: dict[Any, int] = {}
 
-    def submit(self, unit: WorkUnit) -> None:
+    def submit(self, unit: WorkUnitLike) -> None:
         self._backlog.append(unit)
         self._dispatch()
 

@@ -6,6 +6,9 @@ A driver claims the cells of a work unit in the store (:meth:`ResultStore.claim
 the cell's row. A claim whose lease has expired, because its driver was killed or froze, goes to
 whoever asks next. On one machine a claim also ends as soon as its driver's process is gone
 (:meth:`LeaseOwner.is_dead`), so a driver restarted after ``kill -9`` does not wait for the lease.
+
+The heartbeat knows the store only as something that renews claims (:class:`ClaimRenewer`),
+opened by a function the driver gives it, so this module does not depend on the store's.
 """
 
 from __future__ import annotations
@@ -16,13 +19,21 @@ import socket
 import sqlite3
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
-__all__ = ["LeaseOwner", "Heartbeat", "DEFAULT_LEASE_SECONDS", "machine_id", "check_lease_seconds"]
+__all__ = ["LeaseOwner", "Heartbeat", "ClaimRenewer", "DEFAULT_LEASE_SECONDS", "JOURNAL_MODES", "machine_id",
+           "check_lease_seconds"]
 
 #: How long a claim lasts without a heartbeat (a driver renews it every sixth of that).
 DEFAULT_LEASE_SECONDS = 60.0
+
+#: SQLite journal modes a store may use: ``wal`` (default: drivers on one machine) or ``delete``
+#: (a store on a network file system shared by several machines, where WAL's shared memory
+#: cannot work).
+JOURNAL_MODES = ("wal", "delete")
 
 
 def machine_id() -> str | None:
@@ -91,24 +102,33 @@ class LeaseOwner:
         return self.machine is not None and machine == self.machine and pid_is_gone(pid)
 
 
-class Heartbeat(threading.Thread):
-    """Renews every claim of ``owner`` in the store at ``path`` every ``lease / 6`` seconds, on a
-    connection of its own, until :meth:`stop`. A thread rather than the driver's loop: the inline
-    executor computes a whole cell inside that loop, which may take longer than a lease."""
+class ClaimRenewer(Protocol):
+    """What the heartbeat needs of a store (:class:`~galilai_detect.bench.store.ResultStore` is one)."""
 
-    def __init__(self, path: Path, owner: LeaseOwner, lease: float, journal_mode: str | None = None) -> None:
+    def renew(self, owner: LeaseOwner, lease: float) -> int:
+        """Extend every claim of ``owner`` to ``lease`` seconds from now; return how many it holds."""
+
+    def close(self) -> None:
+        """Close the connection."""
+
+
+class Heartbeat(threading.Thread):
+    """Renews every claim of ``owner`` every ``lease / 6`` seconds, on a store connection of its
+    own (``open_store()``, opened at the first beat, in this thread), until :meth:`stop`. A
+    thread rather than the driver's loop: the inline executor computes a whole cell inside that
+    loop, which may take longer than a lease."""
+
+    def __init__(self, open_store: Callable[[], ClaimRenewer], owner: LeaseOwner, lease: float) -> None:
         super().__init__(name="galilai-bench-heartbeat", daemon=True)
-        self.path, self.owner, self.lease, self.journal_mode = path, owner, lease, journal_mode
+        self.open_store, self.owner, self.lease = open_store, owner, lease
         self._stopped = threading.Event()
 
     def run(self) -> None:
-        from galilai_detect.bench.store import ResultStore  # the store imports this module
-
         store = None
         try:
             while not self._stopped.wait(self.lease / 6):
                 try:
-                    store = store or ResultStore(self.path, self.journal_mode)
+                    store = store or self.open_store()
                     store.renew(self.owner, self.lease)
                 except (sqlite3.Error, RuntimeError):  # busy beyond the store's timeout: next beat
                     pass

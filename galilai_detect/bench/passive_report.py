@@ -16,7 +16,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PassiveMetrics", "passive_metrics", "format_passive_table", "write_passive_csv", "PASSIVE_METRICS"]
+from galilai_detect.bench.protocol import ReportSection
+from galilai_detect.bench.tables import format_columns, write_rows_csv
+
+__all__ = ["PassiveMetrics", "PassiveSection", "passive_metrics", "format_passive_table", "write_passive_csv",
+           "PASSIVE_METRICS"]
 
 #: The averaged metrics, in table order.
 PASSIVE_METRICS = ("auroc", "matched_auroc", "average_precision", "fpr_at_95tpr", "false_alarm_rate", "detection_rate")
@@ -115,14 +119,12 @@ def format_passive_table(metrics: Sequence[PassiveMetrics]) -> str:
     lines = [[m.sweep, m.env_id.split("/")[-1], m.factor, f"{m.shift} ({m.shift_value:g})", m.detector, m.aggregate,
               str(m.n_rows), str(m.n_errors), *(_fmt(getattr(m, k)) for k in PASSIVE_METRICS),
               "n/a" if math.isnan(m.median_delay) else f"{m.median_delay:g} (n={m.n_delays})"] for m in metrics]
-    widths = [max(len(r[i]) for r in [header] + lines) for i in range(len(header))]
-    fmt = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()  # noqa: E731
     rates = sorted({m.target_false_alarm_rate for m in metrics if not math.isnan(m.target_false_alarm_rate)})
     note = (f"[passive: means over seeds; per-step AUROC/AP/FPR@95TPR (shifted vs pre-shift steps; matched AUROC: "
             "vs the same steps of held-out nominal episodes); false alarms and detections per test "
             f"episode at thresholds calibrated for {', '.join(f'{r:g}' for r in rates) or '?'} false alarms; "
             "median delay in steps after the shift, over all detected episodes]")
-    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in lines), note])
+    return "\n".join([*format_columns(header, lines), note])
 
 
 def write_passive_csv(metrics: Sequence[PassiveMetrics], path: str | Path) -> Path:
@@ -134,3 +136,28 @@ def write_passive_csv(metrics: Sequence[PassiveMetrics], path: str | Path) -> Pa
         writer.writeheader()
         writer.writerows(asdict(m) for m in metrics)
     return path
+
+
+class PassiveSection(ReportSection):
+    """The passive sweeps' part of a report: :attr:`lines`, one :class:`PassiveMetrics` per
+    (sweep, factor, shift size, detector, aggregate); ``DIR/passive_metrics.csv`` and
+    ``DIR/passive_results.csv``."""
+
+    def __init__(self) -> None:
+        self.lines: list[PassiveMetrics] = []
+
+    @property
+    def empty(self) -> bool:
+        return not self.lines
+
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+        self.lines += passive_metrics(store.rows(sweep), sweep=stem, env_id=sweep.env_id,
+                                      target_false_alarm_rate=sweep.alarm.false_alarm_rate)
+        return []
+
+    def table(self) -> str:
+        return format_passive_table(self.lines)
+
+    def write(self, store: Any, directory: Path) -> list[Path]:
+        return [write_passive_csv(self.lines, directory / "passive_metrics.csv"),
+                write_rows_csv(store, directory / "passive_results.csv", "passive")]

@@ -15,7 +15,8 @@ its row holds the per-step AUROC, AP and FPR@95TPR, the detection delay and the 
     seeds = 5
 
     [policy]
-    name = "random"              # or "sb3:PATH.zip" (with algorithm = "SAC"), or "package.module:factory"
+    name = "random"              # or "standing" (galilai_detect.passive.policies), "sb3:PATH.zip"
+                                 # (with algorithm = "SAC"), or "package.module:factory"
     # params = { noise = 0.1 }   # a factory's keyword arguments: factory(env, **params)
 
     [episodes]
@@ -49,20 +50,21 @@ import hashlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.sweep import (
+from galilai_detect.bench.sweep_base import (
     DetectorSpec,
-    SweepSelection,
+    SweepBase,
     canonical_json,
     check_detectors,
+    check_env_kwargs,
     check_name_and_env,
     check_seeds,
-    env_factor_specs,
 )
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
+from galilai_detect.passive.policies import POLICIES
+from galilai_envs.factors import env_factor_specs
 
 __all__ = ["PolicySpec", "EpisodeSpec", "AlarmSpec", "ShiftSpec", "AggregateSpec", "PassiveSweep",
            "PASSIVE_PROTOCOL", "SHIFT_SIZES", "check_passive_against_env"]
@@ -71,6 +73,9 @@ __all__ = ["PolicySpec", "EpisodeSpec", "AlarmSpec", "ShiftSpec", "AggregateSpec
 PASSIVE_PROTOCOL = "passive"
 #: The shift sizes every factor of ``[shifts]`` gives, in table order.
 SHIFT_SIZES = ("minor", "severe")
+
+_POLICY_NAMES = (f"use 'random', one of {sorted(POLICIES)} (galilai_detect.passive.policies), 'sb3:PATH.zip' "
+                 "or 'package.module:factory'")
 
 _KEYS = {"protocol", "name", "description", "env", "env_kwargs", "seeds", "policy", "episodes", "alarm",
          "shifts", "detectors", "aggregates"}
@@ -106,8 +111,9 @@ class PolicySpec:
 
     Attributes:
         name: ``"random"`` (uniform actions from a seeded generator), ``"sb3:PATH.zip"`` (a
-            Stable-Baselines3 checkpoint, acting deterministically) or ``"package.module:factory"``
-            where ``factory(env)`` returns a callable ``obs -> action``.
+            Stable-Baselines3 checkpoint, acting deterministically), a policy of
+            :data:`galilai_detect.passive.policies.POLICIES` by name (``"standing"``) or a
+            ``"package.module:factory"``, where ``factory(env)`` returns a callable ``obs -> action``.
         algorithm: The SB3 class of a checkpoint (``"SAC"``, ``"TD3"``, ``"PPO"``, ...); only with ``sb3:``.
         params: Keyword arguments of a factory, ``factory(env, **params)``; only with a factory. A
             factory that takes ``seed`` gets the collection's seed unless ``params`` sets one.
@@ -128,26 +134,28 @@ class PolicySpec:
                                  f"(algorithm = \"SAC\", \"TD3\", ...), got {self.algorithm!r}")
         elif self.algorithm is not None:
             raise ValueError(f"policy {self.name!r}: 'algorithm' is only for sb3 checkpoints")
-        if self.kind == "factory":
+        if self.kind == "factory" and ":" in self.name:
             module, _, attr = self.name.partition(":")
             if not module or not attr:
-                raise ValueError(f"policy {self.name!r}: use 'random', 'sb3:PATH.zip' or 'package.module:factory'")
+                raise ValueError(f"policy {self.name!r}: {_POLICY_NAMES}")
         if not isinstance(self.params, Mapping):
             raise ValueError(f"policy {self.name!r}: params must be a table, got {self.params!r}")
         if self.params and self.kind != "factory":
-            raise ValueError(f"policy {self.name!r}: 'params' are for a 'package.module:factory' policy")
+            raise ValueError(f"policy {self.name!r}: 'params' are for a factory policy (a name of "
+                             "galilai_detect.passive.policies or 'package.module:factory')")
         object.__setattr__(self, "params", to_jsonable(self.params))
 
     @property
     def kind(self) -> str:
-        """``"random"``, ``"sb3"`` or ``"factory"``."""
+        """``"random"``, ``"sb3"`` or ``"factory"`` (a :data:`~galilai_detect.passive.policies.POLICIES`
+        name or a ``"package.module:factory"``)."""
         if self.name == "random":
             return "random"
         if self.name.startswith("sb3:"):
             return "sb3"
-        if ":" in self.name:
+        if ":" in self.name or self.name in POLICIES:
             return "factory"
-        raise ValueError(f"policy {self.name!r}: use 'random', 'sb3:PATH.zip' or 'package.module:factory'")
+        raise ValueError(f"policy {self.name!r}: {_POLICY_NAMES}")
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"name": self.name}
@@ -298,7 +306,7 @@ class AggregateSpec:
 
 
 @dataclass(frozen=True)
-class PassiveSweep(SweepSelection):
+class PassiveSweep(SweepBase):
     """A passive sweep: see the module docstring.
 
     Attributes:
@@ -326,6 +334,8 @@ class PassiveSweep(SweepSelection):
     seeds: tuple[int, ...] = tuple(range(5))
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+
+    protocol = PASSIVE_PROTOCOL
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -356,13 +366,8 @@ class PassiveSweep(SweepSelection):
             raise ValueError(f"sweep {self.name!r}: needs distinct aggregates, got {labels}")
         set_("aggregates", aggregates)
         set_("seeds", check_seeds(self.name, self.seeds))
-        if not isinstance(self.env_kwargs, Mapping):
-            raise ValueError(f"sweep {self.name!r}: env_kwargs must be a table/dict")
-        if any(k in self.env_kwargs for k in ("do", "randomize")):
-            raise ValueError(f"sweep {self.name!r}: env_kwargs may not set 'do' or 'randomize'; the sweep sets the factors")
-        set_("env_kwargs", to_jsonable(self.env_kwargs))
+        set_("env_kwargs", check_env_kwargs(self.name, self.env_kwargs))
 
-    protocol = PASSIVE_PROTOCOL
 
     # -- derived ---------------------------------------------------------------------------------
     def shift_values(self) -> dict[tuple[str, str], float]:
@@ -442,30 +447,6 @@ class PassiveSweep(SweepSelection):
             raise ValueError(f"passive sweep {name!r}: missing key {e.args[0]!r}") from None
         except TypeError as e:  # a table with a key the dataclass does not take
             raise ValueError(f"passive sweep {name!r}: {e}") from None
-
-    def to_toml(self) -> str:
-        """TOML text that :func:`~galilai_detect.bench.sweep.load_sweep` reads back to an equal sweep."""
-        import tomli_w
-
-        d = self.to_dict()
-        if self.seeds == tuple(range(len(self.seeds))):
-            d["seeds"] = len(self.seeds)
-        if not d["env_kwargs"]:
-            del d["env_kwargs"]
-        return tomli_w.dumps(d)
-
-    def save(self, path: str | Path) -> Path:
-        """Write the sweep as TOML (``.toml``) or YAML (``.yaml``/``.yml``, needs PyYAML)."""
-        path = Path(path)
-        if path.suffix in (".yaml", ".yml"):
-            try:
-                import yaml
-            except ImportError as e:
-                raise ValueError("YAML sweep files need PyYAML: pip install pyyaml (or use TOML)") from e
-            path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-        else:
-            path.write_text(self.to_toml())
-        return path
 
 
 def check_passive_against_env(sweep: PassiveSweep) -> None:

@@ -4,16 +4,16 @@ A :class:`PassiveUnit` is one passive detector, one run seed and some cells ``(f
 shift_value, aggregate)``. The worker:
 
 1. builds the detector (its ``seed`` parameter, unless the sweep sets one, is
-   :func:`detector_seed`) after seeding the global generators with
-   :func:`~galilai_detect.bench.work.globals_seed`;
+   :func:`~galilai_detect.bench.seeds.detector_seed`) after seeding the global generators with
+   :func:`~galilai_detect.bench.seeds.globals_seed`;
 2. runs the policy for the training episodes in the nominal env (every factor nominal, the
-   sweep's ``env_kwargs``; first reset seed :func:`train_seed`) and fits the detector on them;
-3. runs it for the held-out calibration episodes (reset seed :func:`calibration_seed`), scores
+   sweep's ``env_kwargs``; first reset seed :func:`~galilai_detect.bench.seeds.train_seed`) and fits the detector on them;
+3. runs it for the held-out calibration episodes (reset seed :func:`~galilai_detect.bench.seeds.calibration_seed`), scores
    them and sets, per aggregate, the threshold at the sweep's false-alarm rate
    (:func:`galilai_detect.passive.calibrate_scores`, conformal, per episode by default);
 4. per (factor, shift), runs the test episodes with the factor shifted at a step drawn uniformly
    from ``episodes.shift_step`` (:class:`~galilai_envs.ScheduledIntervention`, reset seed
-   :func:`shift_seed`, a function of the run seed, the factor and the shifted value only), scores
+   :func:`~galilai_detect.bench.seeds.shift_seed`, a function of the run seed, the factor and the shifted value only), scores
    every transition once, and per aggregate computes the row's metrics (:func:`cell_metrics`).
 
 The episodes depend on the run seed and the cell alone, never on the detector, so every
@@ -24,11 +24,9 @@ factor values nor the shift labels. Same seed, same rows, bit for bit (timings a
 from __future__ import annotations
 
 import dataclasses
-import hashlib
+import importlib
 import inspect
 import math
-import os
-import socket
 import time
 import traceback
 from collections.abc import Iterator, Mapping, Sequence
@@ -42,18 +40,27 @@ import numpy as np
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
 from galilai_detect.bench.metrics import auroc, average_precision, fpr_at_tpr
 from galilai_detect.bench.passive_sweep import AggregateSpec, AlarmSpec, EpisodeSpec, PolicySpec
+from galilai_detect.bench.provenance import package_versions, worker_id
 from galilai_detect.bench.row import PassiveRow, RowStatus, utc_now
-from galilai_detect.bench.sweep import DetectorSpec
-from galilai_detect.bench.work import globals_seed, package_versions, seed_globals
+from galilai_detect.bench.seeds import (
+    calibration_seed,
+    detector_seed,
+    globals_seed,
+    seed_globals,
+    shift_seed,
+    train_seed,
+)
+from galilai_detect.bench.sweep_base import DetectorSpec
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive import Calibration, Transitions, calibrate_scores, collect_transitions, first_alarms
 from galilai_detect.passive.calibration import aggregate_scores
+from galilai_detect.passive.policies import POLICIES
 from galilai_detect.registry import make_passive_detector, resolve_passive_detector_class
-from galilai_detect.seeding import Stream, derive_seed, float_key
 from galilai_envs import ScheduledIntervention
 
 __all__ = ["PassiveUnit", "PassiveCell", "run_passive_unit", "cell_metrics", "shift_steps", "train_seed",
            "calibration_seed", "shift_seed", "matched_negatives", "detector_seed", "make_policy", "TRACES"]
+# (the seeds are defined in galilai_detect.bench.seeds, on the package's one scheme; named here too)
 
 #: ``(factor, shift, shift_value, aggregate label)``.
 PassiveCell = tuple[str, str, float, str]
@@ -63,36 +70,11 @@ PassiveCell = tuple[str, str, float, str]
 TRACES = 2
 
 
-# -- seeds -----------------------------------------------------------------------------------------
-def train_seed(seed: int) -> int:
-    """The first reset seed of the training episodes under run seed ``seed`` (later resets continue it)."""
-    return derive_seed(seed, Stream.PASSIVE, 0)
-
-
-def calibration_seed(seed: int) -> int:
-    """The first reset seed of the calibration episodes."""
-    return derive_seed(seed, Stream.PASSIVE, 1)
-
-
-def _name_key(name: str) -> int:
-    return int.from_bytes(hashlib.sha256(name.encode()).digest()[:4], "little")
-
-
-def shift_seed(seed: int, factor: str, value: float) -> int:
-    """The first reset seed of the test episodes of ``factor`` shifted to ``value`` (it also seeds
-    the draw of each episode's shift step): a function of the run seed and the cell alone."""
-    return derive_seed(seed, Stream.PASSIVE, 2, _name_key(factor), *float_key(value))
-
-
-def detector_seed(seed: int) -> int:
-    """The ``seed`` a passive detector is built with under run seed ``seed`` (unless the sweep sets one)."""
-    return derive_seed(seed, Stream.PASSIVE, 3)
-
-
 # -- policies --------------------------------------------------------------------------------------
 def make_policy(spec: PolicySpec) -> Any:
     """What :func:`~galilai_detect.passive.collect_transitions` takes for ``spec``, before an env exists:
-    ``None`` for ``"random"``, the loaded model for ``"sb3:PATH.zip"``, the factory for
+    ``None`` for ``"random"``, the loaded model for ``"sb3:PATH.zip"``, the factory of a
+    :data:`galilai_detect.passive.policies.POLICIES` name (``"standing"``) or of a
     ``"package.module:factory"``.
 
     Raises:
@@ -112,8 +94,9 @@ def make_policy(spec: PolicySpec) -> Any:
         if cls is None or not hasattr(cls, "load"):
             raise ValueError(f"policy {spec.name!r}: stable_baselines3 has no algorithm {spec.algorithm!r}")
         return cls.load(str(path), device="cpu")
-    import importlib
-
+    if spec.name in POLICIES:
+        factory = POLICIES[spec.name]
+        return _Factory(factory, dict(spec.params), _takes_seed(factory))
     module_name, _, attr = spec.name.partition(":")
     try:
         module = importlib.import_module(module_name)
@@ -263,7 +246,8 @@ class PassiveUnit:
         unit_id: The unit's number within the run.
     """
 
-    kind: ClassVar[str] = "passive"
+    #: The unit's protocol (:mod:`~galilai_detect.bench.passive_protocol`).
+    protocol: ClassVar[str] = "passive"
 
     sweep_id: str
     task_id: str
@@ -376,9 +360,7 @@ def run_passive_unit(unit: PassiveUnit) -> Iterator[PassiveRow]:
     A failure is caught: a fit or calibration that raises makes every cell an ``error`` row, a
     cell that raises (its episodes or its scoring) that cell's, each with the traceback.
     """
-    versions = package_versions()
-    worker = f"{socket.gethostname()}:{os.getpid()}"
-    common = dict(versions=versions, worker=worker)
+    common = dict(versions=package_versions(), worker=worker_id())
     try:
         policy = make_policy(unit.policy)
         fitted = _fit(unit, policy)

@@ -36,9 +36,10 @@ from typing import Any
 
 from galilai_detect.bench.executors import CellResult, UnitFailed, make_executor
 from galilai_detect.bench.row import RowStatus
-from galilai_detect.bench.runner import DB_NAME, plan_units
-from galilai_detect.bench.store import ResultStore
-from galilai_detect.bench.sweep import DetectorSpec, Sweep, check_against_env
+from galilai_detect.bench.protocols import protocol_of
+from galilai_detect.bench.runner import plan_units
+from galilai_detect.bench.store import DB_NAME, ResultStore
+from galilai_detect.bench.sweep import DetectorSpec, Sweep
 from galilai_detect.bench.work import WorkUnit
 from galilai_detect.registry import make_detector, resolve_detector_class
 
@@ -335,12 +336,11 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
             passive one (whose cost is its episodes: run its ``-quick`` variant to see it).
         RuntimeError: a probe unit failed (its error is in the message).
     """
-    if getattr(sweep, "protocol", "active") != "active":
-        raise ValueError(f"{sweep.name} is a passive sweep: plan estimates active sweeps only (a passive "
-                         "sweep's cost is its episodes; run its -quick variant to see it)")
+    protocol = protocol_of(sweep)
+    protocol.check_plannable(sweep)
     t0 = time.perf_counter()
     workers = max(1, int(workers or os.cpu_count() or 1))
-    check_against_env(sweep)
+    protocol.check_against_env(sweep)
     if detectors:
         sweep = sweep.select(detectors)
     with tempfile.TemporaryDirectory() as tmp, ResultStore(Path(tmp) / DB_NAME) as empty:

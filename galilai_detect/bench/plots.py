@@ -56,7 +56,7 @@ def plot_heatmaps(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_va
     import matplotlib
     from matplotlib.patches import Rectangle
 
-    from galilai_detect.bench.sweep import is_nominal
+    from galilai_detect.bench.active_sweep import is_nominal
 
     labels = list(counts)
     fig = _figure(heatmap_size(len(labels), len(unseen_values), len(seen_values)), dpi)

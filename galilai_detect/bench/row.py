@@ -1,9 +1,14 @@
-"""The result row: what one detector, fitted with one seed, said about one cell.
+"""Result rows: what one detector, fitted with one seed, gave on one cell, for each protocol.
 
-:class:`ResultRow` is the one definition of a row. Workers build them
-(:mod:`~galilai_detect.bench.work`), the driver builds the rows of cells a dead worker lost
-(:mod:`~galilai_detect.bench.runner`), and the store derives its ``results`` table from the
-fields (:mod:`~galilai_detect.bench.store`).
+:class:`Row` holds the fields every protocol's row has (the detector, the seed, the status, the
+timings, the provenance); :class:`ResultRow` (an active cell: a verdict) and :class:`PassiveRow`
+(a passive cell: per-step and per-episode metrics) add their own. Workers build rows
+(:mod:`~galilai_detect.bench.work`, :mod:`~galilai_detect.bench.passive_work`), the driver builds
+the rows of cells a dead worker lost (:mod:`~galilai_detect.bench.runner`), and the store derives
+each protocol's table from its row class (:mod:`~galilai_detect.bench.store`): one column per
+field, in the order of the class's :attr:`Row.columns`. That order is the tables' column order,
+which stored files fix; it interleaves the shared fields with a protocol's own, so it is spelled
+out per class rather than taken from the dataclass fields (which list a base's fields first).
 """
 
 from __future__ import annotations
@@ -15,10 +20,23 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any, ClassVar
 
-__all__ = ["RowStatus", "ResultRow", "PassiveRow", "KEY_FIELDS", "PASSIVE_KEY_FIELDS", "utc_now"]
+__all__ = ["RowStatus", "Row", "ResultRow", "PassiveRow", "UNIT_KEY_FIELDS", "KEY_FIELDS", "PASSIVE_KEY_FIELDS",
+           "utc_now"]
 
-#: The fields that identify a row: a store holds at most one row per key.
-KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "unseen_value", "seen_value")
+#: The fields every row key starts with: what a work unit shares (its task, detector and seed).
+UNIT_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed")
+#: The fields that identify an active row (:class:`ResultRow`): a store holds at most one row per key.
+KEY_FIELDS = (*UNIT_KEY_FIELDS, "unseen_value", "seen_value")
+#: The fields that identify a passive row (:class:`PassiveRow`).
+PASSIVE_KEY_FIELDS = (*UNIT_KEY_FIELDS, "factor", "shift", "shift_value", "aggregate")
+
+# The shared fields' places in every table: the identity, the cell, the seed and status, the
+# protocol's outcome, the fit's timings, the protocol's timings, the rest.
+_IDENTITY = ("task_id", "sweep_id", "detector", "detector_config", "detector_name", "seed")
+_SEED_AND_STATUS = ("cell_seed", "status")
+_FIT_TIMES = ("fit_time", "calibration_time")
+_PROVENANCE = ("wall_time", "params", "versions", "info", "error", "traceback", "worker", "attempts", "started_at",
+               "finished_at")
 
 
 def utc_now() -> str:
@@ -35,25 +53,75 @@ class RowStatus(str, enum.Enum):
     """The fit, the detection or the worker failed; the row holds the traceback."""
 
 
-class _Row:
-    """What both row classes do with their fields: the key, the dict form, the status check.
+@dataclass(frozen=True, kw_only=True)
+class Row:
+    """The fields every protocol's row has, and what is done with them: the key, the dict form,
+    the status check. A protocol's row class derives from it and names its table's column order
+    (:attr:`columns`) and its key (:attr:`key_fields`)."""
 
-    A plain base, not a dataclass, so each row class keeps its own fields in its own column order.
-    """
+    #: The table's columns, in order: every dataclass field once.
+    columns: ClassVar[tuple[str, ...]]
+    #: The fields that say which cell of its work unit a row is (:attr:`cell`).
+    cell_fields: ClassVar[tuple[str, ...]]
+    #: The fields that identify a row: :data:`UNIT_KEY_FIELDS`, then :attr:`cell_fields`
+    #: (:data:`KEY_FIELDS`, :data:`PASSIVE_KEY_FIELDS`).
+    key_fields: ClassVar[tuple[str, ...]]
 
-    _key_fields: ClassVar[tuple[str, ...]]
-    # for the type checker only: the subclasses' dataclass fields (a plain base adds no fields)
+    task_id: str
+    """The sweep's task identity (what determines the cells' results besides the detector and seed)."""
+    sweep_id: str
+    """The full identity of the sweep whose run wrote the row."""
+    detector: str
+    """The detector's label (:attr:`DetectorSpec.key`)."""
+    detector_config: str
+    """The hash of the detector's name and params (:meth:`DetectorSpec.config_id`)."""
+    detector_name: str
+    """The detector's registry name or ``"module:Class"``."""
+    seed: int
+    """The run seed the detector was fitted with (the episodes and envs descend from it too)."""
+    cell_seed: int
+    """The seed of the cell (:mod:`~galilai_detect.bench.seeds`: an active cell's detection seed, a
+    passive cell's first test-episode reset seed)."""
     status: RowStatus
-    traceback: str | None
+    """``ok`` or ``error``."""
+    fit_time: float | None = None
+    """Seconds of the fit the row's detector came from (shared by the cells of a work unit)."""
+    calibration_time: float | None = None
+    """Seconds of the calibration after that fit (shared; ``None``: none ran)."""
+    wall_time: float
+    """Seconds of the whole cell."""
+    params: dict[str, Any]
+    """The detector's parameters (its ``get_params()``, else the sweep's params), JSON."""
+    versions: dict[str, str]
+    """Versions of Python and of the packages results may depend on, in the worker."""
+    info: dict[str, Any] | None = None
+    """The cell's diagnostics, JSON."""
+    error: str | None = None
+    """One line saying what failed (``error`` rows)."""
+    traceback: str | None = None
+    """The full traceback (``error`` rows)."""
+    worker: str | None = None
+    """Who computed the row, ``host:pid`` (``None`` for a cell its worker lost)."""
+    attempts: int = 1
+    """How many times the cell was computed; the store counts the retries of ``error`` rows."""
+    started_at: str
+    """When the cell (or, for a failed fit, the fit) started: UTC, ISO 8601."""
+    finished_at: str
+    """When the row was finished: UTC, ISO 8601."""
 
     @property
     def key(self) -> tuple[Any, ...]:
-        """The values of the row's key fields (:data:`KEY_FIELDS`, :data:`PASSIVE_KEY_FIELDS`)."""
-        return tuple(getattr(self, name) for name in self._key_fields)
+        """The values of the row's :attr:`key_fields`."""
+        return tuple(getattr(self, name) for name in self.key_fields)
+
+    @property
+    def cell(self) -> tuple[Any, ...]:
+        """Which cell of its work unit the row is: the values of its :attr:`cell_fields`."""
+        return tuple(getattr(self, name) for name in self.cell_fields)
 
     def to_dict(self) -> dict[str, Any]:
-        """The fields as a dict, ``status`` as its string."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+        """The fields as a dict in column order, ``status`` as its string."""
+        out = {name: getattr(self, name) for name in self.columns}
         out["status"] = self.status.value
         return out
 
@@ -64,11 +132,11 @@ class _Row:
         Raises:
             ValueError: A field is missing (one without a default) or a key is not a field.
         """
-        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - names - {"id"}
         if unknown:
             raise ValueError(f"a result row has no fields {sorted(unknown)}")
-        required = {f.name for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+        required = {f.name for f in dataclasses.fields(cls)
                     if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
         missing = required - set(data)
         if missing:
@@ -88,8 +156,24 @@ class _Row:
         return status
 
 
+def _in_column_order(cls: type[Row]) -> type[Row]:
+    """List a row class's dataclass fields in its :attr:`~Row.columns` order (a base's fields
+    would otherwise come first), so ``dataclasses.fields``, ``asdict`` and the store agree with
+    the table. ``TypeError`` unless the columns name every field once."""
+    fields = cls.__dataclass_fields__  # type: ignore[attr-defined]  (its ClassVars too)
+    names = [f.name for f in dataclasses.fields(cls)]
+    if sorted(cls.columns) != sorted(names):
+        raise TypeError(f"{cls.__name__}.columns must list every field once: {sorted(set(names) ^ set(cls.columns))}")
+    ordered = {name: fields[name] for name in cls.columns}
+    ordered.update((k, v) for k, v in fields.items() if k not in ordered)
+    fields.clear()
+    fields.update(ordered)
+    return cls
+
+
+@_in_column_order
 @dataclass(frozen=True, kw_only=True)
-class ResultRow(_Row):
+class ResultRow(Row):
     """One row of the results store (fields in the table's column order).
 
     Raises:
@@ -97,61 +181,24 @@ class ResultRow(_Row):
             or an ``error`` row no traceback.
     """
 
-    task_id: str
-    """The sweep's task identity (env, factors and values: :meth:`Sweep.task_identity`)."""
-    sweep_id: str
-    """The full identity of the sweep whose run wrote the row (:meth:`Sweep.identity`)."""
-    detector: str
-    """The detector's label (:attr:`DetectorSpec.key`)."""
-    detector_config: str
-    """The hash of the detector's name and params (:meth:`DetectorSpec.config_id`)."""
-    detector_name: str
-    """The detector's registry name or ``"module:Class"``."""
-    seed: int
-    """The run seed the detector was fitted with."""
     unseen_value: float
     """The cell's unseen-factor value (the heatmap's column)."""
     seen_value: float
     """The cell's seen-factor test value (the heatmap's row)."""
     in_distribution: bool
     """Whether ``unseen_value`` is the nominal one (the row's label is then negative)."""
-    cell_seed: int
-    """The seed the cell was detected with (:func:`~galilai_detect.bench.work.cell_seed`)."""
-    status: RowStatus
-    """``ok`` or ``error``."""
     is_ootd: bool | None = None
     """The verdict (``ok`` rows)."""
     score: float | None = None
     """The verdict's score, higher = more OOTD; ``inf`` allowed, NaN stored as NULL."""
-    fit_time: float | None = None
-    """Seconds of the fit the row's detector came from (shared by the cells of a work unit)."""
-    calibration_time: float | None = None
-    """Seconds of the calibration after that fit: building the probe envs and ``calibrate``
-    (``None``: the sweep has no probes or the detector no ``calibrate``)."""
     detect_time: float | None = None
     """Seconds of the ``detect`` call."""
-    wall_time: float
-    """Seconds of the whole cell: env construction and detection."""
-    params: dict[str, Any]
-    """The detector's parameters (its ``get_params()``, else the sweep's params), JSON."""
-    versions: dict[str, str]
-    """Versions of Python and of the packages results may depend on, in the worker."""
-    info: dict[str, Any] | None = None
-    """The detection's diagnostics (:attr:`Detection.info`), JSON."""
-    error: str | None = None
-    """One line saying what failed (``error`` rows)."""
-    traceback: str | None = None
-    """The full traceback (``error`` rows)."""
-    worker: str | None = None
-    """Who computed the row, ``host:pid`` (``None`` for a cell its worker lost)."""
-    attempts: int = 1
-    """How many times the cell was computed; the store counts the retries of ``error`` rows."""
-    started_at: str
-    """When the cell (or, for a failed fit, the fit) started: UTC, ISO 8601."""
-    finished_at: str
-    """When the row was finished: UTC, ISO 8601."""
 
-    _key_fields: ClassVar[tuple[str, ...]] = KEY_FIELDS
+    columns: ClassVar[tuple[str, ...]] = (*_IDENTITY, "unseen_value", "seen_value", "in_distribution",
+                                          *_SEED_AND_STATUS, "is_ootd", "score", *_FIT_TIMES, "detect_time",
+                                          *_PROVENANCE)
+    cell_fields: ClassVar[tuple[str, ...]] = KEY_FIELDS[len(UNIT_KEY_FIELDS):]
+    key_fields: ClassVar[tuple[str, ...]] = KEY_FIELDS
 
     def __post_init__(self) -> None:
         status = self._checked_status()
@@ -161,18 +208,10 @@ class ResultRow(_Row):
         if status is RowStatus.OK and self.is_ootd is None:
             raise ValueError("an ok row needs a verdict (is_ootd)")
 
-    @property
-    def cell(self) -> tuple[float, float]:
-        """``(unseen_value, seen_value)``."""
-        return (self.unseen_value, self.seen_value)
 
-
-#: The fields that identify a passive row (:class:`PassiveRow`).
-PASSIVE_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed", "factor", "shift", "shift_value", "aggregate")
-
-
+@_in_column_order
 @dataclass(frozen=True, kw_only=True)
-class PassiveRow(_Row):
+class PassiveRow(Row):
     """One row of the passive results table: one passive detector, fitted with one seed, watching
     the test episodes of one (factor, shift size) through one aggregate (fields in column order).
 
@@ -186,18 +225,6 @@ class PassiveRow(_Row):
             threshold, or an ``error`` row no traceback.
     """
 
-    task_id: str
-    """The passive sweep's task identity (env, policy, episodes, alarm: :meth:`PassiveSweep.task_identity`)."""
-    sweep_id: str
-    """The full identity of the sweep whose run wrote the row."""
-    detector: str
-    """The detector's label."""
-    detector_config: str
-    """The hash of the detector's name and params (:meth:`DetectorSpec.config_id`)."""
-    detector_name: str
-    """The detector's passive registry name or ``"module:Class"``."""
-    seed: int
-    """The run seed (episodes and the detector's fit descend from it)."""
     factor: str
     """The factor shifted mid-episode."""
     shift: str
@@ -206,10 +233,6 @@ class PassiveRow(_Row):
     """The factor's value after the shift (relative shifts resolved against its nominal value)."""
     aggregate: str
     """The streaming aggregate's label (``"raw"``, ``"window_mean(window=10)"``, ``"cusum(drift=1.0)"``)."""
-    cell_seed: int
-    """The reset seed of the cell's first test episode (:func:`~galilai_detect.bench.passive_work.shift_seed`)."""
-    status: RowStatus
-    """``ok`` or ``error``."""
     auroc: float | None = None
     """Per-step AUROC of the aggregated statistic (NaN, stored NULL, without both labels)."""
     average_precision: float | None = None
@@ -235,43 +258,21 @@ class PassiveRow(_Row):
     """Test steps scored."""
     n_shifted: int | None = None
     """Of those, steps after the shift."""
-    fit_time: float | None = None
-    """Seconds of the fit on the training episodes (shared by the cells of a unit)."""
-    calibration_time: float | None = None
-    """Seconds of scoring the calibration episodes and setting the thresholds (shared)."""
     collect_time: float | None = None
     """Seconds of running the policy for the cell's test episodes."""
     score_time: float | None = None
     """Seconds of the detector's ``score`` on the cell's test transitions."""
-    wall_time: float
-    """Seconds of the whole cell."""
-    params: dict[str, Any]
-    """The detector's parameters, JSON."""
-    versions: dict[str, str]
-    """Versions of Python and of the packages results may depend on, in the worker."""
-    info: dict[str, Any] | None = None
-    """Per-episode details, JSON: shift steps, first alarms, delays, a few score traces."""
-    error: str | None = None
-    """One line saying what failed (``error`` rows)."""
-    traceback: str | None = None
-    """The full traceback (``error`` rows)."""
-    worker: str | None = None
-    """Who computed the row, ``host:pid``."""
-    attempts: int = 1
-    """How many times the cell was computed."""
-    started_at: str
-    """When the cell (or, for a failed fit, the fit) started: UTC, ISO 8601."""
-    finished_at: str
-    """When the row was finished: UTC, ISO 8601."""
 
-    _key_fields: ClassVar[tuple[str, ...]] = PASSIVE_KEY_FIELDS
+    columns: ClassVar[tuple[str, ...]] = (*_IDENTITY, "factor", "shift", "shift_value", "aggregate", *_SEED_AND_STATUS,
+                                          "auroc", "average_precision", "fpr_at_95tpr", "matched_auroc", "threshold",
+                                          "false_alarm_rate", "detection_rate", "median_delay", "mean_delay",
+                                          "n_episodes", "n_steps", "n_shifted", *_FIT_TIMES, "collect_time",
+                                          "score_time", *_PROVENANCE)
+    cell_fields: ClassVar[tuple[str, ...]] = PASSIVE_KEY_FIELDS[len(UNIT_KEY_FIELDS):]
+    key_fields: ClassVar[tuple[str, ...]] = PASSIVE_KEY_FIELDS
 
     def __post_init__(self) -> None:
         status = self._checked_status()
         if status is RowStatus.OK and self.threshold is None:
             raise ValueError("an ok passive row needs its threshold")
 
-    @property
-    def cell(self) -> tuple[str, str, float, str]:
-        """``(factor, shift, shift_value, aggregate)``."""
-        return (self.factor, self.shift, self.shift_value, self.aggregate)

@@ -32,22 +32,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 from tqdm.auto import tqdm
 
 from galilai_detect.bench.executors import CellResult, Executor, UnitFailed, UnitLost, make_executor
-from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, Heartbeat, LeaseOwner, check_lease_seconds
-from galilai_detect.bench.passive_sweep import PassiveSweep, check_passive_against_env
-from galilai_detect.bench.passive_work import PassiveUnit
-from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
-from galilai_detect.bench.store import JOURNAL_MODES, ResultStore, RowKey
-from galilai_detect.bench.sweep import AnySweep, DetectorSpec, check_against_env
-from galilai_detect.bench.work import EXECUTION_DEFAULTS, Cell, WorkUnit, package_versions
-from galilai_detect.registry import resolve_detector_class, resolve_passive_detector_class
+from galilai_detect.bench.lease import DEFAULT_LEASE_SECONDS, JOURNAL_MODES, Heartbeat, LeaseOwner, check_lease_seconds
+from galilai_detect.bench.protocol import WorkUnitLike
+from galilai_detect.bench.protocols import protocol_of
+from galilai_detect.bench.provenance import package_versions
+from galilai_detect.bench.row import Row, RowStatus, utc_now
+from galilai_detect.bench.store import DB_NAME, ResultStore, RowKey
+from galilai_detect.bench.sweep import AnySweep, DetectorSpec
 
 __all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES"]
-
-#: The database file inside a run's output directory.
-DB_NAME = "results.db"
 
 #: How many times a cell lost with the machine running it is run again; lost once more, it is
 #: recorded as an ``error`` row.
@@ -96,18 +93,13 @@ class RunSummary:
         return text
 
 
-def gym_error() -> type[Exception]:
-    import gymnasium as gym
-    return gym.error.Error
-
-
 def _available(sweep: AnySweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
     specs = list(sweep.select(chosen).detectors) if chosen else list(sweep.detectors)
-    resolve = resolve_passive_detector_class if isinstance(sweep, PassiveSweep) else resolve_detector_class
+    protocol = protocol_of(sweep)
     usable, skipped = [], {}
     for spec in specs:
         try:
-            resolve(spec.name)
+            protocol.resolve_detector(spec.name)
             usable.append(spec)
         except ValueError as e:
             if chosen:
@@ -116,18 +108,17 @@ def _available(sweep: AnySweep, chosen: Sequence[str] | None) -> tuple[list[Dete
     return usable, skipped
 
 
-def _cells(sweep: AnySweep) -> tuple[tuple[Any, ...], ...]:
-    return sweep.cells() if isinstance(sweep, PassiveSweep) else sweep.cells
-
-
 def plan_units(sweep: AnySweep, store: ResultStore, detectors: Sequence[DetectorSpec] | None = None,
                keep_errors: bool = False, workers: int = 1, cells_per_unit: int | None = None,
                sweep_id: str | None = None) -> list[Any]:
-    """The work units still to run, ids from 0 (:class:`WorkUnit` of an active sweep,
+    """The work units still to run, ids from 0 (the units of the sweep's protocol:
+    :class:`~galilai_detect.bench.work.WorkUnit` of an active sweep,
     :class:`~galilai_detect.bench.passive_work.PassiveUnit` of a passive one)."""
+    protocol = protocol_of(sweep)
     done = store.done_keys(sweep, include_errors=keep_errors)
     specs = list(detectors) if detectors is not None else list(sweep.detectors)
-    all_cells = _cells(sweep)
+    all_cells = protocol.cells(sweep)
+    sweep_id = sweep_id or sweep.identity()
     pairs = []
     for seed in sweep.seeds:
         for spec in specs:
@@ -144,24 +135,11 @@ def plan_units(sweep: AnySweep, store: ResultStore, detectors: Sequence[Detector
         else:
             size = cells_per_unit
         for start in range(0, len(cells), size):
-            if isinstance(sweep, PassiveSweep):
-                units.append(PassiveUnit(
-                    sweep_id=sweep_id or sweep.identity(), task_id=sweep.task_identity(), env_id=sweep.env_id,
-                    env_kwargs=dict(sweep.env_kwargs), policy=sweep.policy, episodes=sweep.episodes,
-                    alarm=sweep.alarm, aggregates=sweep.aggregates, detector=spec, seed=seed,
-                    cells=cells[start:start + size], unit_id=len(units)))
-                continue
-            units.append(WorkUnit(
-                sweep_id=sweep_id or sweep.identity(), task_id=sweep.task_identity(), env_id=sweep.env_id,
-                env_kwargs=dict(sweep.env_kwargs), seen_factor=sweep.seen_factor,
-                unseen_factor=sweep.unseen_factor, train_values=sweep.train_values, nominal=sweep.nominal,
-                detector=spec, seed=seed, cells=cells[start:start + size], unit_id=len(units),
-                execution=dict(EXECUTION_DEFAULTS), probes=sweep.probes,
-            ))
+            units.append(protocol.unit(sweep, spec, seed, cells[start:start + size], sweep_id, len(units)))
     return units
 
 
-def _lost_cell_row(unit: Any, cell: Any, reason: str, elapsed: float, started: str) -> Any:
+def _lost_cell_row(unit: WorkUnitLike, cell: Any, reason: str, elapsed: float, started: str) -> Row:
     """The row of a cell whose worker died while computing it (or whose unit failed outside a cell)."""
     return unit.cell_row(cell, status=RowStatus.ERROR, wall_time=elapsed, params=dict(unit.detector.params),
                          versions=package_versions(), error=reason.strip().splitlines()[-1], traceback=reason,
@@ -206,12 +184,10 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
     lease_seconds = check_lease_seconds(lease_seconds)
     if journal_mode is not None and journal_mode not in JOURNAL_MODES:
         raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
+    protocol = protocol_of(sweep)
     try:
-        if isinstance(sweep, PassiveSweep):
-            check_passive_against_env(sweep)
-        else:
-            check_against_env(sweep)
-    except (ImportError, gym_error()) as e:
+        protocol.check_against_env(sweep)
+    except (ImportError, gym.error.Error) as e:
         if executor != "ray":  # on Ray the env may exist only on the cluster's nodes: the workers will say
             raise ValueError(f"cannot load env {sweep.env_id!r}: {type(e).__name__}: {e}") from None
     out = Path(out)
@@ -238,14 +214,15 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
         retry = {} if keep_errors else store.error_attempts(sweep)
         units = plan_units(sweep, store, specs, keep_errors, n_workers, cells_per_unit, sweep_id)
         summary.planned = sum(len(u.cells) for u in units)
-        summary.already_done = len(_cells(sweep)) * len(sweep.seeds) * len(specs) - summary.planned
+        summary.already_done = len(protocol.cells(sweep)) * len(sweep.seeds) * len(specs) - summary.planned
         if units:
             if pool is None:
                 # no more local workers than units (each would only pay its start-up)
                 n = min(n_workers, len(units)) if executor == "local" else workers
                 pool = owned.enter_context(make_executor(executor, n, address))
             owner = LeaseOwner.this_process()
-            heartbeat = Heartbeat(store.path, owner, lease_seconds, store.journal_mode)
+            path, mode = store.path, store.journal_mode
+            heartbeat = Heartbeat(lambda: ResultStore(path, mode), owner, lease_seconds)
             heartbeat.start()
             try:
                 _Driver(pool, store, summary, owner, lease_seconds, retry, wait_for_others).run(units, progress)
@@ -254,10 +231,6 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
                 store.release(owner)  # what is left (an interrupted run): back to the other drivers at once
     summary.seconds = time.perf_counter() - t0
     return summary
-
-
-def _keys(unit: Any, cells: Sequence[Any]) -> list[RowKey]:
-    return unit.keys(cells)
 
 
 class _Driver:
@@ -271,16 +244,16 @@ class _Driver:
         # how often cells held elsewhere are asked for again: a lease that expires is taken over
         # within this, and a driver waiting on others notices their end within this
         self.recheck = min(5.0, lease / 4)
-        self.pending: collections.deque[WorkUnit] = collections.deque()  # not yet asked for
-        self.elsewhere: list[WorkUnit] = []  # held by other drivers when last asked
-        self.remaining: dict[int, list[Cell]] = {}  # in flight here: cells still to come
-        self.by_id: dict[int, WorkUnit] = {}
+        self.pending: collections.deque[WorkUnitLike] = collections.deque()  # not yet asked for
+        self.elsewhere: list[WorkUnitLike] = []  # held by other drivers when last asked
+        self.remaining: dict[int, list[Any]] = {}  # in flight here: cells still to come
+        self.by_id: dict[int, WorkUnitLike] = {}
         self.last: dict[int, tuple[float, str]] = {}
         self.losses: collections.Counter[RowKey] = collections.Counter()  # cell -> times lost with a node
         self.next_id = 0
         self.bar: Any = None
 
-    def run(self, units: list[WorkUnit], progress: bool) -> None:
+    def run(self, units: list[WorkUnitLike], progress: bool) -> None:
         self.pending.extend(units)
         self.bar = tqdm(total=self.summary.planned, desc=self.summary.sweep.name, unit="cell",
                         disable=not progress, dynamic_ncols=True, smoothing=0.05)
@@ -308,16 +281,17 @@ class _Driver:
         """Claim and submit pending units while the executor has free workers."""
         while self.pending and len(self.remaining) < self.pool.workers:
             unit = self.pending.popleft()
-            claims = self.store.claim(self.owner, _keys(unit, unit.cells), self.lease, self.retry, kind=unit.kind)
+            cell_of = dict(zip(unit.keys(unit.cells), unit.cells, strict=True))
+            claims = self.store.claim(self.owner, list(cell_of), self.lease, self.retry, protocol=unit.protocol)
             if claims.done:
                 self.summary.by_others += len(claims.done)
                 self.bar.update(len(claims.done))
             if claims.elsewhere:
-                self.elsewhere.append(unit.with_cells(tuple(k[4:] for k in claims.elsewhere), unit.unit_id))
+                self.elsewhere.append(unit.with_cells(tuple(cell_of[k] for k in claims.elsewhere), unit.unit_id))
             if claims.granted:
-                self._submit(unit.with_cells(tuple(k[4:] for k in claims.granted), self.next_id))
+                self._submit(unit.with_cells(tuple(cell_of[k] for k in claims.granted), self.next_id))
 
-    def _submit(self, unit: WorkUnit) -> None:
+    def _submit(self, unit: WorkUnitLike) -> None:
         uid = unit.unit_id
         self.next_id = uid + 1
         self.by_id[uid], self.remaining[uid] = unit, list(unit.cells)
@@ -325,7 +299,7 @@ class _Driver:
         self.summary.units += 1
         self.pool.submit(unit)
 
-    def _write(self, row: ResultRow) -> None:
+    def _write(self, row: Row) -> None:
         if self.store.write(row, owner=self.owner):
             self.summary.ok += row.status is RowStatus.OK
             self.summary.errors += row.status is RowStatus.ERROR
@@ -351,7 +325,7 @@ class _Driver:
         if isinstance(event, UnitLost):
             # the machine went, not the cell: run them all again (still claimed by this driver)
             self.summary.units_lost += 1
-            key = _keys(unit, cells[:1])[0]
+            key = unit.keys(cells[:1])[0]
             self.losses[key] += 1
             if self.losses[key] <= LOST_RETRIES:
                 self._submit(unit.with_cells(tuple(cells), self.next_id))

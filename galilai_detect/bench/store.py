@@ -12,8 +12,10 @@ detectors or more seeds. Resume semantics: a rerun skips rows whose status is ``
 status is ``error`` are computed again (and replaced, ``attempts`` counting the tries) unless
 the run is asked to keep them.
 
-The ``results`` table is derived from :class:`~galilai_detect.bench.row.ResultRow`: one column
-per field, in field order (plus the row number ``id``). Text, integer and float fields are
+Each protocol (:mod:`~galilai_detect.bench.protocols`) has a table of its own, derived from its
+row class: ``results`` from :class:`~galilai_detect.bench.row.ResultRow`, ``passive_results``
+from :class:`~galilai_detect.bench.row.PassiveRow`: one column per field, in field order (plus
+the row number ``id``). Text, integer and float fields are
 columns of those types, booleans 0/1 integers, the other fields (``params``, ``versions``,
 ``info``) JSON text. A field that may be ``None`` is a nullable column; a NaN in a nullable
 float column (a score) is stored as NULL.
@@ -23,7 +25,9 @@ table (one row per cell, keyed like its result row, with the owner, its heartbea
 lease's expiry; :mod:`galilai_detect.bench.lease`): :meth:`ResultStore.claim` grants, in one
 ``BEGIN IMMEDIATE`` transaction, the cells that have no finished row and no live claim of another
 driver, and :meth:`ResultStore.write` releases a cell's claim in the transaction that commits its
-row. Claims are coordination, not results: the table is not part of the schema version.
+row. Claims are coordination, not results: the table is not part of the schema version. (Its
+``unit_key`` column holds a cell's key, :meth:`SweepProtocol.cell_key
+<galilai_detect.bench.protocol.SweepProtocol.cell_key>`; stored files fix the column's name.)
 
 Versions: a store records its :data:`SCHEMA_VERSION`. Version 3 rows have a
 ``calibration_time`` column (sweeps may calibrate their detectors on probe envs); version 2
@@ -49,22 +53,23 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from galilai_detect.bench.lease import LeaseOwner, check_lease_seconds
-from galilai_detect.bench.row import KEY_FIELDS, PASSIVE_KEY_FIELDS, PassiveRow, ResultRow, RowStatus, utc_now
+from galilai_detect.bench.lease import JOURNAL_MODES, LeaseOwner, check_lease_seconds
+from galilai_detect.bench.protocol import SweepProtocol
+from galilai_detect.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named, protocol_of, protocol_of_row
+from galilai_detect.bench.row import ResultRow, Row, RowStatus, utc_now
 from galilai_detect.bench.sweep import AnySweep, canonical_json, sweep_from_dict
 from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["ResultStore", "SCHEMA_VERSION", "RESULT_COLUMNS", "PASSIVE_COLUMNS", "JOURNAL_MODES", "RowKey", "Claims",
-           "row_key", "utc_now"]
+           "DB_NAME", "utc_now"]
 
-#: ``(task_id, detector, detector_config, seed, *cell)``: a row's key (:data:`KEY_FIELDS`: the cell is
-#: ``(unseen_value, seen_value)``; a passive row's :data:`PASSIVE_KEY_FIELDS`: ``(factor, shift,
-#: shift_value, aggregate)``).
+#: The database file inside a run's output directory.
+DB_NAME = "results.db"
+
+#: ``(task_id, detector, detector_config, seed, *cell)``: a row's key (its row class's
+#: :attr:`~galilai_detect.bench.row.Row.key_fields`: an active cell is ``(unseen_value,
+#: seen_value)``, a passive one ``(factor, shift, shift_value, aggregate)``).
 RowKey = tuple[Any, ...]
-
-#: SQLite journal modes a store may use: ``wal`` (default: one machine) or ``delete`` (a store
-#: on a network file system shared by several machines, where WAL's shared memory cannot work).
-JOURNAL_MODES = ("wal", "delete")
 
 #: The store's format and the meaning of its rows (2: rows seeded by ``SeedSequence`` spawning;
 #: 3: and a ``calibration_time`` column; 4: and a ``passive_results`` table).
@@ -74,10 +79,6 @@ SCHEMA_VERSION = 4
 #: rows mean what they meant (version 4 only adds the passive table).
 _MIGRATABLE = 3
 
-#: The columns a result row carries, in table order (``id`` excluded): the ResultRow fields.
-RESULT_COLUMNS = tuple(f.name for f in dataclasses.fields(ResultRow))
-#: The columns of the ``passive_results`` table: the :class:`PassiveRow` fields.
-PASSIVE_COLUMNS = tuple(f.name for f in dataclasses.fields(PassiveRow))
 
 
 #: Column types by a field's type; ``object`` stands for every other type, stored as JSON text.
@@ -87,71 +88,77 @@ _SQL_TYPES: dict[type, str] = {str: "TEXT", int: "INTEGER", float: "REAL", bool:
 
 @dataclasses.dataclass(frozen=True)
 class _Column:
-    """How one ResultRow field is stored."""
+    """How one row field is stored."""
 
     name: str
-    kind: type  # a key of _SQL_TYPES
+    python_type: type  # a key of _SQL_TYPES
     nullable: bool
     default: Any
 
     def ddl(self) -> str:
-        parts = [self.name, _SQL_TYPES[self.kind]]
+        parts = [self.name, _SQL_TYPES[self.python_type]]
         if not self.nullable:
             parts.append("NOT NULL")
         if self.default is not dataclasses.MISSING and self.default is not None:
             parts.append(f"DEFAULT {self.default!r}")
-        if self.kind is bool:
+        if self.python_type is bool:
             parts.append(f"CHECK ({self.name} IN (0, 1))")
-        if self.kind is RowStatus:
+        if self.python_type is RowStatus:
             parts.append(f"CHECK ({self.name} IN ({', '.join(repr(s.value) for s in RowStatus)}))")
         return " ".join(parts)
 
     def to_sql(self, value: Any) -> Any:
         if value is None:
             return None
-        if self.kind is RowStatus:
+        if self.python_type is RowStatus:
             return RowStatus(value).value
-        if self.kind is bool:
+        if self.python_type is bool:
             return int(bool(value))
-        if self.kind in (int, str):
-            return self.kind(value)
-        if self.kind is float:
+        if self.python_type in (int, str):
+            return self.python_type(value)
+        if self.python_type is float:
             value = float(value)
             return None if self.nullable and math.isnan(value) else value
-        if self.kind is object:
+        if self.python_type is object:
             return json.dumps(to_jsonable(value, default=repr), sort_keys=True)
         return value
 
     def from_sql(self, value: Any) -> Any:
         if value is None:
             return None
-        if self.kind is bool:
+        if self.python_type is bool:
             return bool(value)
-        if self.kind is object:
+        if self.python_type is object:
             return json.loads(value)
         return value
 
 
-def _columns(row_class: type = ResultRow) -> tuple[_Column, ...]:
+def _columns(row_class: type[Row]) -> tuple[_Column, ...]:
     hints = typing.get_type_hints(row_class)
     out = []
     for f in dataclasses.fields(row_class):
         args = typing.get_args(hints[f.name])
         nullable = type(None) in args
         base = next((a for a in args if a is not type(None)), hints[f.name]) if nullable else hints[f.name]
-        kind = base if base in _SQL_TYPES else object
-        out.append(_Column(f.name, kind, nullable, f.default))
+        python_type = base if base in _SQL_TYPES else object
+        out.append(_Column(f.name, python_type, nullable, f.default))
     return tuple(out)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Table:
-    """A row kind's table: its row class, columns, key, and the statements that find and upsert rows."""
+    """A protocol's table: its columns, key, and the statements that find and upsert rows."""
 
-    name: str
-    row_class: type
-    key_fields: tuple[str, ...]
+    protocol: SweepProtocol
     columns: tuple[_Column, ...]
+
+    @property
+    def name(self) -> str:
+        return self.protocol.table
+
+    @property
+    def key_fields(self) -> tuple[str, ...]:
+        return self.protocol.key_fields
 
     @property
     def column_names(self) -> tuple[str, ...]:
@@ -170,16 +177,20 @@ class _Table:
                 + ", ".join(f"{c} = excluded.{c}" for c in names if c not in self.key_fields and c != "attempts")
                 + f", attempts = {self.name}.attempts + 1 WHERE {self.name}.status = '{RowStatus.ERROR.value}'")
 
-    def ddl(self, checks: Sequence[str]) -> str:
+    def ddl(self) -> str:
+        checks = [*self.protocol.table_checks, _ERROR_HAS_TRACEBACK]
         body = ",\n    ".join([*(c.ddl() for c in self.columns), *checks, f"UNIQUE ({', '.join(self.key_fields)})"])
         return f"CREATE TABLE IF NOT EXISTS {self.name} (\n    id INTEGER PRIMARY KEY,\n    {body}\n);"
 
 
-_ACTIVE = _Table("results", ResultRow, KEY_FIELDS, _columns(ResultRow))
-_PASSIVE = _Table("passive_results", PassiveRow, PASSIVE_KEY_FIELDS, _columns(PassiveRow))
-_TABLES = {"active": _ACTIVE, "passive": _PASSIVE}
-_COLUMNS = _ACTIVE.columns
 _ERROR_HAS_TRACEBACK = f"CHECK (status = '{RowStatus.OK.value}' OR traceback IS NOT NULL)"
+#: Every protocol's table, by protocol name.
+_TABLES = {name: _Table(p, _columns(p.row_class)) for name, p in PROTOCOLS.items()}
+
+#: The columns of the ``results`` table, in table order (``id`` excluded): the ResultRow fields.
+RESULT_COLUMNS = _TABLES["active"].column_names
+#: The columns of the ``passive_results`` table: the :class:`PassiveRow` fields.
+PASSIVE_COLUMNS = _TABLES["passive"].column_names
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (
@@ -193,8 +204,7 @@ CREATE TABLE IF NOT EXISTS sweeps (
     spec TEXT NOT NULL,
     registered_at TEXT NOT NULL
 );
-{_ACTIVE.ddl([f"CHECK (status = '{RowStatus.ERROR.value}' OR is_ootd IS NOT NULL)", _ERROR_HAS_TRACEBACK])}
-{_PASSIVE.ddl([f"CHECK (status = '{RowStatus.ERROR.value}' OR threshold IS NOT NULL)", _ERROR_HAS_TRACEBACK])}
+{chr(10).join(t.ddl() for t in _TABLES.values())}
 CREATE TABLE IF NOT EXISTS claims (
     unit_key TEXT PRIMARY KEY,
     owner TEXT NOT NULL,
@@ -207,26 +217,6 @@ CREATE TABLE IF NOT EXISTS claims (
 CREATE INDEX IF NOT EXISTS claims_owner ON claims (owner);
 INSERT OR IGNORE INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');
 """
-
-def row_key(row: ResultRow | PassiveRow | Mapping[str, Any] | sqlite3.Row) -> RowKey:
-    """The key of a row (a :class:`ResultRow` or :class:`PassiveRow`, or a dict or database row
-    of an active row's fields)."""
-    if isinstance(row, (ResultRow, PassiveRow)):
-        return row.key
-    return tuple(row[k] for k in KEY_FIELDS)
-
-
-def unit_key(key: RowKey) -> str:
-    """How the claims table names the cell of row key ``key``."""
-    if len(key) == len(KEY_FIELDS):
-        task, detector, config, seed, unseen, seen = key
-        return json.dumps([task, detector, config, int(seed), float(unseen), float(seen)])
-    task, detector, config, seed, factor, shift, value, aggregate = key
-    return json.dumps(["passive", task, detector, config, int(seed), factor, shift, float(value), aggregate])
-
-
-def _kind_of(sweep: AnySweep) -> str:
-    return "passive" if getattr(sweep, "protocol", "active") == "passive" else "active"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,15 +338,15 @@ class ResultStore:
         return [sweep_from_dict(json.loads(r["spec"])) for r in rows]
 
     # -- rows ------------------------------------------------------------------------------------
-    def write(self, row: ResultRow | PassiveRow | Mapping[str, Any], owner: LeaseOwner | None = None) -> bool:
+    def write(self, row: Row | Mapping[str, Any], owner: LeaseOwner | None = None) -> bool:
         """Commit one finished row in its own transaction.
 
         A new row is inserted; an ``error`` row with the same key is replaced (``attempts``
         incremented); an ``ok`` row is never overwritten. Returns whether the row was written.
 
         Args:
-            row: The row (a :class:`PassiveRow` goes to the ``passive_results`` table), or a
-                dict of an active row's fields (:meth:`ResultRow.from_dict`).
+            row: The row (it goes to its protocol's table: a :class:`PassiveRow` to
+                ``passive_results``), or a dict of an active row's fields (:meth:`ResultRow.from_dict`).
             owner: Release this driver's claim on the row's cell in the same transaction (so a
                 kill between the two cannot leave a finished cell claimed, nor a released one unwritten).
 
@@ -364,21 +354,21 @@ class ResultStore:
             ValueError: A dict that is not a valid row, or a store of an older schema version.
         """
         self._check_writable()
-        if not isinstance(row, (ResultRow, PassiveRow)):
+        if not isinstance(row, Row):
             row = ResultRow.from_dict(row)
-        table = _PASSIVE if isinstance(row, PassiveRow) else _ACTIVE
+        table = _TABLES[protocol_of_row(row).name]
         values = [c.to_sql(getattr(row, c.name)) for c in table.columns]
         with self._transaction():
             cur = self._conn.execute(table.upsert, values)
             written = cur.rowcount > 0
             if owner is not None:
                 self._conn.execute("DELETE FROM claims WHERE unit_key = ? AND owner = ?",
-                                   (unit_key(row_key(row)), owner.id))
+                                   (table.protocol.cell_key(row.key), owner.id))
         return written
 
     # -- claims ----------------------------------------------------------------------------------
     def claim(self, owner: LeaseOwner, keys: Sequence[RowKey], lease: float,
-              retry: Mapping[RowKey, int] | None = None, kind: str = "active") -> Claims:
+              retry: Mapping[RowKey, int] | None = None, protocol: str = DEFAULT_PROTOCOL) -> Claims:
         """Claim for ``owner``, for ``lease`` seconds, those of the cells ``keys`` that are to do
         and not held by another driver, in one ``BEGIN IMMEDIATE`` transaction (so two drivers
         never both get a cell).
@@ -386,7 +376,8 @@ class ResultStore:
         A cell is to do when it has no row, or an ``error`` row whose ``attempts`` equal
         ``retry[key]`` (the count the caller saw when it planned: an error row written or retried
         since is done for it). Another driver's claim is taken over when its lease has expired,
-        or at once when that driver ran on this machine and its process is gone.
+        or at once when that driver ran on this machine and its process is gone. The keys are
+        row keys of ``protocol``'s table.
 
         Raises:
             ValueError: A lease that is not a positive number of seconds, or a store of an older
@@ -394,18 +385,18 @@ class ResultStore:
         """
         self._check_writable()
         lease = check_lease_seconds(lease)
-        find = _table(kind).find
+        table = _table(protocol)
         retry = retry or {}
         granted, elsewhere, done = [], [], []
         with self._transaction():
             now = time.time()
             for key in keys:
-                found = self._conn.execute(find, key).fetchone()
+                found = self._conn.execute(table.find, key).fetchone()
                 if found is not None and not (found["status"] == RowStatus.ERROR.value
                                               and retry.get(key) == found["attempts"]):
                     done.append(key)
                     continue
-                name = unit_key(key)
+                name = table.protocol.cell_key(key)
                 held = self._conn.execute("SELECT owner, machine, pid, expires FROM claims WHERE unit_key = ?",
                                           (name,)).fetchone()
                 if (held is not None and held["owner"] != owner.id and held["expires"] > now
@@ -441,7 +432,7 @@ class ResultStore:
 
     def error_attempts(self, sweep: AnySweep) -> dict[RowKey, int]:
         """``attempts`` of each of the sweep's ``error`` rows, by key (what :meth:`claim` retries)."""
-        fields = _TABLES[_kind_of(sweep)].key_fields
+        fields = _table_of(sweep).key_fields
         return {tuple(r[k] for k in fields): r["attempts"] for r in self._rows_of(sweep, (RowStatus.ERROR,))}
 
     def done_keys(self, sweep: AnySweep, include_errors: bool = False) -> set[tuple[Any, ...]]:
@@ -449,17 +440,17 @@ class ResultStore:
         ``ok`` (and ``error`` ones too if ``include_errors``). An active cell is ``(unseen value,
         seen value)``, a passive one ``(factor, shift, shift value, aggregate)``."""
         statuses = (RowStatus.OK, RowStatus.ERROR) if include_errors else (RowStatus.OK,)
-        cell = _TABLES[_kind_of(sweep)].key_fields[4:]
+        cell = _table_of(sweep).protocol.row_class.cell_fields
         return {(r["detector"], r["seed"], *(r[c] for c in cell)) for r in self._rows_of(sweep, statuses)}
 
     def rows(self, sweep: AnySweep | None = None, status: RowStatus | str | None = None,
-             kind: str = "active") -> list[dict[str, Any]]:
+             protocol: str = DEFAULT_PROTOCOL) -> list[dict[str, Any]]:
         """Rows as dicts: ``id`` and every row field, JSON decoded, ``status`` a string; those of
         ``sweep`` (its task, its detectors' labels and configurations, its seeds) if given, and of
-        one ``status`` if given. Without a sweep, ``kind`` chooses the table: ``"active"``
+        one ``status`` if given. Without a sweep, ``protocol`` chooses the table: ``"active"``
         (:class:`ResultRow`) or ``"passive"`` (:class:`PassiveRow`); a sweep chooses its own."""
         statuses = (RowStatus(status),) if status else tuple(RowStatus)
-        table = _table(kind) if sweep is None else _TABLES[_kind_of(sweep)]
+        table = _table(protocol) if sweep is None else _table_of(sweep)
         if sweep is None:
             marks = ", ".join("?" for _ in statuses)
             raw = self._conn.execute(f"SELECT * FROM {table.name} WHERE status IN ({marks}) ORDER BY id",
@@ -468,14 +459,18 @@ class ResultStore:
             raw = self._rows_of(sweep, statuses)
         return [_decode(r, table) for r in raw]
 
-    def count(self, kind: str | None = None) -> int:
-        """How many rows the store holds (of one ``kind``, ``"active"`` or ``"passive"``, if given)."""
-        tables = _TABLES.values() if kind is None else [_table(kind)]
+    def column_names(self, protocol: str = DEFAULT_PROTOCOL) -> tuple[str, ...]:
+        """The columns of ``protocol``'s table, in order (``id`` excluded): its row class's fields."""
+        return _table(protocol).column_names
+
+    def count(self, protocol: str | None = None) -> int:
+        """How many rows the store holds (of one ``protocol``'s table, ``"active"`` or ``"passive"``, if given)."""
+        tables = _TABLES.values() if protocol is None else [_table(protocol)]
         return sum(int(self._conn.execute(f"SELECT COUNT(*) FROM {t.name}").fetchone()[0]) for t in tables)
 
     def _rows_of(self, sweep: AnySweep, statuses: Iterable[RowStatus]) -> list[sqlite3.Row]:
         statuses = tuple(statuses)
-        table = _TABLES[_kind_of(sweep)]
+        table = _table_of(sweep)
         pairs = [(d.key, d.config_id()) for d in sweep.detectors]
         raw = self._conn.execute(
             f"SELECT * FROM {table.name} WHERE task_id = ? AND status IN ({', '.join('?' for _ in statuses)}) "
@@ -509,13 +504,16 @@ class ResultStore:
         self._conn.execute("COMMIT")
 
 
-def _table(kind: str) -> _Table:
-    if kind not in _TABLES:
-        raise ValueError(f"a row kind is 'active' or 'passive', got {kind!r}")
-    return _TABLES[kind]
+def _table(protocol: str) -> _Table:
+    """The table of the protocol called ``protocol`` (``ValueError``: no such protocol)."""
+    return _TABLES[protocol_named(protocol).name]
 
 
-def _decode(row: sqlite3.Row, table: _Table = _ACTIVE) -> dict[str, Any]:
+def _table_of(sweep: AnySweep) -> _Table:
+    return _TABLES[protocol_of(sweep).name]
+
+
+def _decode(row: sqlite3.Row, table: _Table) -> dict[str, Any]:
     present = set(row.keys())  # an older store lacks the newer columns: they read as None
     out = {"id": row["id"]}
     out.update((c.name, c.from_sql(row[c.name]) if c.name in present else None) for c in table.columns)

@@ -5,20 +5,20 @@ detector on the training envs with the unit's seed (:func:`fit_unit`) and yields
 :class:`~galilai_detect.bench.row.ResultRow` per cell (:func:`detect_cell`). Results do not
 depend on how cells are grouped into units, nor on which executor or process runs them (given
 the same package versions). Every seed descends from the run seed by ``SeedSequence`` spawning
-(:mod:`galilai_detect.seeding`):
+(:mod:`galilai_detect.seeding`; the harness's seeds are :mod:`galilai_detect.bench.seeds`):
 
 * the fit depends only on the run seed: the global ``random``/``numpy``/``torch`` generators are
-  seeded with :func:`globals_seed` before the detector is built and fitted, training env ``i`` is
-  reset with :func:`train_env_seed`, and ``fit(train_envs, seed=seed)`` gets the run seed;
+  seeded with :func:`~galilai_detect.bench.seeds.globals_seed` before the detector is built and fitted, training env ``i`` is
+  reset with :func:`~galilai_detect.bench.seeds.train_env_seed`, and ``fit(train_envs, seed=seed)`` gets the run seed;
 * when the sweep has calibration probes (``[calibration] probes = N``) and the detector has
   ``calibrate`` (:class:`~galilai_detect.detection.CalibratedDetector`), the fitted detector is
   calibrated on :func:`probe_envs` before any cell: ``N`` in-distribution envs whose seen values
-  (:func:`probe_values`) and reset seeds (:func:`probe_env_seed`) depend only on the run seed and
+  (:func:`probe_values`) and reset seeds (:func:`~galilai_detect.bench.seeds.probe_env_seed`) depend only on the run seed and
   the sweep, so every detector of a seed gets the same probes, whatever the grouping;
 * each cell is detected on a deep copy of the fitted detector (so a detector must support
   :func:`copy.deepcopy`; GalilAI's copy takes milliseconds), so nothing one detection changes
   can reach another, and with its own *cell seed*, a function of the run seed and the cell's two
-  values alone (:func:`cell_seed`): the test env is reset with it, the global generators are
+  values alone (:func:`~galilai_detect.bench.seeds.cell_seed`): the test env is reset with it, the global generators are
   seeded with it, and ``detect(test_env, seed=cell_seed)`` gets it.
 
 Execution settings that do not change results (:data:`EXECUTION_DEFAULTS`: one thread per
@@ -31,12 +31,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.metadata
-import os
-import platform
-import random
-import socket
-import sys
 import time
 import traceback
 from collections.abc import Iterator, Mapping, Sequence
@@ -47,51 +41,42 @@ import gymnasium as gym
 import numpy as np
 
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
+from galilai_detect.bench.active_sweep import is_nominal
+from galilai_detect.bench.provenance import package_versions, worker_id
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
-from galilai_detect.bench.sweep import DetectorSpec, is_nominal
+from galilai_detect.bench.seeds import (
+    cell_seed,
+    globals_seed,
+    probe_env_seed,
+    probe_seed,
+    seed_globals,
+    train_env_seed,
+)
+from galilai_detect.bench.sweep_base import DetectorSpec
 from galilai_detect.detection import CalibratedDetector
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.registry import detector_params, make_detector, resolve_detector_class
-from galilai_detect.seeding import Stream, derive_seed, float_key
 
 __all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cell_seed", "train_env_seed",
-           "globals_seed", "seed_globals", "probe_values", "probe_env_seed", "probe_envs", "package_versions", "EXECUTION_DEFAULTS"]
+           "globals_seed", "seed_globals", "probe_values", "probe_env_seed", "probe_envs", "package_versions",
+           "EXECUTION_DEFAULTS"]
 
 #: Constructor arguments filled in when a sweep does not set them (results do not depend on them).
 EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "progress": False}
 
-_VERSIONED = ("galilai", "numpy", "gymnasium", "mujoco", "torch", "pybullet", "ray")
-
 Cell = tuple[float, float]
 
 
-# -- seeds -----------------------------------------------------------------------------------------
-def cell_seed(seed: int, unseen_value: float, seen_value: float) -> int:
-    """The seed of one cell: a function of the run seed and the cell's two values only."""
-    return derive_seed(seed, Stream.CELL, *float_key(unseen_value), *float_key(seen_value))
-
-
-def train_env_seed(seed: int, index: int) -> int:
-    """The reset seed of training env ``index`` under run seed ``seed``."""
-    return derive_seed(seed, Stream.TRAIN_ENV, index)
-
-
-def globals_seed(seed: int) -> int:
-    """The seed of the global generators before a fit under run seed ``seed``."""
-    return derive_seed(seed, Stream.GLOBALS)
-
-
-def probe_env_seed(seed: int, index: int) -> int:
-    """The reset seed of calibration probe env ``index`` under run seed ``seed``."""
-    return derive_seed(seed, Stream.PROBES, index + 1)
-
-
+# -- probes ----------------------------------------------------------------------------------------
 def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[float, ...]:
     """The seen factor's values of the ``n`` calibration probe envs of run seed ``seed``.
 
     Drawn uniformly in ``[min(train_values), max(train_values)]`` by a generator seeded with
-    ``derive_seed(seed, Stream.PROBES)``; a draw within a thousandth of that range of a training
-    value is drawn again, so a probe lies between grid points, as a real test env does.
+    :func:`~galilai_detect.bench.seeds.probe_seed`; a draw within a thousandth of that range of a
+    training value is drawn again, so a probe lies between the sweep's training values, as a real
+    test env does. (:meth:`galilai_envs.TaskDistribution.probe_points` keeps off an evenly spaced
+    grid instead, which a sweep's training values need not be: stored rows were calibrated on
+    these draws.)
 
     Raises:
         ValueError: ``n`` is negative, or the training values leave no room off the grid.
@@ -101,7 +86,7 @@ def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[floa
     train = np.asarray(train_values, dtype=np.float64)
     lo, hi = float(train.min()), float(train.max())
     margin = 1e-3 * (hi - lo)
-    rng = np.random.default_rng(derive_seed(seed, Stream.PROBES))
+    rng = np.random.default_rng(probe_seed(seed))
     values: list[float] = []
     # A bound against a grid that leaves no room; with fewer than 250 training values a draw is
     # kept with probability above one half.
@@ -114,15 +99,6 @@ def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[floa
     if len(values) < n:
         raise ValueError(f"no room for probe values between the {train.size} training values in [{lo}, {hi}]")
     return tuple(values)
-
-
-def seed_globals(seed: int) -> None:
-    """Seed Python's, NumPy's and (if imported) torch's global generators with ``seed``."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.manual_seed(seed)
 
 
 # -- work units ------------------------------------------------------------------------------------
@@ -162,8 +138,8 @@ class WorkUnit:
     execution: Mapping[str, Any] = field(default_factory=lambda: dict(EXECUTION_DEFAULTS))
     probes: int = 0
 
-    #: The store's row kind (a passive sweep's units are :class:`~galilai_detect.bench.passive_work.PassiveUnit`).
-    kind: ClassVar[str] = "active"
+    #: The unit's protocol (:mod:`~galilai_detect.bench.active_protocol`).
+    protocol: ClassVar[str] = "active"
 
     def with_cells(self, cells: tuple[Cell, ...], unit_id: int) -> "WorkUnit":
         """A copy for other cells, under another id."""
@@ -184,16 +160,6 @@ class WorkUnit:
             in_distribution=is_nominal(unseen, self.nominal), cell_seed=cell_seed(self.seed, unseen, seen), **outcome,
         )
 
-
-def package_versions() -> dict[str, str]:
-    """Versions of Python and of the packages results may depend on (those installed)."""
-    out = {"python": platform.python_version()}
-    for name in _VERSIONED:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 def probe_envs(unit: WorkUnit) -> list[gym.Env]:
@@ -296,8 +262,8 @@ def fit_unit(unit: WorkUnit) -> FittedUnit:
     calibration_time = None
     if detector is not None and unit.probes and isinstance(detector, CalibratedDetector):
         detector, calibration_time, error, tb = _calibrate(unit, detector)
-    return FittedUnit(unit, detector, params, fit_time, started, package_versions(),
-                      f"{socket.gethostname()}:{os.getpid()}", train_envs, error, tb, calibration_time)
+    return FittedUnit(unit, detector, params, fit_time, started, package_versions(), worker_id(), train_envs, error,
+                      tb, calibration_time)
 
 
 # -- detecting -------------------------------------------------------------------------------------
@@ -338,19 +304,12 @@ def detect_cell(fitted: FittedUnit, cell: Cell) -> ResultRow:
                                 wall_time=time.perf_counter() - t, started_at=started, finished_at=utc_now())
 
 
-def run_unit(unit: Any) -> Iterator[Any]:
+def run_unit(unit: WorkUnit) -> Iterator[ResultRow]:
     """Fit once, then yield one row per cell, in the unit's order.
 
     Exceptions are caught per cell: a cell that raises, or a fit that raises (then every cell of
-    the unit), gives an ``error`` row with the traceback. A
-    :class:`~galilai_detect.bench.passive_work.PassiveUnit` runs the passive protocol
-    (:func:`~galilai_detect.bench.passive_work.run_passive_unit`) and yields passive rows.
+    the unit), gives an ``error`` row with the traceback.
     """
-    if getattr(unit, "kind", "active") == "passive":
-        from galilai_detect.bench.passive_work import run_passive_unit
-
-        yield from run_passive_unit(unit)
-        return
     fitted = fit_unit(unit)
     try:
         for cell in unit.cells:

@@ -1,0 +1,111 @@
+"""The report of active sweeps: one line per (sweep, detector), heatmaps and detection curves.
+
+Each line holds the detector's metrics over the sweep's cells and seeds with their bootstrap
+intervals (:mod:`~galilai_detect.bench.metrics`); ``DIR/metrics.csv`` holds the same lines,
+``DIR/results.csv`` the rows, and ``DIR/<sweep>-heatmaps.png`` and
+``DIR/<sweep>-detection-vs-shift.png`` the plots (:mod:`~galilai_detect.bench.plots`). When
+rows record a ``calibration_time``, the printed table has a column with each detector's mean
+seconds per calibration.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from galilai_detect.bench.metrics import DEFAULT_BOOTSTRAP, METRICS, DetectorMetrics, detector_metrics, write_metrics_csv
+from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
+from galilai_detect.bench.protocol import ReportSection
+from galilai_detect.bench.tables import format_columns, write_rows_csv
+
+__all__ = ["ActiveSection", "format_table", "mean_calibration_time"]
+
+_LABELS = {"fpr": "FPR (ID col)", "detection_rate": "detection", "balanced_accuracy": "bal. acc.",
+           "auroc": "AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR"}
+
+
+def mean_calibration_time(rows: Sequence[Mapping[str, Any]]) -> float | None:
+    """Mean seconds per calibration of one detector's rows (``None`` when none records one).
+
+    The rows of a work unit share their fit's calibration time: each calibration counts once.
+    """
+    times = sorted({(r["seed"], r["calibration_time"]) for r in rows if r.get("calibration_time") is not None})
+    return math.fsum(t for _, t in times) / len(times) if times else None
+
+
+def _cell(value: float, ci: tuple[float, float]) -> str:
+    if math.isnan(value):
+        return "n/a"
+    lo, hi = ci
+    return f"{value:.2f} [{lo:.2f}, {hi:.2f}]" if not math.isnan(lo) else f"{value:.2f}"
+
+
+def format_table(metrics: list[DetectorMetrics], n_bootstrap: int = DEFAULT_BOOTSTRAP,
+                 calibration_times: Mapping[tuple[str, str], float] | None = None) -> str:
+    """A plain-text table, one line per (sweep, detector), intervals in brackets; a column of
+    mean seconds per calibration when ``calibration_times`` has any."""
+    header = ["sweep", "detector", "rows", "errors"] + [_LABELS[m] for m in METRICS]
+    lines = [[m.sweep, m.detector, str(m.n_rows), str(m.n_errors)] + [_cell(m.values[k], m.ci[k]) for k in METRICS]
+             for m in metrics]
+    if calibration_times:
+        header.append("calib. s")
+        for line, m in zip(lines, metrics, strict=True):
+            t = calibration_times.get((m.sweep, m.detector))
+            line.append("-" if t is None else f"{t:.2f}")
+    out = format_columns(header, lines)
+    out.append(f"[95% percentile bootstrap intervals, {n_bootstrap} resamples of rows; FPR on the "
+               "in-distribution column, detection rate off it; scores read one-sided, higher = more OOTD]")
+    if calibration_times:
+        out.append("[calib. s: mean seconds of one calibration on the sweep's probes, once per fit]")
+    return "\n".join(out)
+
+
+class ActiveSection(ReportSection):
+    """The active sweeps' part of a report: :attr:`metrics`, one per (sweep, detector), and
+    :attr:`calibration_times`."""
+
+    def __init__(self, n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0, plots: bool = True) -> None:
+        self.n_bootstrap, self.seed, self.plots = n_bootstrap, seed, plots
+        self.metrics: list[DetectorMetrics] = []
+        self.calibration_times: dict[tuple[str, str], float] = {}
+
+    @property
+    def empty(self) -> bool:
+        return not self.metrics
+
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+        rows = store.rows(sweep)
+        by_detector = {d.key: [r for r in rows if r["detector"] == d.key] for d in sweep.detectors}
+        by_detector = {k: v for k, v in by_detector.items() if v}
+        if not by_detector:
+            return []
+        found = []
+        for label, det_rows in by_detector.items():
+            found.append(detector_metrics(
+                det_rows, sweep.unseen_values, sweep.seen_test_values, sweep=stem, sweep_id=sweep.identity(),
+                detector=label, n_seeds=len(sweep.seeds), n_bootstrap=self.n_bootstrap, seed=self.seed))
+            calibration = mean_calibration_time(det_rows)
+            if calibration is not None:
+                self.calibration_times[(stem, label)] = calibration
+        self.metrics += found
+        if not self.plots:
+            return []
+        counts = {m.detector: (m.flagged, m.total) for m in found}
+        title = f"{sweep.name}: {sweep.env_id}, {len(sweep.seeds)} seeds"
+        return [
+            plot_heatmaps(counts, sweep.unseen_values, sweep.seen_test_values, sweep.nominal, len(sweep.seeds),
+                          directory / f"{stem}-heatmaps.png", unseen_factor=sweep.unseen_factor,
+                          seen_factor=sweep.seen_factor, title=title),
+            plot_detection_vs_shift(counts, sweep.unseen_values, sweep.nominal,
+                                    directory / f"{stem}-detection-vs-shift.png", unseen_factor=sweep.unseen_factor,
+                                    title=title),
+        ]
+
+    def table(self) -> str:
+        return format_table(self.metrics, self.n_bootstrap, self.calibration_times)
+
+    def write(self, store: Any, directory: Path) -> list[Path]:
+        return [write_metrics_csv(self.metrics, directory / "metrics.csv"),
+                write_rows_csv(store, directory / "results.csv", "active")]
