@@ -6,8 +6,8 @@ A sweep is the paper's heatmap protocol for one pane. Detectors are fitted on th
 does, and the *unseen* factor at one of its values). A *cell* is one (unseen value, seen test
 value) pair; the cells whose unseen value is the nominal one form the in-distribution column.
 
-Sweeps are TOML files (:mod:`~galilai_detect.bench.sweep` reads them) (read with :mod:`tomllib`), YAML files (``yaml.safe_load``, if PyYAML is
-installed) or :class:`Sweep` objects built in Python. A sweep's identity (:meth:`Sweep.identity`)
+Sweeps are TOML files (read with :mod:`tomllib`), YAML files (``yaml.safe_load``, if PyYAML is
+installed; :mod:`~galilai_detect.bench.sweep` reads both) or :class:`Sweep` objects built in Python. A sweep's identity (:meth:`Sweep.identity`)
 is the SHA-256 of its canonical content as sorted JSON; its name and description are labels and
 not part of it. The file layout::
 
@@ -35,21 +35,12 @@ not part of it. The file layout::
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from galilai_detect.bench.sweep_base import (
-    DetectorSpec,
-    SweepBase,
-    canonical_json,
-    check_detectors,
-    check_env_kwargs,
-    check_name_and_env,
-    check_seeds,
-)
+from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase
 from galilai_envs.factors import env_factor_specs
 
 __all__ = ["Sweep", "is_nominal", "check_against_env"]
@@ -119,7 +110,7 @@ class Sweep(SweepBase):
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        check_name_and_env(self.name, self.env_id)
+        self._check_shared_fields()
         for what in ("seen_factor", "unseen_factor"):
             if not isinstance(getattr(self, what), str) or not getattr(self, what):
                 raise ValueError(f"sweep {self.name!r}: {what} must be a factor name")
@@ -131,9 +122,6 @@ class Sweep(SweepBase):
         set_("nominal", _floats([self.nominal], f"sweep {self.name!r} unseen.nominal")[0])
         if len(self.train_values) < 2:
             raise ValueError(f"sweep {self.name!r}: needs at least two training values")
-        set_("detectors", check_detectors(self.name, self.detectors))
-        set_("seeds", check_seeds(self.name, self.seeds))
-        set_("env_kwargs", check_env_kwargs(self.name, self.env_kwargs))
         if isinstance(self.probes, bool) or not isinstance(self.probes, int) or self.probes < 0:
             raise ValueError(f"sweep {self.name!r}: calibration probes must be a non-negative int (0: no calibration), "
                              f"got {self.probes!r}")
@@ -151,17 +139,7 @@ class Sweep(SweepBase):
     def has_in_distribution_column(self) -> bool:
         return any(self.is_in_distribution(u) for u in self.unseen_values)
 
-    # -- identity and files ----------------------------------------------------------------------
-
-    def task_identity(self) -> str:
-        """The identity without detectors and seeds. The store keys a row by it, the detector's
-        :meth:`DetectorSpec.config_id`, the seed and the cell, so sweeps that differ only in
-        their detectors or seeds share the rows they have in common."""
-        d = self.content()
-        d.pop("detectors")
-        d.pop("seeds")
-        return hashlib.sha256(canonical_json(d).encode()).hexdigest()
-
+    # -- files -----------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """The file layout (nested tables), plain data."""
         out: dict[str, Any] = {

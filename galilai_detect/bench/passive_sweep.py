@@ -46,21 +46,12 @@ its row holds the per-step AUROC, AP and FPR@95TPR, the detection delay and the 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from galilai_detect.bench.sweep_base import (
-    DetectorSpec,
-    SweepBase,
-    canonical_json,
-    check_detectors,
-    check_env_kwargs,
-    check_name_and_env,
-    check_seeds,
-)
+from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive.aggregates import CUSUM, Raw, WindowMean
 from galilai_detect.passive.policies import POLICIES
@@ -336,10 +327,15 @@ class PassiveSweep(SweepBase):
     description: str = ""
 
     protocol = PASSIVE_PROTOCOL
+    #: The task identity leaves out the detectors, seeds, shifts and aggregates: it is the env,
+    #: policy, episodes and alarm. Rows are keyed by it, the detector, the seed and the cell
+    #: (which holds the factor, the size, the shifted value and the aggregate), so adding a
+    #: factor, a shift size or an aggregate keeps the rows already computed.
+    not_in_task = ("detectors", "seeds", "shifts", "aggregates")
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        check_name_and_env(self.name, self.env_id)
+        self._check_shared_fields()
         shifts = self.shifts
         if isinstance(shifts, Mapping):
             shifts = tuple(ShiftSpec(f, **_table(v, f"shifts.{f}", {"minor", "severe", "scale"}, {"minor", "severe"}))
@@ -351,7 +347,6 @@ class PassiveSweep(SweepBase):
         if len(set(factors)) != len(factors):
             raise ValueError(f"sweep {self.name!r}: shifted factors repeat: {factors}")
         set_("shifts", shifts)
-        set_("detectors", check_detectors(self.name, self.detectors))
         for what, cls in (("policy", PolicySpec), ("episodes", EpisodeSpec), ("alarm", AlarmSpec)):
             value = getattr(self, what)
             if not isinstance(value, cls):
@@ -365,9 +360,6 @@ class PassiveSweep(SweepBase):
         if not aggregates or len(set(labels)) != len(labels):
             raise ValueError(f"sweep {self.name!r}: needs distinct aggregates, got {labels}")
         set_("aggregates", aggregates)
-        set_("seeds", check_seeds(self.name, self.seeds))
-        set_("env_kwargs", check_env_kwargs(self.name, self.env_kwargs))
-
 
     # -- derived ---------------------------------------------------------------------------------
     def shift_values(self) -> dict[tuple[str, str], float]:
@@ -394,16 +386,6 @@ class PassiveSweep(SweepBase):
                      for s in self.shifts for size in SHIFT_SIZES for a in self.aggregates)
 
     # -- identity and files ----------------------------------------------------------------------
-    def task_identity(self) -> str:
-        """The identity without detectors, seeds, shifts and aggregates: the env, policy, episodes
-        and alarm. Rows are keyed by it, the detector, the seed and the cell (which holds the
-        factor, the size, the shifted value and the aggregate), so adding a factor, a shift size
-        or an aggregate keeps the rows already computed."""
-        d = self.content()
-        for k in ("detectors", "seeds", "shifts", "aggregates"):
-            d.pop(k)
-        return hashlib.sha256(canonical_json(d).encode()).hexdigest()
-
     def to_dict(self) -> dict[str, Any]:
         """The file layout, plain data."""
         out: dict[str, Any] = {"protocol": PASSIVE_PROTOCOL, "name": self.name}

@@ -154,12 +154,22 @@ class SweepBase:
 
     #: The name of the sweep's protocol (``"active"``, ``"passive"``).
     protocol: ClassVar[str]
+    #: The keys of the sweep's content that :meth:`task_identity` leaves out.
+    not_in_task: ClassVar[tuple[str, ...]] = ("detectors", "seeds")
     name: str
     detectors: tuple[DetectorSpec, ...]
     seeds: tuple[int, ...]
 
     def to_dict(self) -> dict[str, Any]:  # pragma: no cover - every sweep defines it
         raise NotImplementedError
+
+    def _check_shared_fields(self) -> None:
+        """Check the name and env id, and set the detectors, seeds and ``env_kwargs`` to their
+        checked forms (``ValueError`` naming what is wrong): the first step of every sweep's
+        ``__post_init__``."""
+        check_name_and_env(self.name, getattr(self, "env_id", None))
+        for name, check in (("detectors", check_detectors), ("seeds", check_seeds), ("env_kwargs", check_env_kwargs)):
+            object.__setattr__(self, name, check(self.name, getattr(self, name)))
 
     def detector(self, key: str) -> DetectorSpec:
         for d in self.detectors:
@@ -201,6 +211,16 @@ class SweepBase:
     def identity(self) -> str:
         """SHA-256 hex digest of the canonical (sorted JSON) content."""
         return hashlib.sha256(canonical_json(self.content()).encode()).hexdigest()
+
+    def task_identity(self) -> str:
+        """The identity without the :attr:`not_in_task` parts (the detectors and seeds, and what
+        else a protocol's cells hold). The store keys a row by it, the detector's
+        :meth:`DetectorSpec.config_id`, the seed and the cell, so sweeps that differ only in
+        those parts share the rows they have in common."""
+        d = self.content()
+        for key in self.not_in_task:
+            d.pop(key)
+        return hashlib.sha256(canonical_json(d).encode()).hexdigest()
 
     def to_toml(self) -> str:
         """TOML text that :func:`~galilai_detect.bench.sweep.load_sweep` reads back to an equal sweep.
