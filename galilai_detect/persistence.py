@@ -55,7 +55,6 @@ from __future__ import annotations
 import ctypes
 import errno
 import hashlib
-import io
 import json
 import math
 import os
@@ -72,7 +71,7 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = ["DetectorState", "StatefulDetector", "Persistent", "CorruptDetectorError", "save_detector",
-           "load_detector", "array_digest", "file_digest", "meta_digest", "npz_bytes", "write_checked", "state_value",
+           "load_detector", "array_digest", "file_digest", "meta_digest", "write_checked", "state_value",
            "state_array", "check_number", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "galilai-detector"
@@ -231,13 +230,6 @@ def jsonable_signature(signature: Sequence[Any]) -> list[Any]:
 _SAVING = ".saving-"
 
 
-def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    """``arrays`` as the bytes of an ``.npz`` archive (what ``np.savez`` writes)."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
 def write_checked(path: Path, data: bytes) -> str:
     """Write ``data`` to the new file ``path``, flushed to disk, read back and compared; its SHA-256.
 
@@ -373,6 +365,7 @@ def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
             written; the previous save, if any, is unchanged.
     """
     from galilai_detect.backends import BACKENDS
+    from galilai_detect.backends.base import npz_bytes
 
     state = detector.get_state()
     path = Path(path)

@@ -15,7 +15,8 @@ from galilai_detect.galilai.curiosity import (
     candidate_bipartitions,
 )
 from galilai_detect.galilai.distances import euclidean, resolve_distance, standardized_euclidean
-from galilai_detect.galilai.verdict import is_alone, isolation_masks
+from galilai_detect.galilai.curiosity import isolation_masks
+from galilai_detect.galilai.verdict import is_alone
 
 
 def paper_reward(d: np.ndarray, c1: list[int], c2: list[int]) -> float:

@@ -345,7 +345,8 @@ def test_saved_copies_keep_the_sensor_rate(tmp_path):
     from galilai_detect.backends import MujocoBackend
     copies = [MujocoBackend.copy_env(make(do={"perception_frequency": 0.25}))]
     assert copies[0].sensor_rate == 0.25
-    MujocoBackend.save_copies(copies, tmp_path)
+    for name, data in MujocoBackend.dump_copies(copies).items():
+        (tmp_path / name).write_bytes(data)
     assert MujocoBackend.load_copies(tmp_path, 1)[0].sensor_rate == 0.25
 
 

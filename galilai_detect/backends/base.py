@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import io
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -12,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch",
-           "control_timing", "TIMING_ATTRIBUTES"]
+           "control_timing", "TIMING_ATTRIBUTES", "npz_bytes"]
 
 #: The attributes that say how many simulator steps one env step takes, in the order they are
 #: looked for: Gymnasium's MuJoCo envs (``frame_skip``), TriFinger on pybullet (``action_repeat``),
@@ -32,6 +33,14 @@ def control_timing(env: Any) -> tuple[str, int] | None:
         if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
             return (name, int(value))
     return None
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """``arrays`` as the bytes of an ``.npz`` archive (what ``np.savez`` writes): how a backend
+    stores copies and a save its arrays."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
 @dataclass(frozen=True)
@@ -117,16 +126,6 @@ class ExperimentBackend(ABC):
         return None
 
     @classmethod
-    def save_copies(cls, copies: Sequence[Any], directory: Path) -> bool:
-        """Write :meth:`dump_copies` into ``directory``; False if this backend cannot store copies."""
-        from galilai_detect.persistence import write_checked
-
-        files = cls.dump_copies(copies)
-        for name, data in (files or {}).items():
-            write_checked(directory / name, data)
-        return files is not None
-
-    @classmethod
     def copy_files(cls, n: int) -> list[str]:
         """The names of the files :meth:`dump_copies` gives for ``n`` copies and :meth:`load_copies`
         reads: a saved detector's manifest hashes them, and loading checks them before parsing."""
@@ -140,7 +139,7 @@ class ExperimentBackend(ABC):
 
     @classmethod
     def load_copies(cls, directory: Path, n: int) -> list[Any]:
-        """The ``n`` copies :meth:`save_copies` wrote into ``directory``; ``ValueError`` for files
+        """The ``n`` copies stored in ``directory`` as :meth:`dump_copies` gave them; ``ValueError`` for files
         that are not such copies."""
         raise NotImplementedError(f"the {cls.name!r} backend does not store env copies")
 

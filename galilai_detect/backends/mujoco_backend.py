@@ -15,8 +15,7 @@ import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from mujoco import rollout as mj_rollout
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible
-from galilai_detect.persistence import npz_bytes
+from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, npz_bytes
 from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.perception import held_steps
 from galilai_envs.structure import mujoco_structure_id

@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["EXACT_MAX_ENVS", "Clustering", "all_bipartitions", "candidate_bipartitions",
+__all__ = ["EXACT_MAX_ENVS", "isolation_masks", "Clustering", "all_bipartitions", "candidate_bipartitions",
            "bipartition_rewards", "best_bipartitions"]
 
 EXACT_MAX_ENVS = 16
@@ -117,3 +117,11 @@ def best_bipartitions(distances: np.ndarray, valid: np.ndarray | None = None) ->
         r = bipartition_rewards(distances[p : p + 1], masks)[0]
         rewards[p], labels[p] = r.max(), masks[r.argmax()]
     return Clustering(rewards, labels)
+
+
+def isolation_masks(n: int) -> np.ndarray:
+    """``(n, n)``: row ``i`` is the bipartition ``{i}`` vs the rest, in this module's canonical form
+    (what the paper's verdict tests: is one env alone?)."""
+    masks = np.eye(n, dtype=bool)
+    masks[0] = ~masks[0]
+    return masks

@@ -18,10 +18,9 @@ import numpy as np
 
 from galilai_detect.backends import ExperimentBackend, Trajectories, backend_for
 from galilai_detect.detection import check_stable, describe_env
-from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards
+from galilai_detect.galilai.curiosity import Clustering, best_bipartitions, bipartition_rewards, isolation_masks
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
-from galilai_detect.galilai.verdict import isolation_masks
 from galilai_detect.seeding import Stream, make_rng
 
 __all__ = ["Experiment", "RolloutCallback", "DEFAULT_HOLD", "search_config", "training_copies", "learn_experiment",

@@ -14,12 +14,12 @@ import numpy as np
 
 from galilai_detect.detection import Detection
 
-if TYPE_CHECKING:  # the search imports this module's masks
+if TYPE_CHECKING:
     from galilai_detect.conformal import Calibration
     from galilai_detect.galilai.search import Experiment
     from galilai_detect.galilai.statistics import Examination
 
-__all__ = ["is_alone", "isolation_masks", "galilai_detection"]
+__all__ = ["is_alone", "galilai_detection"]
 
 
 def is_alone(labels: np.ndarray, index: int) -> bool:
@@ -27,14 +27,6 @@ def is_alone(labels: np.ndarray, index: int) -> bool:
     labels = np.asarray(labels)
     others = np.delete(labels, index)
     return bool(others.size > 0 and np.all(others == others[0]) and labels[index] != others[0])
-
-
-def isolation_masks(n: int) -> np.ndarray:
-    """``(n, n)``: row ``i`` is the bipartition ``{i}`` vs the rest, in the canonical form of
-    :mod:`~galilai_detect.galilai.curiosity`."""
-    masks = np.eye(n, dtype=bool)
-    masks[0] = ~masks[0]
-    return masks
 
 
 def galilai_detection(ex: Examination, statistics: dict[str, float], name: str, verdict: str,
