@@ -104,10 +104,27 @@ class CalibratedFakeDetector(FakeDetector):
         return Detection(d.is_ootd, d.score - shift, {**d.info, "probes": self.probes})
 
 
+class VirtualClock:
+    """A clock that only moves when told: ``perf_counter`` for code whose timings a test checks, so
+    the figures do not depend on the machine's load."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
 class BudgetFakeDetector(FakeDetector):
-    """A FakeDetector whose seconds follow the PNN's cost form: a fit sleeps
+    """A FakeDetector whose seconds follow the PNN's cost form: a fit takes
     ``per_iteration * I + per_epoch * I * E`` (``I``: the search's iterations, ``E``: the epochs),
-    a detection ``detect_per_epoch * I * E``."""
+    a detection ``detect_per_epoch * I * E``. It sleeps them, or advances :attr:`clock` by them
+    when a test sets one."""
+
+    clock: VirtualClock | None = None
 
     def __init__(self, search=None, epochs: int = 8, per_iteration: float = 0.02, per_epoch: float = 0.01,
                  detect_per_epoch: float = 0.002, **kwargs) -> None:
@@ -122,12 +139,18 @@ class BudgetFakeDetector(FakeDetector):
         i, e = self.search.n_iterations, self.train_params["epochs"]
         return self.per_iteration * i + self.per_epoch * i * e
 
+    def _spend(self, seconds: float) -> None:
+        if self.clock is not None:
+            self.clock.advance(seconds)
+        else:
+            time.sleep(seconds)
+
     def fit(self, train_envs, seed=None):
-        time.sleep(self.full_fit_seconds())
+        self._spend(self.full_fit_seconds())
         return super().fit(train_envs, seed)
 
     def detect(self, test_env, seed=None):
-        time.sleep(self.detect_per_epoch * self.search.n_iterations * self.train_params["epochs"])
+        self._spend(self.detect_per_epoch * self.search.n_iterations * self.train_params["epochs"])
         return super().detect(test_env, seed)
 
 

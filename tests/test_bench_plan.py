@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from bench_fakes import BUDGET, FAKE, BudgetFakeDetector, ok_rows, tiny_sweep
+from bench_fakes import BUDGET, FAKE, BudgetFakeDetector, VirtualClock, ok_rows, tiny_sweep
 
 from galilai_detect.bench import DetectorSpec, run_sweep
 from galilai_detect.bench import plan as plan_mod
+from galilai_detect.bench import work as work_mod
 from galilai_detect.bench.plan import plan_sweep
 from galilai_detect.cli import main
 
@@ -32,7 +33,13 @@ def test_counts_match_the_run_and_stored_rows_give_the_seconds(tmp_path):
 
 
 def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
-    # the fake's seconds have the PNN's form, so the PNN's probe design must recover them
+    # the fake's seconds have the PNN's form, so the PNN's probe design must recover them; they pass
+    # on a virtual clock, so the measured figures do not depend on the machine's load
+    clock = VirtualClock()
+    monkeypatch.setattr(BudgetFakeDetector, "clock", clock)
+    monkeypatch.setattr(work_mod, "time", clock)
+    inline = plan_mod.make_executor
+    monkeypatch.setattr(plan_mod, "make_executor", lambda kind, **kw: inline("inline"))  # in this process, on the clock
     monkeypatch.setitem(plan_mod.DESIGNS, BUDGET, plan_mod.DESIGNS["pnn"])
     monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 0.0)  # as for a sweep too dear to probe at full settings
     params = {"search": {"n_plans": 4, "n_iterations": 12}, "epochs": 12}
@@ -40,13 +47,13 @@ def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
     (d,) = plan_sweep(sweep, workers=1).detectors
     full = BudgetFakeDetector(**params)
     assert d.seconds.source == "measured, extrapolated"
-    # probes at (1, 1), (3, 1), (3, 3) sleep at most 0.27 s; the full fit sleeps 1.68 s
-    assert d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=0.25, abs=0.15)
-    assert d.seconds.cell == pytest.approx(full.detect_per_epoch * 144, rel=0.25, abs=0.15)
+    # probes at (1, 1), (3, 1), (3, 3) take at most 0.27 s; the full fit takes 1.68 s
+    assert d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=1e-6)
+    assert d.seconds.cell == pytest.approx(full.detect_per_epoch * 144, rel=1e-6)
     # a unit that cheap is measured at its full settings by default
     monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 30.0)
     (d,) = plan_sweep(sweep, workers=1).detectors
-    assert d.seconds.source == "measured" and d.seconds.fit >= full.full_fit_seconds()
+    assert d.seconds.source == "measured" and d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=1e-6)
 
 
 def test_cli(tmp_path, capsys):
