@@ -94,6 +94,9 @@ class Config:
         window: The window of the passive window-mean aggregate.
         overhead_steps: Steps per round of the monitor-overhead measurement (0: skip it).
         n_probes: GalilAI's calibration probes (``None``: its default, 99 at alpha 5%).
+        policy: The policy acting in the passive episodes, a :mod:`galilai_detect.passive.policies`
+            name: ``"reference"`` (the robot's shipped PPO policy, with action noise 0.1) or
+            ``"standing"`` (the PD controller of earlier runs).
     """
 
     n_plans: int = 20
@@ -112,6 +115,7 @@ class Config:
     window: int = 10
     overhead_steps: int = 500
     n_probes: int | None = None
+    policy: str = "reference"
 
     def __post_init__(self) -> None:
         for name in ("n_plans", "n_iterations", "n_test_envs", "n_null_envs", "train", "calibration", "drift",
@@ -260,10 +264,10 @@ def passive_env(robot: str, steps: int, do: Mapping[str, float] | None = None,
     return ScheduledIntervention(env, dict(do), at_step=shift_step if shift_step is not None else (1, steps - 1))
 
 
-def collect(env: gym.Env, n: int, seed: int, steps: int) -> Transitions:
-    """``n`` episodes of the standing policy (action noise seeded by ``seed``)."""
+def collect(env: gym.Env, n: int, seed: int, steps: int, policy: str) -> Transitions:
+    """``n`` episodes of the policy called ``policy`` (action noise seeded by ``seed``)."""
     try:
-        return collect_transitions(env, make_policy("standing", env, seed=seed), n, seed=seed, max_steps=steps)
+        return collect_transitions(env, make_policy(policy, env, seed=seed), n, seed=seed, max_steps=steps)
     finally:
         env.close()
 
@@ -273,12 +277,12 @@ def unlabelled(t: Transitions) -> Transitions:
     return Transitions(t.obs, t.actions, t.next_obs, t.episode, t.step)
 
 
-def step_overhead(robot: str, detector: Any, steps: int, rounds: int = 3) -> dict[str, float]:
+def step_overhead(robot: str, detector: Any, steps: int, policy: str, rounds: int = 3) -> dict[str, float]:
     """Bare and monitored step times (policy included), alternated round by round under the same load."""
     bare, monitored = [], []
 
     def time_steps(env: gym.Env, seed: int) -> float:
-        elapsed = policy_step_time(env, make_policy("standing", env, seed=seed), steps, seed)
+        elapsed = policy_step_time(env, make_policy(policy, env, seed=seed), steps, seed)
         env.close()
         return elapsed
 
@@ -304,10 +308,10 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
     detector = make_passive_detector(name, {**params, "seed": seed, **config.detector_params})
     base = 1000 * seed
     t = time.perf_counter()
-    train = collect(passive_env(robot, steps), config.train, base + 1, steps)
-    cal = collect(passive_env(robot, steps), config.calibration, base + 2, steps)
-    drift_set = collect(passive_env(robot, steps), config.drift, base + 3, steps)
-    null = collect(passive_env(robot, steps), config.null, base + 4, steps)
+    train = collect(passive_env(robot, steps), config.train, base + 1, steps, config.policy)
+    cal = collect(passive_env(robot, steps), config.calibration, base + 2, steps, config.policy)
+    drift_set = collect(passive_env(robot, steps), config.drift, base + 3, steps, config.policy)
+    null = collect(passive_env(robot, steps), config.null, base + 4, steps, config.policy)
     collect_time = time.perf_counter() - t
     t = time.perf_counter()
     detector.fit(train)
@@ -322,7 +326,8 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
     null_rates = {a: float((first_alarms(null_scores, null, c) >= 0).mean()) for a, c in calibrations.items()}
     cells: dict[tuple[str, str], dict[str, Any]] = {}
     for i, ((factor, size), value) in enumerate(shifts(robot).items()):
-        test = collect(passive_env(robot, steps, {factor: value}, config.shift_step), config.test, base + 10 + i, steps)
+        test = collect(passive_env(robot, steps, {factor: value}, config.shift_step), config.test, base + 10 + i, steps,
+                       config.policy)
         t = time.perf_counter()
         scores = np.asarray(detector.score(unlabelled(test)), dtype=np.float64)
         score_time = time.perf_counter() - t
@@ -334,7 +339,7 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
             m["score_rate"] = len(test) / score_time if score_time > 0 else None
             m["value"] = value
             cells[(factor, size)][a] = m
-    overhead = step_overhead(robot, detector, config.overhead_steps) if config.overhead_steps else None
+    overhead = step_overhead(robot, detector, config.overhead_steps, config.policy) if config.overhead_steps else None
     thresholds = {a: float(c.threshold) for a, c in calibrations.items()}
     return {"fit": fit, "null": null_rates, "cells": cells, "overhead": overhead, "thresholds": thresholds,
             "drift": drift}
@@ -563,6 +568,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="a reduced search (8 x 3) and fewer episodes")
     parser.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", default="reference",
+                        help="the passive episodes' policy: reference (shipped PPO) or standing (PD controller)")
     parser.add_argument("--aggregate", default="CUSUM", help="the passive aggregate the plots show")
     parser.add_argument("--out", type=Path, default=None,
                         help="default docs/results/active-vs-passive/quick (with --quick) or .../full")
@@ -575,7 +582,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         plot(args.out, saved, args.aggregate)
         print(f"{summary_table(saved_rows)}\n\n{cost_table(saved)}")
         return
-    config = QUICK if args.quick else FULL
+    config = dataclasses.replace(QUICK if args.quick else FULL, policy=args.policy)
     import torch
 
     torch.set_num_threads(1)

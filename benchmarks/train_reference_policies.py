@@ -9,7 +9,9 @@ normalisation as RL Zoo's ``normalize: true``. What this script departs from, an
 
 * the env is the mass-randomised ``GalilAI/<Robot>-v0`` (the v5 base env), not the nominal v4 one:
   the policy must be a transfer policy for the distribution the detectors are fitted on;
-* one torch thread (small MLPs run several times faster on one thread of a shared CPU).
+* one torch thread (small MLPs run several times faster on one thread of a shared CPU);
+* Hopper trains with SB3's PPO defaults, not RL Zoo's tuned settings, which stayed at the standing
+  optimum under mass randomisation (see ``DEPARTURES``).
 
 Each run writes into ``galilai_detect/policies/data/<robot>/``: ``policy.zip`` (the SB3 model),
 ``obs_norm.npz`` (the observation normaliser's running mean and variance), ``distribution.json``
@@ -52,6 +54,28 @@ ZOO_PPO: dict[str, dict[str, Any]] = {
                         clip_range=0.1, n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096,
                         policy=dict(log_std_init=-2, ortho_init=False, activation="relu", net_arch=[256, 256])),
 }
+#: Where a robot's settings depart from RL Zoo's, and why. Hopper: RL Zoo's tuned settings (a
+#: narrow initial action noise, log_std_init=-2, and 256-256 ReLU nets) found the standing optimum
+#: under mass randomisation (nominal return ~1000 for 600k steps, falling to ~20 at every third
+#: evaluation, never hopping; seed 0); SB3's PPO defaults, the PPO paper's MuJoCo settings (unit
+#: initial noise, 64-64 tanh nets, 2048-step rollouts), explore enough to leave it.
+DEPARTURES: dict[str, tuple[dict[str, Any], str]] = {
+    "hopper": (dict(n_steps=2048, batch_size=64, gamma=0.99, learning_rate=3e-4, ent_coef=0.0, clip_range=0.2,
+                    n_epochs=10, gae_lambda=0.95, max_grad_norm=0.5, vf_coef=0.5, policy=dict()),
+               "RL Zoo's tuned Hopper settings stayed at the standing optimum under mass randomisation "
+               "(nominal return ~1000 up to 600k steps, collapsing to ~20 at times); SB3's PPO defaults "
+               "(the PPO paper's MuJoCo settings) with RL Zoo's normalisation instead"),
+}
+
+
+def hyperparameters(robot: str) -> tuple[dict[str, Any], str]:
+    """The PPO settings a robot is trained with, and where they come from."""
+    if robot in DEPARTURES:
+        hp, why = DEPARTURES[robot]
+        return dict(hp), f"SB3 PPO defaults: {why}"
+    return dict(ZOO_PPO[robot]), "rl-zoo3 2.9.2 ppo.yml"
+
+
 ENV_IDS = {"hopper": "GalilAI/Hopper-v0", "walker2d": "GalilAI/Walker2d-v0", "halfcheetah": "GalilAI/HalfCheetah-v0"}
 
 
@@ -66,12 +90,16 @@ class Args:
     eval_episodes: int = 5  # deterministic episodes at nominal factors per evaluation
     out: str = str(DATA)  # where the policy directories go
     figures: str = str(FIGURES)
+    shrink_only: bool = False  # only re-save existing policies without optimizer state (no training)
 
 
 def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+        if f.type in (bool, "bool"):
+            parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
+        else:
+            parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     return Args(**vars(parser.parse_args()))
 
 
@@ -121,7 +149,8 @@ def train(robot: str, args: Args) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     env_id = ENV_IDS[robot]
-    hp = dict(ZOO_PPO[robot])
+    hp, source = hyperparameters(robot)
+    used = dict(hp)
     pk = policy_kwargs(hp.pop("policy"))
     dist = TaskDistribution(env_id, {"mass": (args.mass_low, args.mass_high)})
     venv = VecNormalize(dist.make_vec_env(n_envs=1, seed=args.seed), gamma=hp["gamma"])
@@ -163,12 +192,12 @@ def train(robot: str, args: Args) -> dict[str, Any]:
 
     out = Path(args.out) / robot
     out.mkdir(parents=True, exist_ok=True)
-    model.save(out / "policy.zip")
+    save_for_shipping(model, out / "policy.zip")
     np.savez(out / "obs_norm.npz", mean=venv.obs_rms.mean, var=venv.obs_rms.var, count=venv.obs_rms.count,
              clip_obs=venv.clip_obs, epsilon=venv.epsilon)
     (out / "distribution.json").write_text(dist.to_json() + "\n")
     record = {"robot": robot, "env_id": env_id, "algorithm": "PPO", "timesteps": args.timesteps, "seed": args.seed,
-              "hyperparameters": {**ZOO_PPO[robot]}, "hyperparameters_source": "rl-zoo3 2.9.2 ppo.yml",
+              "hyperparameters": used, "hyperparameters_source": source, "rl_zoo_hyperparameters": ZOO_PPO[robot],
               "wall_time_s": round(wall, 1), "load_average": os.getloadavg(),
               "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                            "python": platform.python_version()},
@@ -178,6 +207,24 @@ def train(robot: str, args: Args) -> dict[str, Any]:
     plot_curve(record, Path(args.figures) / f"{robot}-learning-curve.png")
     print(f"{robot}: {wall:.0f} s, final nominal return {curve[-1]['eval_mean']:.1f}; wrote {out}", flush=True)
     return record
+
+
+def save_for_shipping(model: Any, path: Path) -> None:
+    """Save ``model`` without Adam's moment estimates: they are two thirds of the file and only a
+    run that resumes training needs them (it then starts from fresh moments)."""
+    policy = model.policy
+    policy.optimizer = policy.optimizer_class(policy.parameters(), lr=model.lr_schedule(1.0), **policy.optimizer_kwargs)
+    model.save(path)
+
+
+def shrink(folder: Path) -> None:
+    """Re-save an existing ``policy.zip`` as :func:`save_for_shipping` would have."""
+    from stable_baselines3 import PPO
+
+    path = folder / "policy.zip"
+    before = path.stat().st_size
+    save_for_shipping(PPO.load(path, device="cpu"), path)
+    print(f"{path}: {before / 1e6:.2f} MB -> {path.stat().st_size / 1e6:.2f} MB")
 
 
 def plot_curve(record: dict[str, Any], path: Path) -> None:
@@ -214,7 +261,10 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"unknown --robot {unknown[0]!r}; known: {', '.join(ZOO_PPO)} or all")
     for robot in robots:
-        train(robot, args)
+        if args.shrink_only:
+            shrink(Path(args.out) / robot)
+        else:
+            train(robot, args)
 
 
 if __name__ == "__main__":

@@ -1,104 +1,169 @@
-"""Deploy a transfer policy guarded by the GalilAI detector.
+"""Deploy a shipped reference policy guarded by the GalilAI detector and by its own harm check.
 
-Loads the policy and training distribution written by `train_transfer_policy.py`, fits the
-detector on that distribution, then runs the policy in an in-distribution env and in envs with a
-factor the policy never saw varied. The wrapper probes each env before the policy acts; on an
-OOTD verdict it hands control to a safe-stop fallback. Prints a table and writes a plot.
+The policy (``galilai_detect.policies``, PPO trained on mass 0.2-2.0 x nominal) comes with the
+distribution it was trained on. The detector is fitted on that distribution; the harm reference
+is the policy's return on in-distribution probe envs (:func:`galilai_detect.harm.calibrate_harm`).
+Then, over a stated mix of test envs (in-distribution envs, and shifts of factors the policy never
+saw, mild and severe), one real seeded episode each is run:
 
-    python examples/guarded_deployment.py [--policy runs/hopper-mass] [--plot deployment.png]
+* unguarded: the policy acts whatever the env;
+* ``response="stop"`` on the OOTD verdict: a flagged env is not run (return 0);
+* ``response={"harmful": "stop"}``: the policy-aware guard rolls the policy out in copies of the
+  env and stops only where its expected return is calibrated-harmful;
+* ``response="fallback"``: a flagged env is run under ``SafeStop`` (zero torque).
+
+An env is *harmful* when the real episode's return falls below the 5th percentile of the
+in-distribution probes' returns. Prints a table (and how many harmful envs each guard caught), and
+writes a plot.
+
+    python examples/guarded_deployment.py                          # Hopper, the paper's search
+    python examples/guarded_deployment.py --robot GalilAI/Walker2d-v0 --plans 8 --iterations 3
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from stable_baselines3 import PPO, SAC  # noqa: E402
 
-from galilai_detect import CEMConfig, GalilAIDetector, OOTDProbeWrapper  # noqa: E402
-from galilai_envs import TaskDistribution  # noqa: E402
+from galilai_detect import CEMConfig, GalilAIDetector, OOTDProbeWrapper, policies  # noqa: E402
+from galilai_detect.harm import calibrate_harm  # noqa: E402
 
+#: The mix of test envs: three in distribution, then shifts of factors the policy never saw.
 TEST_ENVS = {
+    "mass 0.5 (in distribution)": {"mass": 0.5},
     "mass 1.3 (in distribution)": {"mass": 1.3},
-    "gravity_x +10 (wind)": {"gravity_x": 10.0},
+    "mass 1.9 (in distribution)": {"mass": 1.9},
+    "gravity -12 (mild)": {"gravity": -12.0},
     "gravity -19.6": {"gravity": -19.6},
+    "gravity -4": {"gravity": -4.0},
+    "gravity_x +3 (mild wind)": {"gravity_x": 3.0},
+    "gravity_x +10 (wind)": {"gravity_x": 10.0},
+    "friction 0.3": {"friction": 0.3},
+    "actuator 0.6 (weak)": {"actuator_strength": 0.6},
     "actuator 0.3 (broken)": {"actuator_strength": 0.3},
+    "mass 2.5 (beyond range)": {"mass": 2.5},
 }
 
 
 @dataclass
 class Args:
-    policy: str = "runs/hopper-mass"  # folder with policy.zip and distribution.json
-    steps: int = 300  # episode length for the comparison
+    robot: str = "GalilAI/Hopper-v0"  # one of galilai_detect.policies.available()
     plans: int = 20  # CEM plans per iteration (the paper: 20)
-    iterations: int = 10  # CEM iterations (the paper: 20)
+    iterations: int = 20  # CEM iterations (the paper: 20)
+    harm_probes: int = 39  # in-distribution probe envs of the harm reference
+    harm_episodes: int = 3  # episodes per env the policy-aware guard rolls out
+    steps: int = 1000  # episode length (the robots' time limit)
     seed: int = 0
     plot: str = "deployment.png"
+    markdown: str = ""  # also write the table and totals into this Markdown file
 
 
 def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     return Args(**vars(parser.parse_args()))
 
 
-def load_policy(folder: Path):
-    for algo in (PPO, SAC):
-        try:
-            return algo.load(folder / "policy.zip", device="cpu")
-        except (ValueError, KeyError, TypeError):
-            continue
-    raise SystemExit(f"no PPO or SAC policy in {folder}")
-
-
-def run(env: OOTDProbeWrapper, model, steps: int, seed: int) -> dict:
-    obs, info = env.reset(seed=seed)
-    total, response = 0.0, info["ootd_response"]
+def episode(env: gym.Env, policy, steps: int, seed: int) -> tuple[float, dict]:
+    """One seeded episode of ``policy`` in ``env``; the return and the first info (the verdicts)."""
+    obs, first = env.reset(seed=seed)
+    total = 0.0
     for _ in range(steps):
-        action, _ = model.predict(obs, deterministic=True)
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
         total += float(reward)
         if terminated or truncated:
             break
-    return {"return": total, "ootd": info["ootd"], "score": info["ootd_score"], "p": info["ootd_p_value"],
-            "action": response}
+    return total, first
 
 
 def main() -> None:
     args = parse_args()
-    folder = Path(args.policy)
-    if not (folder / "distribution.json").is_file():
-        raise SystemExit(f"{folder}/distribution.json not found: run examples/train_transfer_policy.py first")
-    dist = TaskDistribution.from_json((folder / "distribution.json").read_text())
-    model = load_policy(folder)
-    print(f"fitting the detector on {dist.env_id} with {dist.seen} (the policy's training distribution)")
-    detector = GalilAIDetector(search=CEMConfig(n_plans=args.plans, n_iterations=args.iterations)).fit(dist, seed=args.seed)
-    rows = {}
+    policy = policies.load(args.robot)
+    dist = policy.distribution
+    print(f"{args.robot}: reference policy trained on {dict(dist.seen)}; fitting the detector on the same")
+    t0 = time.perf_counter()
+    detector = GalilAIDetector(search=CEMConfig(n_plans=args.plans, n_iterations=args.iterations),
+                               progress=False).fit(dist, seed=args.seed)
+    harm = calibrate_harm(policy, dist, n_probes=args.harm_probes, episodes=args.harm_episodes, seed=args.seed,
+                          max_steps=args.steps)
+    print(f"fit and harm calibration: {time.perf_counter() - t0:.0f} s; harm threshold (5th percentile of "
+          f"in-distribution returns): {harm.threshold:.0f}")
+
+    rows = []
     for label, do in TEST_ENVS.items():
-        env = OOTDProbeWrapper(gym.make(dist.env_id, do=do), detector, response="fallback")
-        rows[label] = run(env, model, args.steps, args.seed)
-        plain = gym.make(dist.env_id, do=do)  # the same policy, unguarded, for comparison
-        rows[label]["unguarded"] = run(OOTDProbeWrapper(plain, detector, when="manual"), model, args.steps, args.seed)["return"]
-    print(f"\n{'test env':28s} {'OOTD?':>6s} {'score':>7s} {'p-value':>8s} {'control':>9s} {'return':>8s} {'unguarded':>10s}")
-    for label, r in rows.items():
-        control = "fallback" if r["action"] == "fallback" else "policy"
-        print(f"{label:28s} {'yes' if r['ootd'] else 'no':>6s} {r['score']:7.2f} {r['p']:8.3f} {control:>9s} "
-              f"{r['return']:8.1f} {r['unguarded']:10.1f}")
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    labels = list(rows)
-    colours = ["tab:red" if rows[k]["ootd"] else "tab:green" for k in labels]
-    ax.barh(labels, [rows[k]["score"] for k in labels], color=colours)
-    ax.axvline(0, color="grey", lw=0.8)
-    ax.set_xlabel("OOTD score (red: flagged, the fallback took control)")
+        t = time.perf_counter()
+        guarded = OOTDProbeWrapper(gym.make(args.robot, do=do), detector, policy=policy, harm=harm,
+                                   response={"ootd": "fallback"})
+        _, info = guarded.reset(seed=args.seed)  # the probe: detection and the policy's rollouts in copies
+        probe_time = time.perf_counter() - t
+        # The real episode's noise is not the guard's: its seed is none of the rollouts' seeds.
+        real_seed = args.seed + 1000
+        unguarded, _ = episode(gym.make(args.robot, do=do), policy, args.steps, real_seed)
+        fallback, _ = episode(guarded, policy, args.steps, real_seed)  # no second probe; SafeStop if flagged
+        rows.append({"env": label, "ootd": bool(info["ootd"]), "p": info["ootd_p_value"],
+                     "expected": info["ootd_expected_return"], "harm_p": info["ootd_harm_p_value"],
+                     "predicted_harmful": bool(info["ootd_harmful"]), "unguarded": unguarded,
+                     "harmful": unguarded < harm.threshold, "fallback": fallback, "probe_s": probe_time})
+
+    def guarded_return(r: dict, stop: bool) -> float:
+        return 0.0 if stop else r["unguarded"]
+
+    lines: list[str] = []
+
+    def emit(line: str = "") -> None:
+        """Print a line of the results, and keep it for ``--markdown``."""
+        lines.append(line)
+        print(line)
+
+    emit(f"\n| test env | OOTD (p) | expected return (harm p) | real return | harmful | stop on OOTD | "
+         f"stop on harm | fallback on OOTD | probe s |")
+    emit("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        emit(f"| {r['env']} | {'yes' if r['ootd'] else 'no'} ({r['p']:.3f}) | {r['expected']:.0f} "
+             f"({r['harm_p']:.3f}{', harmful' if r['predicted_harmful'] else ''}) | {r['unguarded']:.0f} | "
+             f"{'yes' if r['harmful'] else 'no'} | {guarded_return(r, r['ootd']):.0f} | "
+             f"{guarded_return(r, r['predicted_harmful']):.0f} | {r['fallback']:.0f} | {r['probe_s']:.1f} |")
+    harmful = [r for r in rows if r["harmful"]]
+    emit(f"\nharmful envs (real return below {harm.threshold:.0f}): {len(harmful)} of {len(rows)}")
+    emit(f"caught by the OOTD verdict: {sum(r['ootd'] for r in harmful)}; by the harm check: "
+         f"{sum(r['predicted_harmful'] for r in harmful)}")
+    emit(f"benign envs stopped: OOTD verdict {sum(r['ootd'] for r in rows if not r['harmful'])}, "
+         f"harm check {sum(r['predicted_harmful'] for r in rows if not r['harmful'])}")
+    total = {name: sum(fn(r) for r in rows) for name, fn in {
+        "unguarded": lambda r: r["unguarded"],
+        "stop on OOTD": lambda r: guarded_return(r, r["ootd"]),
+        "stop on harm": lambda r: guarded_return(r, r["predicted_harmful"]),
+        "fallback on OOTD": lambda r: r["fallback"]}.items()}
+    emit("total return over the mix: " + ", ".join(f"{k} {v:.0f}" for k, v in total.items()))
+    expected = np.array([r["expected"] for r in rows])
+    real = np.array([r["unguarded"] for r in rows])
+    emit(f"expected vs real return: correlation {np.corrcoef(expected, real)[0, 1]:.3f}, "
+         f"median |error| {np.median(np.abs(expected - real)):.0f}")
+
+    if args.markdown:
+        Path(args.markdown).write_text(f"<!-- written by examples/guarded_deployment.py --robot {args.robot} --plans "
+                                       f"{args.plans} --iterations {args.iterations} --seed {args.seed} -->\n"
+                                       + "\n".join(lines).lstrip("\n") + "\n")
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    y = np.arange(len(rows))
+    ax.barh(y - 0.2, real, 0.4, color=["tab:red" if r["harmful"] else "tab:green" for r in rows], label="real return")
+    ax.barh(y + 0.2, expected, 0.4, color="0.6", label="guard's expected return")
+    ax.axvline(harm.threshold, color="k", ls="--", lw=0.8, label="harm threshold")
+    ax.set_yticks(y, [("* " if r["ootd"] else "") + r["env"] for r in rows], fontsize=7)
     ax.invert_yaxis()
+    ax.set_xlabel("episode return (red: harmful; * flagged OOTD)")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(args.plot, dpi=120)
     print(f"\nplot written to {args.plot}")

@@ -16,12 +16,16 @@ def run(script: str, *args: str, cwd: Path) -> str:
     return result.stdout
 
 
-def test_train_then_guarded_deployment(tmp_path):
+def test_train_transfer_policy(tmp_path):
     out = run("train_transfer_policy.py", "--timesteps", "256", "--n-envs", "1", "--out", "policy", cwd=tmp_path)
     assert (tmp_path / "policy" / "policy.zip").is_file() and "saved PPO" in out
-    out = run("guarded_deployment.py", "--policy", "policy", "--plans", "6", "--iterations", "2", "--steps", "20",
-              "--plot", "deploy.png", cwd=tmp_path)
-    assert "actuator 0.3 (broken)" in out and (tmp_path / "deploy.png").stat().st_size > 1000
+
+
+def test_guarded_deployment_with_the_reference_policy(tmp_path):
+    out = run("guarded_deployment.py", "--plans", "6", "--iterations", "2", "--harm-probes", "19",
+              "--harm-episodes", "1", "--steps", "30", "--plot", "deploy.png", cwd=tmp_path)
+    assert "actuator 0.3 (broken)" in out and "caught by the OOTD verdict" in out
+    assert (tmp_path / "deploy.png").stat().st_size > 1000
 
 
 def test_custom_detector_is_benchmarked_against_the_pnn(tmp_path):

@@ -204,3 +204,18 @@ def test_monitor_scores_through_score_step_or_any_fit_score_detector(fitted):
             obs = next_obs
         batch = det.score(Transitions(*(np.array(c) for c in zip(*rows, strict=True))))
         np.testing.assert_allclose(online, batch, rtol=1e-5, atol=1e-5)
+
+
+def test_the_reference_policy_walks_with_seeded_noise():
+    pytest.importorskip("stable_baselines3")
+    env = gym.make("GalilAI/Hopper-v0")
+    obs, _ = env.reset(seed=0)
+    a, b = make_policy("reference", env, seed=3), make_policy("reference", env, seed=3)
+    np.testing.assert_array_equal(a(obs), b(obs))  # the same seed, the same noise
+    assert env.action_space.contains(a(obs))
+    quiet = make_policy("reference", env, noise=0.0)
+    from galilai_detect import policies
+
+    np.testing.assert_array_equal(quiet(obs), policies.load("GalilAI/Hopper-v0").predict(obs)[0])
+    with pytest.raises(ValueError, match="no reference policy"):
+        make_policy("reference", gym.make("GalilAI/TriFingerPush-v0", engine="mujoco"))

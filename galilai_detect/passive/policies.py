@@ -9,6 +9,10 @@ policies here keep the robot in states where the causal factors act on every ste
   standing pose, plus Gaussian action noise. The robot stands on its feet, its joints carry the
   body's weight (so mass and gravity set the torques and the sag), and the noise moves it around
   that pose enough for a dynamics model to learn how it responds.
+* ``"reference"`` (:func:`reference_policy`): the robot's shipped reference transfer policy
+  (:mod:`galilai_detect.policies`, PPO trained on mass 0.2-2.0 x nominal), deterministic plus
+  Gaussian action noise. The robot walks or runs, as it would under a user's policy: the states
+  a monitor sees in deployment. Needs stable-baselines3.
 * ``"random"`` (:func:`random_policy`): :class:`~galilai_detect.passive.RandomPolicy`, uniform
   actions, for reference.
 
@@ -29,7 +33,8 @@ import numpy as np
 
 from galilai_detect.passive.transitions import RandomPolicy
 
-__all__ = ["Policy", "PDPosePolicy", "POLICIES", "standing_policy", "random_policy", "make_policy"]
+__all__ = ["Policy", "PDPosePolicy", "NoisyPolicy", "POLICIES", "standing_policy", "reference_policy",
+           "random_policy", "make_policy"]
 
 #: What a policy is: a callable from an observation to an action.
 Policy = Callable[[Any], Any]
@@ -119,13 +124,52 @@ def standing_policy(env: gym.Env, *, kp: float = 5.0, kd: float = 0.5, noise: fl
     return PDPosePolicy(env, kp=kp, kd=kd, noise=noise, seed=seed)
 
 
+class NoisyPolicy:
+    """A deterministic policy's action plus Gaussian noise, clipped to the action space.
+
+    Args:
+        act: The policy, ``obs -> action``.
+        space: The env's (bounded ``Box``) action space.
+        noise: Standard deviation of the Gaussian added to every action component (>= 0).
+        seed: Seed of the noise.
+    """
+
+    def __init__(self, act: Callable[[Any], Any], space: gym.spaces.Box, noise: float, seed: int | None) -> None:
+        self.act = act
+        self.noise = _nonnegative("noise", noise)
+        self.low, self.high, self.dtype = space.low, space.high, space.dtype
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        a = np.asarray(self.act(obs), dtype=np.float64)
+        return np.clip(a + self.noise * self.rng.standard_normal(a.shape), self.low, self.high).astype(self.dtype)
+
+
+def reference_policy(env: gym.Env, *, noise: float = 0.1, seed: int | None = 0) -> NoisyPolicy:
+    """The shipped reference policy of ``env``'s robot (:func:`galilai_detect.policies.load`), with
+    Gaussian action noise of standard deviation ``noise`` (0: the deterministic policy).
+
+    Raises:
+        ValueError: ``env`` is not one of the robots with a reference policy.
+    """
+    from galilai_detect import policies
+
+    spec = getattr(env, "spec", None) or getattr(env.unwrapped, "spec", None)
+    env_id = getattr(spec, "id", None)
+    if env_id not in policies.available():
+        raise ValueError(f"no reference policy for {env_id!r}; available: {policies.available()}")
+    model = policies.load(env_id)
+    return NoisyPolicy(lambda obs: model.predict(obs)[0], env.action_space, noise, seed)
+
+
 def random_policy(env: gym.Env, *, seed: int | None = 0) -> RandomPolicy:
     """Uniform random actions in the env's action space (:class:`~galilai_detect.passive.RandomPolicy`)."""
     return RandomPolicy(env.action_space, seed=seed)
 
 
 #: Built-in policies: name -> factory ``(env, **settings) -> policy``.
-POLICIES: dict[str, Callable[..., Policy]] = {"standing": standing_policy, "random": random_policy}
+POLICIES: dict[str, Callable[..., Policy]] = {"standing": standing_policy, "reference": reference_policy,
+                                              "random": random_policy}
 
 
 def make_policy(name: str, env: gym.Env, **settings: Any) -> Policy:
