@@ -1,5 +1,6 @@
 """Fault injection into both detectors: diverging physics in a training, test or probe env, user
-bugs in an env, bad constructor arguments and settings whose cost has no bound.
+bugs in an env, bad constructor arguments and settings whose cost has no bound, threads sharing a
+detector.
 
 No causal factor within its bounds makes a MuJoCo robot diverge, so divergence is provoked the way
 a broken model would cause it: the actuator gear of the env's compiled model is scaled (x1e6
@@ -13,6 +14,9 @@ from __future__ import annotations
 
 import math
 import os
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
@@ -141,6 +145,40 @@ def test_calibrate_raises_naming_a_diverging_probe_and_keeps_the_calibration(fit
         detector.calibrate([robot("Hopper", gear=1e6)])
     after = detector.detect(probe)
     assert (after.is_ootd, after.score, after.info["p_value"]) == (before.is_ootd, before.score, before.info["p_value"])
+
+
+# -- one detector, several threads -----------------------------------------------------------------
+def in_threads(detector, envs: list[gym.Env], repeats: int = 2) -> list[float]:
+    """Scores of ``envs`` (each ``repeats`` times) detected by threads started together, switching often."""
+    jobs = envs * repeats
+    start = threading.Barrier(len(jobs))
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # interleave the threads' searches as much as the GIL allows
+
+    def detect(env: gym.Env) -> float:
+        start.wait()
+        return detector.detect(env).score
+
+    try:
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            return list(pool.map(detect, jobs))
+    finally:
+        sys.setswitchinterval(interval)
+
+
+@pytest.mark.parametrize("kind,backend,n_threads", [
+    ("galilai", "step_loop", None), ("galilai", "mujoco", 2), ("galilai", "process", 1), ("galilai", "process", 2),
+    ("pnn", "mujoco", 2), ("pnn", "step_loop", None),
+], ids=["galilai-step_loop", "galilai-mujoco", "galilai-process-local", "galilai-process-pool", "pnn-mujoco",
+        "pnn-step_loop"])
+def test_threads_sharing_a_detector_get_the_sequential_scores(kind, backend, n_threads):
+    # The paper's verdict runs the second search on the belief set: the fitted training copies,
+    # which the step loop steps in place (two threads used to step one copy together: wrong
+    # scores, or a segfault).
+    detector = DETECTORS[kind](backend=backend, n_threads=n_threads).fit(train("Hopper"), seed=0)
+    tests = [robot("Hopper", mass=m) for m in (0.7, 1.2, 1.9)]
+    sequential = [detector.detect(env).score for env in tests]
+    assert in_threads(detector, tests) == sequential * 2
 
 
 # -- the step loop: divergence is an outcome, a bug is an error ------------------------------------

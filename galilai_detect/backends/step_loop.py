@@ -1,8 +1,17 @@
-"""Experiments in any Gymnasium env: a plain Python step loop over deep copies (slow, correct)."""
+"""Experiments in any Gymnasium env: a plain Python step loop over deep copies (slow, correct).
+
+A detector keeps its copies of the training envs and runs them again at every detection, and
+this backend steps them in place: each rollout of one copy (its reset and every step) holds that
+copy's lock (:func:`copy_lock`), so threads sharing a detector, whose searches run the same
+training copies, take turns on a copy and never step it together. Every rollout starts from a
+reset with the same seed, so turns change no result.
+"""
 
 from __future__ import annotations
 
 import copy
+import threading
+import weakref
 from collections.abc import Sequence
 
 import gymnasium as gym
@@ -25,6 +34,26 @@ _MUJOCO_INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWAR
                        mujoco.mjtWarning.mjWARN_BADQACC)
 
 
+_LOCKS: dict[int, threading.Lock] = {}  # by id() of a live copy: copies need be neither hashable nor comparable
+_LOCKS_GUARD = threading.Lock()
+#: The lock of copies that cannot be weakly referenced (so their lock could never be dropped): one for all.
+_SHARED_LOCK = threading.Lock()
+
+
+def copy_lock(env: object) -> threading.Lock:
+    """The lock a rollout of ``env`` (a step-loop copy) holds: one per copy, for as long as it lives."""
+    key = id(env)
+    with _LOCKS_GUARD:
+        lock = _LOCKS.get(key)
+        if lock is None:
+            try:
+                weakref.finalize(env, _LOCKS.pop, key, None)
+            except TypeError:  # no weak references to it: share one lock (slower, still correct)
+                return _SHARED_LOCK
+            lock = _LOCKS[key] = threading.Lock()
+    return lock
+
+
 def _instability_warnings(env: gym.Env) -> int:
     """How often MuJoCo has warned of instability in ``env``'s simulation (0 for other envs)."""
     data = getattr(env, "data", None)
@@ -35,6 +64,8 @@ def _instability_warnings(env: gym.Env) -> int:
 
 class StepLoopBackend(ExperimentBackend):
     """One ``env.step`` per frame, the way the paper's authors ran their experiments.
+
+    Safe to share across threads: one copy's rollout at a time (see the module docstring).
 
     The observation of a frame is the env's own observation, flattened. A copy that terminates
     early holds its last observation for the remaining frames (the experiment has no reward to
@@ -81,11 +112,13 @@ class StepLoopBackend(ExperimentBackend):
         initial = np.zeros((plans, self.n_envs, dim))
         valid = np.ones((plans, self.n_envs), dtype=bool)
         dtype = self.copies[0].action_space.dtype
+        locks = [copy_lock(env) for env in self.copies]
         for p in range(plans):
             for e, env in enumerate(self.copies):
-                first, _ = env.reset(seed=RESET_SEED)
-                initial[p, e] = spaces.flatten(env.observation_space, first)
-                valid[p, e] = self._run(env, actions[p].astype(dtype), obs[p, e])
+                with locks[e]:  # another thread may run this copy too: a reset and its steps are one turn
+                    first, _ = env.reset(seed=RESET_SEED)
+                    initial[p, e] = spaces.flatten(env.observation_space, first)
+                    valid[p, e] = self._run(env, actions[p].astype(dtype), obs[p, e])
         return Trajectories(obs=obs, valid=valid, initial=initial)
 
     @staticmethod
