@@ -147,6 +147,37 @@ def test_calibrate_raises_naming_a_diverging_probe_and_keeps_the_calibration(fit
     assert (after.is_ootd, after.score, after.info["p_value"]) == (before.is_ootd, before.score, before.info["p_value"])
 
 
+# -- probes given to fit ---------------------------------------------------------------------------
+@pytest.mark.parametrize("verdict", ["paper", "calibrated"])
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_refuses_probes_of_another_robot_under_every_verdict(kind, verdict, monkeypatch):
+    detector = DETECTORS[kind](verdict=verdict, alpha=0.5)
+    rolled = []
+    for cls in BACKENDS.values():
+        monkeypatch.setattr(cls, "rollout", lambda self, *a, _f=cls.rollout, **k: rolled.append(1) or _f(self, *a, **k))
+    with pytest.raises(ValueError, match=r"probe env #0 differs from the training envs in its spaces"):
+        detector.fit(train("Hopper"), seed=0, probe_envs=[robot("Walker2d")])
+    with pytest.raises(ValueError, match=r"probe env #0 differs from the training envs in its robot structure"):
+        detector.fit(train("Walker2d"), seed=0, probe_envs=[gym.make("GalilAI/HalfCheetah-v0", frame_skip=4)])
+    assert not detector.is_fitted and not rolled  # refused before any rollout
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_calibrates_its_probes_under_the_paper_verdict_as_calibrate_does(kind):
+    # GalilAI's paper verdict used to drop fit's probes: its detections then had no p-value.
+    probes, test = [robot("Hopper", mass=0.8)], robot("Hopper", mass=1.9)
+    via_fit = DETECTORS[kind](alpha=0.5).fit(train("Hopper"), seed=0, probe_envs=probes)
+    via_calibrate = DETECTORS[kind](alpha=0.5).fit(train("Hopper"), seed=0).calibrate(probes)
+    a, b = via_fit.detect(test), via_calibrate.detect(test)
+    assert a.info["verdict"] == "paper"
+    assert (a.is_ootd, a.score, a.info["p_value"], a.info.get("threshold")) == \
+        (b.is_ootd, b.score, b.info["p_value"], b.info.get("threshold"))
+    if kind == "galilai":
+        assert a.info["p_value"] in (0.5, 1.0) and via_fit.calibration == via_calibrate.calibration
+    else:
+        assert via_fit.calibration_scores == via_calibrate.calibration_scores
+
+
 # -- one detector, several threads -----------------------------------------------------------------
 def in_threads(detector, envs: list[gym.Env], repeats: int = 2) -> list[float]:
     """Scores of ``envs`` (each ``repeats`` times) detected by threads started together, switching often."""

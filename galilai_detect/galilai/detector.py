@@ -171,11 +171,14 @@ class GalilAIDetector(ActiveDetector):
             on_rollout: called with the :class:`~galilai_detect.backends.Trajectories` of every
                 batch of plans the search evaluates, in order; the plans are
                 ``fitted.experiment.search.plans``. The PNN baseline trains on them.
-            probe_envs: in-distribution envs to calibrate on (see :meth:`calibrate`).
+            probe_envs: in-distribution envs to calibrate on, under either verdict, as
+                :meth:`calibrate` would (with ``verdict="paper"`` the verdict stays the paper's and
+                detections report the p-value).
 
         Raises:
             ValueError: fewer than two training envs, envs of different kinds, or probes too
-                few for ``alpha`` or of another kind (all before any rollout); a training env
+                few for ``alpha`` or of another kind (another robot, spaces or control timing;
+                under either verdict; all before any rollout); a training env
                 whose simulation diverged under every experiment the search tried (a plan that
                 makes some env diverge is only scored worst), or a probe env that diverged
                 under the learned experiments. The message names the env; the detector is
@@ -255,10 +258,10 @@ class GalilAIDetector(ActiveDetector):
              on_rollout: RolloutCallback | None = None) -> None:
         backend_cls, copies = training_copies(train_envs, self.backend)
         probes = None
-        if self.verdict != "calibrated":
-            source = None  # the paper's verdict is not calibrated at fit
-        elif probe_envs is not None:
+        if probe_envs is not None:  # under either verdict, as calibrate(probe_envs) would (checked before any rollout)
             probes = self._probe_copies(backend_cls, copies[0], probe_envs)
+        elif self.verdict != "calibrated":
+            source = None  # without probes, the paper's verdict is not calibrated at fit
         elif len(copies) >= min_probes(self.alpha):
             source = "leave-one-out"
         experiment = learn_experiment(backend_cls, copies, train_envs, self.search, seed, distance=self._distance_fn,

@@ -167,7 +167,9 @@ class PNNDetector(ActiveDetector):
                 9 values per seen factor; with the calibrated verdict, ``n_probes`` probe envs are
                 drawn from it off the grid).
             seed: the seed of the search, the models and the probes.
-            probe_envs: in-distribution envs to calibrate on (see :meth:`calibrate`).
+            probe_envs: in-distribution envs to calibrate on, as :meth:`calibrate` would under
+                either verdict (probes of another robot, spaces or control timing are refused
+                before any rollout).
 
         Raises:
             ValueError: as :meth:`~galilai_detect.GalilAIDetector.fit` (too
@@ -179,9 +181,12 @@ class PNNDetector(ActiveDetector):
 
     def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
              **options: Any) -> None:
-        if probe_envs is not None:
+        if probe_envs is not None and self.verdict == "calibrated":  # the paper's threshold takes any count
             check_probe_count(len(probe_envs), self.alpha)
         backend_cls, copies = training_copies(train_envs, self.backend)
+        # Probes of another robot, spaces or timing are refused under either verdict, before any rollout.
+        signature = backend_cls.signature(copies[0])
+        probe_copies = None if probe_envs is None else copy_like(backend_cls, probe_envs, signature)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
         # GalilAI's first search with the same seed: both detectors see the same experiments.
         experiment = learn_experiment(backend_cls, copies, train_envs, self.search, seed, n_threads=self.n_threads,
@@ -191,7 +196,7 @@ class PNNDetector(ActiveDetector):
         keep = valid.all(axis=1)
         self._seed = seed
         self._backend_cls = backend_cls
-        self._signature = backend_cls.signature(copies[0])
+        self._signature = signature
         self.plans = experiment.evaluated_plans[keep]
         self.hold = experiment.hold
         data = self._to_transitions(Trajectories(obs[keep], valid[keep], initial[keep]))
@@ -199,7 +204,7 @@ class PNNDetector(ActiveDetector):
         self._calibration = None
         if probe_envs is not None:
             assert source is not None
-            self._calibrate(probe_envs, source)
+            self._calibrate(probe_envs, source, copies=probe_copies)
         elif self.verdict == "paper" and (self.threshold is None or self.calibration_scores):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
             self._paper_threshold([copies[i] for i in probes], [train_envs[i] for i in probes])
@@ -218,12 +223,14 @@ class PNNDetector(ActiveDetector):
         """
         return self._run_calibrate(envs, seeds=seeds)
 
-    def _calibrate(self, envs: list[gym.Env], source: str, seeds: int | None = None, **options: Any) -> None:
+    def _calibrate(self, envs: list[gym.Env], source: str, seeds: int | None = None, copies: list[Any] | None = None,
+                   **options: Any) -> None:
         assert self._backend_cls is not None
         if self.verdict == "calibrated":
             check_probe_count(len(envs), self.alpha)
         assert self._signature is not None
-        copies = copy_like(self._backend_cls, envs, self._signature)
+        if copies is None:
+            copies = copy_like(self._backend_cls, envs, self._signature)
         if self.verdict == "paper":
             spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
             self._paper_threshold([copies[int(i)] for i in spread], [envs[int(i)] for i in spread], seeds)
