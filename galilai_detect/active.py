@@ -27,6 +27,7 @@ from contextlib import contextmanager
 from typing import Any, TypeVar
 
 import gymnasium as gym
+import numpy as np
 
 from galilai_detect.backends import BACKENDS, check_backend_name
 from galilai_detect.checks import check_bool, check_optional_int
@@ -37,7 +38,7 @@ from galilai_detect.seeding import Stream, derive_seed, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["ActiveDetector", "VERDICTS", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
-           "check_threads"]
+           "check_threads", "check_detect_seed"]
 
 #: ``verdict=`` values: a conformal test at a false-positive rate ``alpha``, or the paper's rule.
 VERDICTS = ("calibrated", "paper")
@@ -65,6 +66,14 @@ def check_threads(n_threads: Any) -> int | None:
                          f"{THREADS_PER_CORE} per core, at least {MIN_MAX_THREADS}); each worker holds a copy of "
                          "the simulator: pass fewer, or None for one per core")
     return n_threads
+
+
+def check_detect_seed(seed: Any, call: str = "detect") -> int | None:
+    """``call``'s ``seed`` (``detect``'s, or another examination's): ``None`` or a non-negative int;
+    ``ValueError`` naming it otherwise (even where the verdict's statistic would not use it)."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise ValueError(f"{call}'s seed must be None or a non-negative int, got {seed!r}")
+    return None if seed is None else int(seed)
 
 
 class ActiveDetector(Persistent, ABC):
@@ -146,7 +155,9 @@ class ActiveDetector(Persistent, ABC):
 
     def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
         """The verdict on ``test_env`` (``RuntimeError`` before :meth:`fit`, or with the calibrated
-        verdict before any calibration)."""
+        verdict before any calibration; ``ValueError`` for a ``seed`` other than ``None`` or a
+        non-negative int, whether or not the verdict's statistic uses it)."""
+        seed = check_detect_seed(seed)
         self._require_fitted()
         if self.verdict == "calibrated" and self._calibration is None:
             raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "

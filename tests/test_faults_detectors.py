@@ -13,6 +13,7 @@ of 5 frames; ensembles of 2 members trained for one epoch.
 from __future__ import annotations
 
 import math
+import re
 import os
 import sys
 import threading
@@ -145,6 +146,18 @@ def test_calibrate_raises_naming_a_diverging_probe_and_keeps_the_calibration(fit
         detector.calibrate([robot("Hopper", gear=1e6)])
     after = detector.detect(probe)
     assert (after.is_ootd, after.score, after.info["p_value"]) == (before.is_ootd, before.score, before.info["p_value"])
+
+
+# -- detect's seed ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("verdict", ["paper", "calibrated"])
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_detect_refuses_a_bad_seed_whether_or_not_its_statistic_uses_it(fitted, kind, verdict):
+    # GalilAI's calibrated default statistic reads no second search: its seed was silently ignored.
+    detector, env = fitted[kind, verdict], robot("Hopper", mass=1.2)
+    for bad in ("abc", -1, 2.5, True, [0]):
+        with pytest.raises(ValueError, match=re.escape(f"detect's seed must be None or a non-negative int, got {bad!r}")):
+            detector.detect(env, seed=bad)
+    assert detector.detect(env, seed=np.int64(3)).score == detector.detect(env, seed=3).score
 
 
 # -- probes given to fit ---------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from galilai_detect.active import ActiveDetector
+from galilai_detect.active import ActiveDetector, check_detect_seed
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
 from galilai_detect.conformal import check_probe_count, min_probes
@@ -210,6 +210,7 @@ class GalilAIDetector(ActiveDetector):
         same fitted detector examines the same env the same way every time). ``second_search=False``
         stops after the learned experiment (enough for the first-stage statistics).
         """
+        seed = check_detect_seed(seed, "examine")
         fitted = self.fitted
         cls = fitted.backend
         if not cls.supports(test_env):
