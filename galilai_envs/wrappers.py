@@ -12,17 +12,22 @@ import numpy as np
 __all__ = ["CheckedReset", "ScheduledIntervention"]
 
 
+#: The largest step ``at_step`` may name: a range's step is drawn as a 64-bit integer.
+MAX_STEP = 2**63 - 1
+
+
 def _check_step(at_step: object) -> tuple[int, int]:
-    """``at_step`` as an inclusive ``(low, high)`` range of steps."""
+    """``at_step`` as an inclusive ``(low, high)`` range of steps, each in ``[0, MAX_STEP]``."""
     def is_step(v: object) -> bool:
-        return isinstance(v, numbers.Integral) and not isinstance(v, bool) and int(v) >= 0
+        return isinstance(v, numbers.Integral) and not isinstance(v, bool) and 0 <= int(v) <= MAX_STEP
 
     if is_step(at_step):
         return int(at_step), int(at_step)  # type: ignore[call-overload]
     if (isinstance(at_step, (tuple, list)) and len(at_step) == 2 and all(is_step(v) for v in at_step)
             and at_step[0] <= at_step[1]):
         return int(at_step[0]), int(at_step[1])
-    raise ValueError(f"at_step must be a step number >= 0 or a (low, high) range of them, low <= high; got {at_step!r}")
+    raise ValueError(f"at_step must be a step number from 0 to {MAX_STEP} (2**63 - 1) or a (low, high) range of "
+                     f"them, low <= high; got {at_step!r}")
 
 
 class CheckedReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -66,10 +71,12 @@ class ScheduledIntervention(gym.Wrapper):
     Args:
         env: an env with causal factors (any GalilAI env).
         do: factor name -> value, checked now as ``reset(options={"do": ...})`` checks it.
-        at_step: the step of the intervention, or a ``(low, high)`` range to draw it from.
+        at_step: the step of the intervention, or a ``(low, high)`` range to draw it from (steps
+            from 0 to :data:`MAX_STEP`).
 
     Raises:
-        ValueError: ``do`` or ``at_step`` is malformed; no env is changed.
+        ValueError: ``do`` or ``at_step`` is malformed (a step beyond :data:`MAX_STEP` too, which
+            no reset could draw); no env is changed.
     """
 
     def __init__(self, env: gym.Env, do: Mapping[str, float], at_step: int | tuple[int, int]) -> None:

@@ -1,4 +1,5 @@
-"""Fault injection in every registered env: non-finite actions, malformed interventions, other robots.
+"""Fault injection in every registered env: non-finite actions, malformed interventions, other robots,
+wrappers given what they cannot run.
 
 Each env id is built once per module where a test only needs *an* env of that id (TriFinger and
 Fetch take 0.2-0.3 s to build); construction-time errors necessarily build their own.
@@ -22,6 +23,7 @@ from galilai_detect.backends import MujocoBackend, ProcessPoolBackend, StepLoopB
 from galilai_detect.backends.base import check_compatible, copy_like
 from galilai_detect.galilai.planner import CEMConfig
 from galilai_detect.registry import make_detector
+from galilai_envs import ScheduledIntervention
 from galilai_envs.structure import structure_id
 
 TRI, FETCH = "GalilAI/TriFingerPush-v0", "GalilAI/FetchPush-v0"
@@ -386,3 +388,52 @@ def test_a_refused_first_reset_still_needs_a_reset_before_step(env_id, kwargs):
     env.reset(seed=0)  # and the first reset that succeeds runs the passive checker's checks
     assert all(v is True for k, v in wrapper_state(env) if k.endswith(("_has_reset", "checked_reset")))
     env.close()
+
+
+# -- wrappers check what they are given at construction ---------------------------------------------
+@pytest.fixture(scope="module")
+def hopper_gaussian():
+    from galilai_detect.passive import GaussianDetector, collect_transitions
+
+    return GaussianDetector().fit(collect_transitions(gym.make("GalilAI/Hopper-v0"), n_episodes=1, max_steps=30))
+
+
+def test_the_monitor_refuses_an_env_of_other_widths_at_construction(hopper_gaussian):
+    from galilai_detect.passive import OODMonitorWrapper
+
+    walker = gym.make("GalilAI/Walker2d-v0")  # used to construct, and fail only once the env had stepped
+    fresh = wrapper_state(walker)
+    with pytest.raises(ValueError, match=r"GalilAI/Walker2d-v0 has observations of 17 and actions of 6 numbers; the "
+                                         r"GaussianDetector was fitted on transitions of observations of 11 and "
+                                         r"actions of 3"):
+        OODMonitorWrapper(walker, hopper_gaussian, 1.0)
+    assert wrapper_state(walker) == fresh  # the env was not touched
+    monitor = OODMonitorWrapper(gym.make("GalilAI/Hopper-v0"), hopper_gaussian, 1.0)  # the env it was fitted on
+    monitor.reset(seed=0)
+    assert math.isfinite(monitor.step(monitor.action_space.sample())[4]["ootd_score"])
+
+
+@pytest.mark.skipif(not HAVE_MANIPULATION, reason="the manipulation extra is not installed")
+def test_the_monitor_refuses_dict_observations_at_construction(hopper_gaussian):
+    from galilai_detect.passive import OODMonitorWrapper
+
+    fetch = gym.make(FETCH)  # a Dict observation space: used to give a TypeError at reset
+    try:
+        with pytest.raises(ValueError, match=r"OODMonitorWrapper needs an env whose observations are vectors of "
+                                             r"numbers \(a Box space\).*GalilAI/FetchPush-v0's observations are "
+                                             r"Dict\(.*FlattenObservation"):
+            OODMonitorWrapper(fetch, hopper_gaussian, 1.0)
+    finally:
+        fetch.close()
+
+
+@pytest.mark.parametrize("at_step", [2**63, (0, 2**63), (2**63, 2**63 + 5)], ids=["step", "high", "range"])
+def test_scheduled_intervention_refuses_a_step_no_reset_could_draw(at_step):
+    env = gym.make("GalilAI/Hopper-v0")
+    fresh = wrapper_state(env)
+    with pytest.raises(ValueError, match=r"at_step must be a step number from 0 to 9223372036854775807"):
+        ScheduledIntervention(env, {"mass": 1.5}, at_step=at_step)  # (0, 2**63) used to make every reset raise
+    assert wrapper_state(env) == fresh
+    widest = ScheduledIntervention(env, {"mass": 1.5}, at_step=(0, 2**63 - 1))
+    for seed in range(3):
+        assert 0 <= widest.reset(seed=seed)[1]["intervention_step"] <= 2**63 - 1

@@ -7,6 +7,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
 from galilai_detect.passive.aggregates import Aggregate, Raw
 from galilai_detect.passive.base import PassiveDetector
@@ -14,6 +15,26 @@ from galilai_detect.passive.calibration import AlarmThreshold
 from galilai_detect.passive.transitions import Transitions
 
 __all__ = ["OODMonitorWrapper"]
+
+
+#: The spaces whose elements the monitor reads as one flat vector of numbers (a ``Discrete`` one as one number).
+_VECTOR_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+def _env_name(env: gym.Env) -> str:
+    spec = getattr(env, "spec", None)
+    return spec.id if spec is not None and getattr(spec, "id", None) else type(env.unwrapped).__name__
+
+
+def _width(env: gym.Env, space: gym.Space, what: str) -> int:
+    """How many numbers one of ``env``'s ``what`` (observations or actions) is, read flat;
+    ``ValueError`` for a space that is not a vector of numbers (a ``Dict``, a ``Tuple``...)."""
+    if not isinstance(space, _VECTOR_SPACES):
+        fix = ("wrap the env in gymnasium.wrappers.FlattenObservation and fit the detector on transitions of the "
+               "wrapped env" if what == "observations" else "wrap the env so that its actions are a Box")
+        raise ValueError(f"OODMonitorWrapper needs an env whose {what} are vectors of numbers (a Box space), as the "
+                         f"detector's transitions are; {_env_name(env)}'s {what} are {space}: {fix}")
+    return 1 if isinstance(space, spaces.Discrete) else int(np.prod(space.shape, dtype=np.int64))
 
 
 class OODMonitorWrapper(gym.Wrapper):
@@ -44,14 +65,23 @@ class OODMonitorWrapper(gym.Wrapper):
             :class:`~galilai_detect.passive.AlarmThreshold` it must be None or the threshold's own.
 
     Raises:
-        ValueError: The detector is not fitted, the threshold is not a finite number, or the
-            aggregate disagrees with the threshold's.
+        ValueError: The detector is not fitted, the env's observations or actions are not vectors
+            of numbers (a ``Dict`` observation space, say) or not of the widths the detector was
+            fitted on (an env of another robot), the threshold is not a finite number, or the
+            aggregate disagrees with the threshold's; all before the env is touched.
     """
 
     def __init__(self, env: gym.Env, detector: PassiveDetector, threshold: AlarmThreshold | float,
                  aggregate: Aggregate | None = None) -> None:
         if not getattr(detector, "is_fitted", False):
             raise ValueError("the detector must be fitted before it monitors an env")
+        widths = (_width(env, env.observation_space, "observations"), _width(env, env.action_space, "actions"))
+        fitted = (getattr(detector, "obs_dim", None), getattr(detector, "action_dim", None))
+        if None not in fitted and widths != fitted:
+            raise ValueError(f"{_env_name(env)} has observations of {widths[0]} and actions of {widths[1]} numbers; "
+                             f"the {type(detector).__name__} was fitted on transitions of observations of {fitted[0]} "
+                             f"and actions of {fitted[1]}: monitor an env like the one the detector's transitions "
+                             "came from")
         if isinstance(threshold, AlarmThreshold):
             if aggregate is not None and aggregate != threshold.aggregate:
                 raise ValueError(f"aggregate {aggregate!r} differs from the threshold's "
