@@ -10,6 +10,7 @@ reset with the same seed, so turns change no result.
 from __future__ import annotations
 
 import copy
+import os
 import threading
 import weakref
 from collections.abc import Sequence
@@ -38,6 +39,16 @@ _LOCKS: dict[int, threading.Lock] = {}  # by id() of a live copy: copies need be
 _LOCKS_GUARD = threading.Lock()
 #: The lock of copies that cannot be weakly referenced (so their lock could never be dropped): one for all.
 _SHARED_LOCK = threading.Lock()
+
+
+def _fresh_locks() -> None:
+    """In a forked child (the process pool's workers): locks of its own, none held by a thread of the parent."""
+    global _LOCKS, _LOCKS_GUARD, _SHARED_LOCK
+    _LOCKS, _LOCKS_GUARD, _SHARED_LOCK = {}, threading.Lock(), threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_fresh_locks)
 
 
 def copy_lock(env: object) -> threading.Lock:
