@@ -1,5 +1,6 @@
 """Fault injection into both detectors: diverging physics in a training, test or probe env, user
-bugs in an env, bad constructor arguments and settings whose cost has no bound.
+bugs in an env, bad constructor arguments and settings whose cost has no bound, threads sharing a
+detector.
 
 No causal factor within its bounds makes a MuJoCo robot diverge, so divergence is provoked the way
 a broken model would cause it: the actuator gear of the env's compiled model is scaled (x1e6
@@ -12,7 +13,11 @@ of 5 frames; ensembles of 2 members trained for one epoch.
 from __future__ import annotations
 
 import math
+import re
 import os
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
@@ -141,6 +146,83 @@ def test_calibrate_raises_naming_a_diverging_probe_and_keeps_the_calibration(fit
         detector.calibrate([robot("Hopper", gear=1e6)])
     after = detector.detect(probe)
     assert (after.is_ootd, after.score, after.info["p_value"]) == (before.is_ootd, before.score, before.info["p_value"])
+
+
+# -- detect's seed ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("verdict", ["paper", "calibrated"])
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_detect_refuses_a_bad_seed_whether_or_not_its_statistic_uses_it(fitted, kind, verdict):
+    # GalilAI's calibrated default statistic reads no second search: its seed was silently ignored.
+    detector, env = fitted[kind, verdict], robot("Hopper", mass=1.2)
+    for bad in ("abc", -1, 2.5, True, [0]):
+        with pytest.raises(ValueError, match=re.escape(f"detect's seed must be None or a non-negative int, got {bad!r}")):
+            detector.detect(env, seed=bad)
+    assert detector.detect(env, seed=np.int64(3)).score == detector.detect(env, seed=3).score
+
+
+# -- probes given to fit ---------------------------------------------------------------------------
+@pytest.mark.parametrize("verdict", ["paper", "calibrated"])
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_refuses_probes_of_another_robot_under_every_verdict(kind, verdict, monkeypatch):
+    detector = DETECTORS[kind](verdict=verdict, alpha=0.5)
+    rolled = []
+    for cls in BACKENDS.values():
+        monkeypatch.setattr(cls, "rollout", lambda self, *a, _f=cls.rollout, **k: rolled.append(1) or _f(self, *a, **k))
+    with pytest.raises(ValueError, match=r"probe env #0 differs from the training envs in its spaces"):
+        detector.fit(train("Hopper"), seed=0, probe_envs=[robot("Walker2d")])
+    with pytest.raises(ValueError, match=r"probe env #0 differs from the training envs in its robot structure"):
+        detector.fit(train("Walker2d"), seed=0, probe_envs=[gym.make("GalilAI/HalfCheetah-v0", frame_skip=4)])
+    assert not detector.is_fitted and not rolled  # refused before any rollout
+
+
+@pytest.mark.parametrize("kind", DETECTORS)
+def test_fit_calibrates_its_probes_under_the_paper_verdict_as_calibrate_does(kind):
+    # GalilAI's paper verdict used to drop fit's probes: its detections then had no p-value.
+    probes, test = [robot("Hopper", mass=0.8)], robot("Hopper", mass=1.9)
+    via_fit = DETECTORS[kind](alpha=0.5).fit(train("Hopper"), seed=0, probe_envs=probes)
+    via_calibrate = DETECTORS[kind](alpha=0.5).fit(train("Hopper"), seed=0).calibrate(probes)
+    a, b = via_fit.detect(test), via_calibrate.detect(test)
+    assert a.info["verdict"] == "paper"
+    assert (a.is_ootd, a.score, a.info["p_value"], a.info.get("threshold")) == \
+        (b.is_ootd, b.score, b.info["p_value"], b.info.get("threshold"))
+    if kind == "galilai":
+        assert a.info["p_value"] in (0.5, 1.0) and via_fit.calibration == via_calibrate.calibration
+    else:
+        assert via_fit.calibration_scores == via_calibrate.calibration_scores
+
+
+# -- one detector, several threads -----------------------------------------------------------------
+def in_threads(detector, envs: list[gym.Env], repeats: int = 2) -> list[float]:
+    """Scores of ``envs`` (each ``repeats`` times) detected by threads started together, switching often."""
+    jobs = envs * repeats
+    start = threading.Barrier(len(jobs))
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # interleave the threads' searches as much as the GIL allows
+
+    def detect(env: gym.Env) -> float:
+        start.wait()
+        return detector.detect(env).score
+
+    try:
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            return list(pool.map(detect, jobs))
+    finally:
+        sys.setswitchinterval(interval)
+
+
+@pytest.mark.parametrize("kind,backend,n_threads", [
+    ("galilai", "step_loop", None), ("galilai", "mujoco", 2), ("galilai", "process", 1), ("galilai", "process", 2),
+    ("pnn", "mujoco", 2), ("pnn", "step_loop", None),
+], ids=["galilai-step_loop", "galilai-mujoco", "galilai-process-local", "galilai-process-pool", "pnn-mujoco",
+        "pnn-step_loop"])
+def test_threads_sharing_a_detector_get_the_sequential_scores(kind, backend, n_threads):
+    # The paper's verdict runs the second search on the belief set: the fitted training copies,
+    # which the step loop steps in place (two threads used to step one copy together: wrong
+    # scores, or a segfault).
+    detector = DETECTORS[kind](backend=backend, n_threads=n_threads).fit(train("Hopper"), seed=0)
+    tests = [robot("Hopper", mass=m) for m in (0.7, 1.2, 1.9)]
+    sequential = [detector.detect(env).score for env in tests]
+    assert in_threads(detector, tests) == sequential * 2
 
 
 # -- the step loop: divergence is an outcome, a bug is an error ------------------------------------
