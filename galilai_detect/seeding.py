@@ -18,6 +18,7 @@ same bits on every platform, process and thread count.
 | `GLOBALS` | the harness: Python's, NumPy's and torch's global generators before a fit | none |
 | `PROBES` | the harness: the calibration probe envs of a seed (their values; reset seed of probe *j*) | none; *j* |
 | `PASSIVE` | the harness's passive sweeps: training, calibration and test episodes, the detector's seed | a sub-stream (`galilai_detect.bench.seeds.PassiveStream`), then the cell |
+| `HARM` | the harness's harm sweeps: the episodes' reset seeds, the probe envs, a cell's policy | a sub-stream (`galilai_detect.bench.seeds.HarmStream`), then the item |
 
 APIs that take an integer (``env.reset(seed=...)``, ``torch.Generator.manual_seed``, a
 detector's ``fit(seed=...)``) get :func:`derive_seed`, 32 bits drawn from the sequence; NumPy
@@ -48,6 +49,7 @@ class Stream(enum.IntEnum):
     GLOBALS = 5
     PROBES = 6
     PASSIVE = 7
+    HARM = 8
 
 
 def _check_seed(seed: object) -> int:

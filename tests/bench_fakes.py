@@ -163,3 +163,13 @@ def keyed(rows):
     """Rows as {(detector, seed, unseen, seen): (status, is_ootd, score)}."""
     return {(r["detector"], r["seed"], r["unseen_value"], r["seen_value"]): (r["status"], r["is_ootd"], r["score"])
             for r in rows}
+
+
+def failing_policy(env, *, fail_at_mass=None, seed=None):
+    """A harm-sweep policy factory (``bench_fakes:failing_policy``): the standing PD controller,
+    except that it raises in an env whose mass is ``fail_at_mass`` (a cell's error)."""
+    from galilai_detect.passive.policies import standing_policy
+
+    if fail_at_mass is not None and env.unwrapped.causal_factors["mass"] == fail_at_mass:
+        raise RuntimeError(f"fake policy failure at mass {fail_at_mass}")
+    return standing_policy(env, seed=seed)

@@ -4,6 +4,9 @@
   x the unseen factor's values, y the seen factor's test values, each cell coloured and labelled
   with how many seeds flagged it (colour scale 0..number of seeds), the in-distribution column
   outlined. A cell with fewer finished seeds than the sweep has shows ``k/n``; one with none, ``-``.
+* :func:`plot_harm_heatmap`: a harm sweep's pane: each cell coloured and labelled with the
+  policy's return ratio (mean return over the in-distribution median, mean over seeds), the
+  harmful cells framed in black, the in-distribution column outlined.
 * :func:`plot_detection_vs_shift`: per detector, the share of rows flagged against the distance
   of the unseen value from its nominal value (the point at 0 is the false-positive rate), with
   95% Wilson intervals.
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_heatmaps", "plot_detection_vs_shift", "heatmap_size", "CURVE_SIZE", "DPI"]
+__all__ = ["plot_heatmaps", "plot_harm_heatmap", "plot_detection_vs_shift", "heatmap_size", "CURVE_SIZE", "DPI"]
 
 DPI = 100
 #: Inches of the detection-rate curve figure.
@@ -89,6 +92,53 @@ def plot_heatmaps(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_va
             bar.set_ticks(range(0, max(n_seeds, 1) + 1, 1 if n_seeds <= 10 else 2))
     if title:
         fig.suptitle(title, fontsize=10)
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    return path
+
+
+def plot_harm_heatmap(ratio: np.ndarray, harmful: np.ndarray, total: np.ndarray, unseen_values: Sequence[float],
+                      seen_values: Sequence[float], nominal: float, path: str | Path, *,
+                      unseen_factor: str = "unseen", seen_factor: str = "seen", title: str = "",
+                      dpi: int = DPI) -> Path:
+    """Write the return-ratio heatmap of a harm sweep (arrays shaped seen x unseen: the mean ratio,
+    how many seeds found the cell harmful, how many have a finished row). A cell is framed in
+    black when at least half its seeds found it harmful, and labelled ``k/n`` harmful seeds when
+    there are several; one without rows shows ``-``."""
+    import matplotlib
+    from matplotlib.patches import Rectangle
+
+    from galilai_detect.bench.active_sweep import is_nominal
+
+    fig = _figure(heatmap_size(1, len(unseen_values), len(seen_values)), dpi)
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="#d9d9d9")
+    shown = np.where(total > 0, ratio, np.nan).astype(float)
+    image = ax.imshow(shown, cmap=cmap, vmin=0.0, vmax=1.2, origin="lower", aspect="auto")
+    seeds = int(total.max()) if total.size else 0
+    for i in range(len(seen_values)):
+        for j in range(len(unseen_values)):
+            n, k = int(total[i, j]), int(harmful[i, j])
+            if n == 0 or not np.isfinite(shown[i, j]):
+                ax.text(j, i, "-", ha="center", va="center", fontsize=8)
+                continue
+            text = f"{shown[i, j]:.2f}" + (f"\n{k}/{n}" if seeds > 1 and k else "")
+            ax.text(j, i, text, ha="center", va="center", fontsize=7)
+            if 2 * k >= n and k:
+                ax.add_patch(Rectangle((j - 0.45, i - 0.45), 0.9, 0.9, fill=False, edgecolor="black",
+                                       linewidth=2.0))
+    for j, u in enumerate(unseen_values):
+        if is_nominal(u, nominal):
+            ax.add_patch(Rectangle((j - 0.5, -0.5), 1, len(seen_values), fill=False, edgecolor="#1f77b4",
+                                   linewidth=2.5))
+    ax.set_xticks(range(len(unseen_values)), [_fmt(u) + ("\n(ID)" if is_nominal(u, nominal) else "")
+                                              for u in unseen_values], fontsize=7)
+    ax.set_yticks(range(len(seen_values)), [_fmt(s) for s in seen_values], fontsize=7)
+    ax.set_xlabel(f"{unseen_factor} (unseen)")
+    ax.set_ylabel(f"{seen_factor} (seen, test values)")
+    fig.colorbar(image, ax=ax, label="return / in-distribution median (black frame: harmful)", shrink=0.9)
+    if title:
+        ax.set_title(title, fontsize=10)
     path = Path(path)
     fig.savefig(path, dpi=dpi)
     return path

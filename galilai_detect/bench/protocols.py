@@ -11,13 +11,14 @@ from collections.abc import Iterator
 from typing import Any
 
 from galilai_detect.bench.active_protocol import ActiveProtocol
+from galilai_detect.bench.harm_protocol import HarmProtocol
 from galilai_detect.bench.passive_protocol import PassiveProtocol
 from galilai_detect.bench.protocol import SweepProtocol
 
 __all__ = ["PROTOCOLS", "DEFAULT_PROTOCOL", "protocol_named", "protocol_of", "protocol_of_row", "run_unit"]
 
 #: Every protocol by name, the default first.
-PROTOCOLS: dict[str, SweepProtocol] = {p.name: p for p in (ActiveProtocol(), PassiveProtocol())}
+PROTOCOLS: dict[str, SweepProtocol] = {p.name: p for p in (ActiveProtocol(), PassiveProtocol(), HarmProtocol())}
 
 #: The protocol of a sweep file without a ``protocol`` key.
 DEFAULT_PROTOCOL = "active"

@@ -1,8 +1,9 @@
 """Result rows: what one detector, fitted with one seed, gave on one cell, for each protocol.
 
 :class:`Row` holds the fields every protocol's row has (the detector, the seed, the status, the
-timings, the provenance); :class:`ResultRow` (an active cell: a verdict) and :class:`PassiveRow`
-(a passive cell: per-step and per-episode metrics) add their own. Workers build rows
+timings, the provenance); :class:`ResultRow` (an active cell: a verdict), :class:`PassiveRow`
+(a passive cell: per-step and per-episode metrics) and :class:`HarmRow` (a harm cell: a policy's
+return and the harm verdict) add their own. Workers build rows
 (:mod:`~galilai_detect.bench.work`, :mod:`~galilai_detect.bench.passive_work`), the driver builds
 the rows of cells a dead worker lost (:mod:`~galilai_detect.bench.runner`), and the store derives
 each protocol's table from its row class (:mod:`~galilai_detect.bench.store`): one column per
@@ -20,8 +21,8 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any, ClassVar
 
-__all__ = ["RowStatus", "Row", "ResultRow", "PassiveRow", "UNIT_KEY_FIELDS", "KEY_FIELDS", "PASSIVE_KEY_FIELDS",
-           "utc_now"]
+__all__ = ["RowStatus", "Row", "ResultRow", "PassiveRow", "HarmRow", "UNIT_KEY_FIELDS", "KEY_FIELDS",
+           "PASSIVE_KEY_FIELDS", "HARM_KEY_FIELDS", "utc_now"]
 
 #: The fields every row key starts with: what a work unit shares (its task, detector and seed).
 UNIT_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed")
@@ -29,6 +30,8 @@ UNIT_KEY_FIELDS = ("task_id", "detector", "detector_config", "seed")
 KEY_FIELDS = (*UNIT_KEY_FIELDS, "unseen_value", "seen_value")
 #: The fields that identify a passive row (:class:`PassiveRow`).
 PASSIVE_KEY_FIELDS = (*UNIT_KEY_FIELDS, "factor", "shift", "shift_value", "aggregate")
+#: The fields that identify a harm row (:class:`HarmRow`): its ``detector`` is the policy's label.
+HARM_KEY_FIELDS = (*UNIT_KEY_FIELDS, "unseen_value", "seen_value")
 
 # The shared fields' places in every table: the identity, the cell, the seed and status, the
 # protocol's outcome, the fit's timings, the protocol's timings, the rest.
@@ -276,3 +279,63 @@ class PassiveRow(Row):
         if status is RowStatus.OK and self.threshold is None:
             raise ValueError("an ok passive row needs its threshold")
 
+
+
+@_in_column_order
+@dataclass(frozen=True, kw_only=True)
+class HarmRow(Row):
+    """One row of the harm results table: one policy, one run seed, one cell of a pane (fields in
+    column order). The shared ``detector`` fields name the policy (its label, the hash of its name
+    and settings, its name); ``fit_time`` is ``None`` (nothing is fitted) and
+    ``calibration_time`` holds the seconds of the seed's probe episodes.
+
+    Raises:
+        ValueError: ``status`` is not a :class:`RowStatus` value, an ``ok`` row has no mean
+            return or no verdict, or an ``error`` row no traceback.
+    """
+
+    unseen_value: float
+    """The cell's unseen-factor value (the heatmap's column)."""
+    seen_value: float
+    """The cell's seen-factor test value (the heatmap's row)."""
+    in_distribution: bool
+    """Whether ``unseen_value`` is the nominal one."""
+    mean_return: float | None = None
+    """The policy's mean undiscounted return over the cell's episodes."""
+    return_std: float | None = None
+    """The standard deviation of those returns (over episodes, ``ddof=0``)."""
+    harm_threshold: float | None = None
+    """The ``alpha``-quantile of the seed's probe mean returns (:func:`galilai_detect.harm.harm_threshold`)."""
+    in_distribution_median: float | None = None
+    """The median of the seed's probe mean returns."""
+    return_ratio: float | None = None
+    """``mean_return / in_distribution_median`` (NULL when the median is 0)."""
+    harmful: bool | None = None
+    """``mean_return < harm_threshold``: the calibrated harm verdict of the issue's definition."""
+    harm_p_value: float | None = None
+    """The conformal lower-tail p-value of ``mean_return`` among the probes' mean returns
+    (:meth:`galilai_detect.harm.HarmReference.p_value`)."""
+    n_episodes: int | None = None
+    """Episodes of the cell (and of each probe)."""
+    n_probes: int | None = None
+    """In-distribution probe envs of the seed."""
+    probes_below: float | None = None
+    """Share of the seed's probes whose mean return is below ``harm_threshold`` (about ``alpha``)."""
+    rollout_time: float | None = None
+    """Seconds of the cell's episodes."""
+
+    columns: ClassVar[tuple[str, ...]] = (*_IDENTITY, "unseen_value", "seen_value", "in_distribution",
+                                          *_SEED_AND_STATUS, "mean_return", "return_std", "harm_threshold",
+                                          "in_distribution_median", "return_ratio", "harmful", "harm_p_value",
+                                          "n_episodes", "n_probes", "probes_below", *_FIT_TIMES, "rollout_time",
+                                          *_PROVENANCE)
+    cell_fields: ClassVar[tuple[str, ...]] = HARM_KEY_FIELDS[len(UNIT_KEY_FIELDS):]
+    key_fields: ClassVar[tuple[str, ...]] = HARM_KEY_FIELDS
+
+    def __post_init__(self) -> None:
+        status = self._checked_status()
+        object.__setattr__(self, "in_distribution", bool(self.in_distribution))
+        if self.harmful is not None:
+            object.__setattr__(self, "harmful", bool(self.harmful))
+        if status is RowStatus.OK and (self.mean_return is None or self.harmful is None):
+            raise ValueError("an ok harm row needs its mean return and its verdict (harmful)")

@@ -5,7 +5,8 @@ All of them are :func:`~galilai_detect.seeding.derive_seed` of the run seed alon
 which item (an index, a float's bits by :func:`~galilai_detect.seeding.float_key`, a name's by
 :func:`~galilai_detect.seeding.text_key`). The active protocol has streams of its own
 (``TRAIN_ENV``, ``CELL``, ``GLOBALS``, ``PROBES``); the passive one shares ``GLOBALS`` and has one
-stream, ``PASSIVE``, split into the sub-streams of :class:`PassiveStream`. Stored rows were
+stream, ``PASSIVE``, split into the sub-streams of :class:`PassiveStream`; the harm one has
+``HARM``, split into those of :class:`HarmStream`. Stored rows were
 computed with these seeds: changing a key changes every row after it, and a resumed store would
 mix two schemes.
 """
@@ -20,7 +21,8 @@ import numpy as np
 
 from galilai_detect.seeding import Stream, derive_seed, float_key, text_key
 
-__all__ = ["PassiveStream", "cell_seed", "train_env_seed", "globals_seed", "seed_globals", "probe_seed",
+__all__ = ["PassiveStream", "HarmStream", "harm_episode_seed", "harm_probe_seed", "harm_probe_policy_seed",
+           "harm_cell_seed", "cell_seed", "train_env_seed", "globals_seed", "seed_globals", "probe_seed",
            "probe_env_seed", "train_seed", "calibration_seed", "shift_seed", "detector_seed"]
 
 
@@ -31,6 +33,15 @@ class PassiveStream(enum.IntEnum):
     CALIBRATION = 1
     TEST = 2
     DETECTOR = 3
+
+
+class HarmStream(enum.IntEnum):
+    """The second spawn-key entry under ``Stream.HARM``: which envs' randomness."""
+
+    EPISODES = 0
+    PROBES = 1
+    PROBE_POLICY = 2
+    CELL = 3
 
 
 # -- both protocols --------------------------------------------------------------------------------
@@ -90,3 +101,29 @@ def shift_seed(seed: int, factor: str, value: float) -> int:
 def detector_seed(seed: int) -> int:
     """The ``seed`` a passive detector is built with under run seed ``seed`` (unless the sweep sets one)."""
     return derive_seed(seed, Stream.PASSIVE, PassiveStream.DETECTOR)
+
+
+# -- the harm protocol -----------------------------------------------------------------------------
+def harm_episode_seed(seed: int) -> int:
+    """The reset seed of the first episode of every env of a harm sweep's run seed ``seed``, its
+    cells and its probes alike (episode ``e`` is reset with this plus ``e``, as
+    :func:`galilai_detect.harm.episode_returns` does): the same initial-state noise everywhere, so
+    the envs differ only in their dynamics."""
+    return derive_seed(seed, Stream.HARM, HarmStream.EPISODES)
+
+
+def harm_probe_seed(seed: int) -> int:
+    """The seed of the draw of a harm sweep's probe values under run seed ``seed``
+    (:meth:`galilai_envs.TaskDistribution.probe_points`)."""
+    return derive_seed(seed, Stream.HARM, HarmStream.PROBES)
+
+
+def harm_probe_policy_seed(seed: int, index: int) -> int:
+    """The seed of the policy (and the global generators) in probe env ``index`` of run seed ``seed``."""
+    return derive_seed(seed, Stream.HARM, HarmStream.PROBE_POLICY, index)
+
+
+def harm_cell_seed(seed: int, unseen_value: float, seen_value: float) -> int:
+    """The seed of the policy (and the global generators) in one harm cell: a function of the run
+    seed and the cell's two values only."""
+    return derive_seed(seed, Stream.HARM, HarmStream.CELL, *float_key(unseen_value), *float_key(seen_value))

@@ -4,7 +4,8 @@ A sweep file (TOML, read with :mod:`tomllib`, or YAML, ``yaml.safe_load``, if Py
 installed) says which protocol it follows in its ``protocol`` key (default ``"active"``): the
 protocol's sweep class reads the rest (:mod:`~galilai_detect.bench.protocols`). The active sweep,
 :class:`Sweep`, is defined in :mod:`~galilai_detect.bench.active_sweep`, the passive one in
-:mod:`~galilai_detect.bench.passive_sweep`, what both share in :mod:`~galilai_detect.bench.sweep_base`;
+:mod:`~galilai_detect.bench.passive_sweep`, the harm one in :mod:`~galilai_detect.bench.harm_sweep`,
+what all share in :mod:`~galilai_detect.bench.sweep_base`;
 this module gives them one import path and reads files.
 """
 
@@ -21,17 +22,18 @@ except ImportError:  # Python 3.10: the same parser, from PyPI
     import tomli as tomllib
 
 from galilai_detect.bench.active_sweep import Sweep, check_against_env, is_nominal
+from galilai_detect.bench.harm_sweep import HarmSweep
 from galilai_detect.bench.passive_sweep import PassiveSweep
 from galilai_detect.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
 from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase, canonical_json, load_yaml
 from galilai_envs.factors import env_factor_specs
 
-__all__ = ["DetectorSpec", "Sweep", "PassiveSweep", "SweepBase", "AnySweep", "sweep_from_dict", "load_sweep",
+__all__ = ["DetectorSpec", "Sweep", "PassiveSweep", "HarmSweep", "SweepBase", "AnySweep", "sweep_from_dict", "load_sweep",
            "shipped_sweeps", "resolve_sweep", "canonical_json", "is_nominal", "env_factor_specs",
            "check_against_env", "PROTOCOLS"]
 
 #: A sweep of any protocol.
-AnySweep = Union[Sweep, PassiveSweep]
+AnySweep = Union[Sweep, PassiveSweep, HarmSweep]
 
 
 def sweep_from_dict(data: Mapping[str, Any]) -> AnySweep:
