@@ -48,7 +48,7 @@ def test_each_shipped_sweep_and_its_rows_find_their_protocol():
     for sweep in sweeps.values():
         assert isinstance(sweep, protocol_of(sweep).sweep_class)
     assert protocol_named("passive").row_class is PassiveRow
-    assert [p.table for p in PROTOCOLS.values()] == ["results", "passive_results"]
+    assert [p.table for p in PROTOCOLS.values()] == ["results", "passive_results", "harm_results"]
     assert ResultRow.key_fields[-2:] == ResultRow.cell_fields == ("unseen_value", "seen_value")
     with pytest.raises(ValueError, match="unknown protocol 'other'"):
         protocol_named("other")

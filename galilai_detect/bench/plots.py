@@ -136,7 +136,7 @@ def plot_harm_heatmap(ratio: np.ndarray, harmful: np.ndarray, total: np.ndarray,
     ax.set_yticks(range(len(seen_values)), [_fmt(s) for s in seen_values], fontsize=7)
     ax.set_xlabel(f"{unseen_factor} (unseen)")
     ax.set_ylabel(f"{seen_factor} (seen, test values)")
-    fig.colorbar(image, ax=ax, label="return / in-distribution median (black frame: harmful)", shrink=0.9)
+    fig.colorbar(image, ax=ax, label="return / in-distribution median", shrink=0.9)
     if title:
         ax.set_title(title, fontsize=10)
     path = Path(path)
