@@ -36,11 +36,11 @@ not part of it. The file layout::
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase
+from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase, check_values
 from galilai_envs.factors import env_factor_specs
 
 __all__ = ["Sweep", "is_nominal", "check_against_env"]
@@ -53,21 +53,6 @@ _CALIBRATION_KEYS = {"probes"}
 def is_nominal(value: float, nominal: float) -> bool:
     """Whether an unseen-factor value is the nominal one (its column is in distribution)."""
     return math.isclose(value, nominal, rel_tol=1e-9, abs_tol=1e-12)
-
-
-def _floats(values: Iterable[Any], what: str) -> tuple[float, ...]:
-    out = []
-    for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValueError(f"{what}: values must be numbers, got {v!r}")
-        if not math.isfinite(v):
-            raise ValueError(f"{what}: values must be finite, got {v!r}")
-        out.append(float(v))
-    if not out:
-        raise ValueError(f"{what}: needs at least one value")
-    if len(set(out)) != len(out):
-        raise ValueError(f"{what}: values repeat: {out}")
-    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -116,10 +101,10 @@ class Sweep(SweepBase):
                 raise ValueError(f"sweep {self.name!r}: {what} must be a factor name")
         if self.seen_factor == self.unseen_factor:
             raise ValueError(f"sweep {self.name!r}: the seen and unseen factor are both {self.seen_factor!r}")
-        set_("train_values", _floats(self.train_values, f"sweep {self.name!r} seen.train"))
-        set_("seen_test_values", _floats(self.seen_test_values, f"sweep {self.name!r} seen.test"))
-        set_("unseen_values", _floats(self.unseen_values, f"sweep {self.name!r} unseen.values"))
-        set_("nominal", _floats([self.nominal], f"sweep {self.name!r} unseen.nominal")[0])
+        set_("train_values", check_values(self.train_values, f"sweep {self.name!r} seen.train"))
+        set_("seen_test_values", check_values(self.seen_test_values, f"sweep {self.name!r} seen.test"))
+        set_("unseen_values", check_values(self.unseen_values, f"sweep {self.name!r} unseen.values"))
+        set_("nominal", check_values([self.nominal], f"sweep {self.name!r} unseen.nominal")[0])
         if len(self.train_values) < 2:
             raise ValueError(f"sweep {self.name!r}: needs at least two training values")
         if isinstance(self.probes, bool) or not isinstance(self.probes, int) or self.probes < 0:

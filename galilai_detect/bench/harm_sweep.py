@@ -57,13 +57,14 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 from galilai_detect import conformal
-from galilai_detect.bench.active_sweep import _floats, is_nominal
+from galilai_detect.bench.active_sweep import is_nominal
 from galilai_detect.bench.sweep_base import (
     DetectorSpec,
     SweepBase,
     check_env_kwargs,
     check_name_and_env,
     check_seeds,
+    check_values,
 )
 
 __all__ = ["HarmSweep", "HARM_PROTOCOL", "DEFAULT_POLICY", "policy_spec"]
@@ -163,10 +164,10 @@ class HarmSweep(SweepBase):
                 raise ValueError(f"{where}: {what} must be a factor name")
         if self.seen_factor == self.unseen_factor:
             raise ValueError(f"{where}: the seen and unseen factor are both {self.seen_factor!r}")
-        set_("train_values", _floats(self.train_values, f"{where} seen.train"))
-        set_("seen_test_values", _floats(self.seen_test_values, f"{where} seen.test"))
-        set_("unseen_values", _floats(self.unseen_values, f"{where} unseen.values"))
-        set_("nominal", _floats([self.nominal], f"{where} unseen.nominal")[0])
+        set_("train_values", check_values(self.train_values, f"{where} seen.train"))
+        set_("seen_test_values", check_values(self.seen_test_values, f"{where} seen.test"))
+        set_("unseen_values", check_values(self.unseen_values, f"{where} unseen.values"))
+        set_("nominal", check_values([self.nominal], f"{where} unseen.nominal")[0])
         if len(self.train_values) < 2:
             raise ValueError(f"{where}: needs at least two training values (the probes' range)")
         _count(self.episodes, f"{where}: [harm] episodes", 1)

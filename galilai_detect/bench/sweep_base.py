@@ -1,11 +1,12 @@
 """What every sweep shares, whatever its protocol: detectors, seeds, identity, files.
 
 A sweep (active: :class:`~galilai_detect.bench.active_sweep.Sweep`; passive:
-:class:`~galilai_detect.bench.passive_sweep.PassiveSweep`) is a frozen dataclass deriving from
+:class:`~galilai_detect.bench.passive_sweep.PassiveSweep`; harm:
+:class:`~galilai_detect.bench.harm_sweep.HarmSweep`) is a frozen dataclass deriving from
 :class:`SweepBase`, which gives it the one rule for choosing detectors and seeds
 (:meth:`SweepBase.select`), for its identity (the SHA-256 of its canonical content, name and
 description left out) and for writing it as TOML or YAML. :class:`DetectorSpec` names a detector
-and its parameters; the ``check_*`` helpers validate the fields both protocols have. Which class
+and its parameters; the ``check_*`` helpers validate the fields several protocols have. Which class
 reads a sweep file is the protocols' business (:mod:`~galilai_detect.bench.protocols`).
 """
 
@@ -14,7 +15,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -24,7 +26,7 @@ import tomli_w
 from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["DetectorSpec", "SweepBase", "canonical_json", "check_name_and_env", "check_detectors", "check_seeds",
-           "check_env_kwargs", "load_yaml"]
+           "check_env_kwargs", "check_values", "load_yaml"]
 
 
 def canonical_json(value: Any) -> str:
@@ -135,6 +137,22 @@ def check_env_kwargs(sweep_name: str, env_kwargs: object) -> dict[str, Any]:
     if any(k in env_kwargs for k in ("do", "randomize")):
         raise ValueError(f"sweep {sweep_name!r}: env_kwargs may not set 'do' or 'randomize'; the sweep sets the factors")
     return to_jsonable(env_kwargs)
+
+
+def check_values(values: Iterable[Any], what: str) -> tuple[float, ...]:
+    """Factor values as distinct finite floats, at least one; ``ValueError`` naming ``what`` otherwise."""
+    out = []
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{what}: values must be numbers, got {v!r}")
+        if not math.isfinite(v):
+            raise ValueError(f"{what}: values must be finite, got {v!r}")
+        out.append(float(v))
+    if not out:
+        raise ValueError(f"{what}: needs at least one value")
+    if len(set(out)) != len(out):
+        raise ValueError(f"{what}: values repeat: {out}")
+    return tuple(out)
 
 
 def load_yaml() -> Any:
