@@ -66,7 +66,9 @@ def run_driver(sweep: str, out: Path, *args: str, timeout: float = 900) -> tuple
 
 
 def query(db: Path, sql: str) -> list[tuple]:
-    conn = sqlite3.connect(db, timeout=30)
+    # mode=rw: an OperationalError if the driver has not made the store yet (connecting would
+    # make an empty file, which the driver refuses as no store)
+    conn = sqlite3.connect(f"{db.resolve().as_uri()}?mode=rw", uri=True, timeout=30)
     try:
         return conn.execute(sql).fetchall()
     finally:

@@ -23,7 +23,8 @@ from typing import Any
 
 from galilai_detect.detection import Detector
 
-__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "import_named", "accepted_settings", "detector_params",
+__all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "import_named", "DetectorImportError",
+           "accepted_settings", "detector_params",
            "PASSIVE_DETECTORS", "make_passive_detector", "resolve_passive_detector_class"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
@@ -41,14 +42,21 @@ PASSIVE_DETECTORS: dict[str, str] = {
 }
 
 
+class DetectorImportError(ValueError):
+    """The module of a detector's name does not import (an optional dependency that is not
+    installed, say): the name may be right, the detector is not available here. Every other
+    failure to resolve a name (an unknown or malformed name, a module without the class, a
+    class that is no detector) is a plain ``ValueError``."""
+
+
 def import_named(target: str, what: str) -> Any:
     """The object ``"package.module:attr"`` names; ``ValueError`` naming ``what`` when the module
-    does not import or has no such attribute."""
+    does not import (:class:`DetectorImportError`) or has no such attribute."""
     module_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(module_name)
     except ImportError as e:
-        raise ValueError(f"cannot import module {module_name!r} of {what}: {e}") from e
+        raise DetectorImportError(f"cannot import module {module_name!r} of {what}: {e}") from e
     found = getattr(module, attr, None)
     if found is None:
         raise ValueError(f"module {module_name!r} has no attribute {attr!r}")

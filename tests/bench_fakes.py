@@ -16,20 +16,23 @@ from galilai_detect.detection import Detection
 class FakeDetector:
     """Flags envs whose ``flag_factor`` is off ``nominal``; a seeded random score on top.
 
-    ``sleep`` seconds per detect; ``fail_at``: raise for that seen value; ``crash_at``: kill the
+    ``sleep`` seconds per detect; ``fail_fit``: raise in ``fit``; ``fail_at``: raise for that seen value; ``crash_at``: kill the
     process (``os._exit``) for that seen value, as a segfaulting simulator would; ``log``: a file
     to which each detection appends ``pid fitted_seed cell_seed`` as it starts (one line per
     computation, so tests can count cells computed twice).
     """
 
     def __init__(self, flag_factor: str = "gravity_x", nominal: float = 0.0, sleep: float = 0.0,
-                 fail_at: float | None = None, crash_at: float | None = None, log: str | None = None) -> None:
+                 fail_at: float | None = None, crash_at: float | None = None, log: str | None = None,
+                 fail_fit: bool = False) -> None:
         self.flag_factor, self.nominal, self.sleep = flag_factor, nominal, sleep
-        self.fail_at, self.crash_at, self.log = fail_at, crash_at, log
+        self.fail_at, self.crash_at, self.log, self.fail_fit = fail_at, crash_at, log, fail_fit
         self.fitted_seed = None
         self.detections = 0
 
     def fit(self, train_envs, seed=None):
+        if self.fail_fit:
+            raise RuntimeError("fake fit failure")
         self.fitted_seed = seed
         self.n_train = len(train_envs)
         return self

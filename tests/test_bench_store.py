@@ -60,10 +60,10 @@ def test_errors_recorded_retried_or_kept(tmp_path):
 
 
 def test_fit_failure_marks_the_units_cells(tmp_path):
-    sweep = tiny_sweep(detectors=[DetectorSpec(FAKE, {"no_such_argument": 1})], seeds=1)
+    sweep = tiny_sweep(detectors=[DetectorSpec(FAKE, {"fail_fit": True})], seeds=1)
     summary = run_sweep(sweep, tmp_path, executor="inline", progress=False)
     assert summary.errors == 4
-    assert all("fit failed: TypeError" in r["error"] for r in _rows(tmp_path, sweep))
+    assert all("fit failed: RuntimeError: fake fit failure" in r["error"] for r in _rows(tmp_path, sweep))
 
 
 def test_unavailable_detector_skipped_or_refused(tmp_path):
@@ -285,13 +285,37 @@ def test_rollback_journal_for_a_shared_file_system(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_a_store_opens_while_another_connection_is_mid_write(tmp_path):
-    # Two drivers starting on the same new store: the journal-mode switch needs an exclusive lock,
-    # and SQLite refuses it at once (no busy wait) while another connection holds a write lock.
+def test_drivers_opening_one_new_store_at_once_share_it(tmp_path):
+    # Drivers starting on the same new store: each makes it whole beside the path and links it into
+    # place, so none ever sees it part-made or empty (an empty file is refused as no store), and
+    # those that lose the race use the winner's.
     path = tmp_path / DB_NAME
+    barrier = threading.Barrier(4)
+    modes, errors = [], []
+
+    def open_store() -> None:
+        barrier.wait()
+        try:
+            with ResultStore(path) as store:
+                modes.append(store.journal_mode)
+        except Exception as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=open_store) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and modes == ["wal"] * 4
+    assert [p.name for p in tmp_path.iterdir()] == [DB_NAME]  # no part-made file left beside it
+
+
+def test_a_store_opens_while_another_connection_is_mid_write(tmp_path):
+    path = tmp_path / DB_NAME
+    ResultStore(path).close()
     writer = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
     writer.execute("BEGIN IMMEDIATE")
-    writer.execute("CREATE TABLE other (a)")
+    writer.execute("INSERT INTO meta VALUES ('other', 'x')")
     release = threading.Timer(0.3, writer.execute, ("COMMIT",))
     release.start()
     try:

@@ -8,6 +8,7 @@ computations, the store counts rows.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -47,7 +48,9 @@ def _start(sweep: Path, out: Path, *args: str) -> subprocess.Popen:
 
 
 def _query(db: Path, sql: str, *params: object) -> list[tuple]:
-    conn = sqlite3.connect(db, timeout=30)
+    # mode=rw: an OperationalError if the store is not there yet, rather than an empty file
+    # (which the drivers would refuse: an empty results.db is no store)
+    conn = sqlite3.connect(f"{db.resolve().as_uri()}?mode=rw", uri=True, timeout=30)
     try:
         return conn.execute(sql, params).fetchall()
     finally:
@@ -225,3 +228,162 @@ def test_orphaned_workers_exit_within_seconds(tmp_path):
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
     assert seconds < 3.0, f"workers still alive {seconds:.1f} s after the driver died"
+
+
+# -- bad input to `galilai bench run`: one line on stderr, exit code 2, nothing computed or written --
+def _cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run([sys.executable, "-m", "galilai_detect.cli", "bench", *args], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _refused(done: subprocess.CompletedProcess, *named: str) -> str:
+    """The one line a refused command printed (checked: exit code 2, no traceback, naming ``named``)."""
+    assert done.returncode == 2, (done.returncode, done.stderr[-3000:])
+    assert "Traceback" not in done.stderr and done.stdout == "", done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("galilai bench "), done.stderr
+    for value in named:
+        assert value in lines[0], (value, lines[0])
+    return lines[0]
+
+
+def _logged_sweep(tmp_path: Path, *more: DetectorSpec, seeds: object = 1) -> tuple[Path, Path]:
+    """A sweep file of a fake detector that logs its detections, and ``more`` detectors."""
+    log = tmp_path / "computed.log"
+    sweep = tiny_sweep(name="bad-input", detectors=[DetectorSpec(FAKE, {"log": str(log)}, label="fake"), *more],
+                       seeds=seeds)
+    return sweep.save(tmp_path / "bad-input.toml"), log
+
+
+def test_a_seed_the_store_cannot_keep_is_refused(tmp_path):
+    """``seeds = [2**64]`` used to end in an OverflowError traceback from SQLite, after the store was made."""
+    _, log = _logged_sweep(tmp_path)
+    text = (tmp_path / "bad-input.toml").read_text().replace("seeds = 1", f"seeds = [0, {2**64}]")
+    assert str(2**64) in text
+    sweep = tmp_path / "big-seed.toml"
+    sweep.write_text(text)
+    out = tmp_path / "out"
+    line = _refused(_cli("run", str(sweep), "--out", str(out), "--no-progress"), str(2**64), str(2**63 - 1))
+    assert "seed" in line
+    assert not out.exists() and not log.exists()
+
+
+@pytest.mark.parametrize("where", ["is a file", "lies under a file"])
+def test_an_output_directory_that_is_a_file_or_under_one_is_refused(tmp_path, where):
+    sweep, log = _logged_sweep(tmp_path)
+    blocker = tmp_path / "blocker"
+    blocker.write_bytes(b"not a directory\n")
+    out = blocker if where == "is a file" else blocker / "run"
+    line = _refused(_cli("run", str(sweep), "--out", str(out), "--executor", "inline", "--no-progress"), str(out))
+    assert ("is a file, not a directory" if where == "is a file" else f"lies under {blocker}, which is a file") in line
+    assert blocker.read_bytes() == b"not a directory\n" and not log.exists()
+
+
+@contextlib.contextmanager
+def _read_only(directory: Path):
+    """``directory`` made unwritable, for root too (root ignores permission bits: the immutable flag)."""
+    directory.mkdir(exist_ok=True)
+    directory.chmod(0o555)
+    immutable = False
+    try:
+        if os.geteuid() == 0:
+            done = subprocess.run(["chattr", "+i", str(directory)], capture_output=True)
+            if done.returncode != 0:
+                pytest.skip("running as root on a file system without the immutable flag")
+            immutable = True
+        yield directory
+    finally:
+        if immutable:
+            subprocess.run(["chattr", "-i", str(directory)], check=True)
+        directory.chmod(0o755)
+
+
+@pytest.mark.parametrize("where", ["existing", "to make"])
+def test_a_read_only_output_directory_is_refused(tmp_path, where):
+    """A read-only --out used to end in sqlite3.OperationalError ('unable to open database file'),
+    one under a read-only directory in a PermissionError, both tracebacks."""
+    sweep, log = _logged_sweep(tmp_path)
+    with _read_only(tmp_path / "locked") as locked:
+        out = locked if where == "existing" else locked / "run"
+        line = _refused(_cli("run", str(sweep), "--out", str(out), "--executor", "inline", "--no-progress"), str(out))
+        assert "not writable" in line
+        assert list(locked.iterdir()) == [] and not log.exists()
+
+
+def _store_of_another_kind(tmp_path: Path, kind: str) -> bytes:
+    """The bytes of a results.db that is not a sound store."""
+    if kind == "garbage":
+        return b"these bytes are no SQLite database\n" * 200
+    if kind == "zero-length":
+        return b""
+    if kind == "another database":
+        other = tmp_path / "other.db"
+        conn = sqlite3.connect(other)
+        with conn:
+            conn.execute("CREATE TABLE notes (text TEXT)")
+            conn.execute("INSERT INTO notes VALUES ('mine')")
+        conn.close()
+        return other.read_bytes()
+    assert kind == "truncated"
+    from galilai_detect.bench.runner import run_sweep
+
+    sweep = tiny_sweep(name="whole", seeds=3)
+    run_sweep(sweep, tmp_path / "whole", executor="inline", progress=False)
+    data = (tmp_path / "whole" / "results.db").read_bytes()
+    return data[: len(data) // 2]
+
+
+@pytest.mark.parametrize("kind", ["garbage", "zero-length", "truncated", "another database"])
+def test_a_corrupt_store_is_refused_and_never_written_to(tmp_path, kind):
+    """A corrupt results.db used to end in a sqlite3.DatabaseError traceback; a zero-length one was
+    silently taken for a new store (and another SQLite database got the store's tables)."""
+    sweep, log = _logged_sweep(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    db = out / "results.db"
+    db.write_bytes(_store_of_another_kind(tmp_path, kind))
+    before = db.read_bytes()
+    line = _refused(_cli("run", str(sweep), "--out", str(out), "--executor", "inline", "--no-progress"), str(db))
+    assert "left as it is" in line
+    assert db.read_bytes() == before and not log.exists()
+    assert sorted(p.name for p in out.iterdir()) == ["results.db"]
+    _refused(_cli("report", str(out)), str(db))  # the report refuses it too
+    assert db.read_bytes() == before
+
+
+@pytest.mark.parametrize("command", ["run", "plan"])
+@pytest.mark.parametrize("workers", ["0", "-2"])
+def test_workers_below_one_are_refused(tmp_path, command, workers):
+    """``--workers 0`` used to mean "as many as CPUs", and a negative count one worker."""
+    sweep, log = _logged_sweep(tmp_path)
+    out = ("--out", str(tmp_path / "out")) if command == "run" else ()
+    _refused(_cli(command, str(sweep), *out, "--workers", workers), f"--workers must be at least 1, got {workers}")
+    assert not (tmp_path / "out").exists() and not log.exists()
+
+
+def test_an_unknown_detector_in_a_sweep_file_is_refused_before_any_cell(tmp_path):
+    """A detector name no detector has, beside one that runs, used to be skipped with a warning
+    (exit code 0); it is a mistake in the sweep. (A detector whose module does not import here,
+    an optional dependency, is still skipped: `test_unavailable_detector_skipped_or_refused`.)"""
+    sweep, log = _logged_sweep(tmp_path, DetectorSpec("galilia", label="typo"))
+    out = tmp_path / "out"
+    line = _refused(_cli("run", str(sweep), "--out", str(out), "--executor", "inline", "--no-progress"),
+                    "'typo'", "'galilia'")
+    assert "unknown detector" in line
+    assert not out.exists() and not log.exists()
+
+
+@pytest.mark.parametrize(("spec", "named"), [
+    (DetectorSpec(FAKE, {"no_such_argument": 1}, label="bad-fake"), ("'bad-fake'", "no_such_argument", "TypeError")),
+    (DetectorSpec("galilai", {"alpha": -1}, label="bad-galilai"), ("'bad-galilai'", "alpha", "-1", "ValueError")),
+])
+@pytest.mark.parametrize("command", ["run", "plan"])
+def test_bad_detector_params_are_refused_before_any_cell(tmp_path, spec, named, command):
+    """Params a detector's constructor refuses used to be found in every worker, each of the
+    detector's cells an error row (exit code 1) beside the other detectors' computed ones."""
+    sweep, log = _logged_sweep(tmp_path, spec)
+    out = ("--out", str(tmp_path / "out"), "--executor", "inline", "--no-progress") if command == "run" else ()
+    line = _refused(_cli(command, str(sweep), *out), *named)
+    assert "refuses its params" in line
+    assert not (tmp_path / "out").exists() and not log.exists()

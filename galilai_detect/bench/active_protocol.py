@@ -62,6 +62,12 @@ class ActiveProtocol(SweepProtocol):
 
         return resolve_detector_class(name)
 
+    def build_detector(self, sweep: Sweep, detector: DetectorSpec) -> Any:
+        from galilai_detect.bench.work import EXECUTION_DEFAULTS
+        from galilai_detect.registry import make_detector
+
+        return make_detector(self.resolve_detector(detector.name), detector.params, execution=EXECUTION_DEFAULTS)
+
     def check_against_env(self, sweep: Sweep) -> None:
         check_against_env(sweep)
 

@@ -54,10 +54,19 @@ def _sweep_of(args: argparse.Namespace) -> Any:
     return sweep
 
 
+def _check_counts(args: argparse.Namespace) -> None:
+    """``ValueError`` for a count option below 1 (``--workers 0`` used to mean "the CPUs")."""
+    for option in ("workers", "cells_per_unit"):
+        value = getattr(args, option, None)
+        if value is not None and value < 1:
+            raise ValueError(f"--{option.replace('_', '-')} must be at least 1, got {value}")
+
+
 def _run(args: argparse.Namespace) -> int:
     from galilai_detect.bench.runner import run_sweep
 
     try:
+        _check_counts(args)
         sweep = _sweep_of(args)
         with warnings.catch_warnings():
             warnings.simplefilter("always")
@@ -85,12 +94,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from galilai_detect.bench.plan import plan_sweep
-    from galilai_detect.bench.protocols import protocol_of
+    from galilai_detect.bench.plan import check_plan, plan_sweep
 
     try:
+        _check_counts(args)
         sweep = _sweep_of(args)
-        protocol_of(sweep).check_plannable(sweep)
+        check_plan(sweep, workers=args.workers, detectors=args.detector)
         if args.stored is None:
             print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,

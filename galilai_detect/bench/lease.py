@@ -130,7 +130,8 @@ class Heartbeat(threading.Thread):
                 try:
                     store = store or self.open_store()
                     store.renew(self.owner, self.lease)
-                except (sqlite3.Error, RuntimeError):  # busy beyond the store's timeout: next beat
+                # busy beyond the store's timeout (opening it says so in a ValueError): next beat
+                except (sqlite3.Error, RuntimeError, ValueError):
                     pass
         finally:
             if store is not None:

@@ -61,6 +61,14 @@ class PassiveProtocol(SweepProtocol):
 
         return resolve_passive_detector_class(name)
 
+    def build_detector(self, sweep: PassiveSweep, detector: DetectorSpec) -> Any:
+        from galilai_detect.bench.seeds import detector_seed
+        from galilai_detect.registry import make_passive_detector
+
+        params = dict(detector.params)
+        params.setdefault("seed", detector_seed(sweep.seeds[0]))  # as the worker of the first seed does
+        return make_passive_detector(self.resolve_detector(detector.name), params)
+
     def check_against_env(self, sweep: PassiveSweep) -> None:
         check_passive_against_env(sweep)
 

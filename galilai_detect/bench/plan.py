@@ -37,13 +37,13 @@ from typing import Any
 from galilai_detect.bench.executors import CellResult, UnitFailed, make_executor
 from galilai_detect.bench.row import RowStatus
 from galilai_detect.bench.protocols import protocol_of
-from galilai_detect.bench.runner import plan_units
+from galilai_detect.bench.runner import check_detector_params, check_workers, plan_units
 from galilai_detect.bench.store import DB_NAME, ResultStore
 from galilai_detect.bench.sweep import DetectorSpec, Sweep
 from galilai_detect.bench.work import WorkUnit
 from galilai_detect.registry import make_detector, resolve_detector_class
 
-__all__ = ["PhaseSeconds", "DetectorCost", "SweepCost", "plan_sweep", "measure_phases", "stored_phases"]
+__all__ = ["PhaseSeconds", "DetectorCost", "SweepCost", "check_plan", "plan_sweep", "measure_phases", "stored_phases"]
 
 
 @dataclass(frozen=True)
@@ -319,6 +319,21 @@ def _makespan(units: Sequence[tuple[str, float]], startup: Mapping[str, float], 
     return max(free, default=0.0)
 
 
+def check_plan(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[str] | None = None) -> Sweep:
+    """What :func:`plan_sweep` checks before it measures anything (``ValueError`` naming what is
+    wrong, see there); the sweep restricted to ``detectors``."""
+    protocol = protocol_of(sweep)
+    protocol.check_plannable(sweep)
+    check_workers(workers)
+    protocol.check_against_env(sweep)
+    if detectors:
+        sweep = sweep.select(detectors)
+    for spec in sweep.detectors:
+        protocol.resolve_detector(spec.name)
+        check_detector_params(sweep, spec)
+    return sweep
+
+
 def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[str] | None = None,
                stored: str | Path | None = None, cells_per_unit: int | None = None) -> SweepCost:
     """The cost of running ``sweep`` from scratch on ``workers`` local workers.
@@ -332,17 +347,14 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
         cells_per_unit: As ``bench run --cells-per-unit``.
 
     Raises:
-        ValueError: the sweep does not fit its env, a detector is unknown, or the sweep is a
-            passive one (whose cost is its episodes: run its ``-quick`` variant to see it).
+        ValueError: the sweep does not fit its env, a detector is unknown or refuses its
+            params, ``workers`` is below 1, or the sweep is a passive one (whose cost is its
+            episodes: run its ``-quick`` variant to see it).
         RuntimeError: a probe unit failed (its error is in the message).
     """
-    protocol = protocol_of(sweep)
-    protocol.check_plannable(sweep)
     t0 = time.perf_counter()
-    workers = max(1, int(workers or os.cpu_count() or 1))
-    protocol.check_against_env(sweep)
-    if detectors:
-        sweep = sweep.select(detectors)
+    sweep = check_plan(sweep, workers=workers, detectors=detectors)
+    workers = workers or max(1, os.cpu_count() or 1)
     with tempfile.TemporaryDirectory() as tmp, ResultStore(Path(tmp) / DB_NAME) as empty:
         units = plan_units(sweep, empty, workers=workers, cells_per_unit=cells_per_unit)
     costs, pool = [], None

@@ -133,7 +133,15 @@ class SweepProtocol(abc.ABC):
     # -- detectors and envs --------------------------------------------------------------------
     @abc.abstractmethod
     def resolve_detector(self, name: str) -> type:
-        """The detector class a sweep's detector ``name`` names (``ValueError``: none)."""
+        """The detector class a sweep's detector ``name`` names (``ValueError``: none;
+        :class:`~galilai_detect.registry.DetectorImportError`, a ``ValueError``, when the name's
+        module does not import here)."""
+
+    def build_detector(self, sweep: Any, detector: DetectorSpec) -> Any:
+        """``detector`` built from its params as a worker of ``sweep`` builds it, not fitted: the
+        driver builds each detector once before any cell runs, so that parameters its constructor
+        refuses (``ValueError``, ``TypeError``) are reported at once rather than in every row."""
+        return self.resolve_detector(detector.name)(**detector.params)
 
     @abc.abstractmethod
     def check_against_env(self, sweep: Any) -> None:

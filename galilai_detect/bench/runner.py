@@ -25,6 +25,7 @@ import collections
 import contextlib
 import math
 import os
+import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -42,9 +43,11 @@ from galilai_detect.bench.protocols import protocol_of
 from galilai_detect.bench.provenance import package_versions
 from galilai_detect.bench.row import Row, RowStatus, utc_now
 from galilai_detect.bench.store import DB_NAME, ResultStore, RowKey
-from galilai_detect.bench.sweep import AnySweep, DetectorSpec
+from galilai_detect.bench.sweep import AnySweep, DetectorSpec, canonical_json
+from galilai_detect.registry import DetectorImportError
 
-__all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES"]
+__all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES", "check_detector_params",
+           "check_workers", "check_out_dir"]
 
 #: How many times a cell lost with the machine running it is run again; lost once more, it is
 #: recorded as an ``error`` row.
@@ -93,19 +96,75 @@ class RunSummary:
         return text
 
 
+def _one_line(e: BaseException) -> str:
+    return " ".join(f"{type(e).__name__}: {e}".split())
+
+
+def check_detector_params(sweep: AnySweep, spec: DetectorSpec) -> None:
+    """Build ``spec``'s detector once, not fitted, as the sweep's workers will
+    (:meth:`SweepProtocol.build_detector <galilai_detect.bench.protocol.SweepProtocol.build_detector>`):
+    ``ValueError`` naming its label when the constructor refuses its params (``ValueError`` or
+    ``TypeError``). Any other failure is left to the cells, which record it."""
+    try:
+        protocol_of(sweep).build_detector(sweep, spec)
+    except (ValueError, TypeError) as e:
+        named = f" ({spec.name})" if spec.key != spec.name else ""
+        raise ValueError(f"detector {spec.key!r}{named} refuses its params {canonical_json(spec.params)}: "
+                         f"{_one_line(e)}") from None
+    except Exception:  # not a parameter problem: every cell will record it
+        pass
+
+
 def _available(sweep: AnySweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
+    """The detectors to run and those skipped (label -> why): a detector whose module does not
+    import here is skipped, unless ``chosen`` names it; an unknown name, or params its constructor
+    refuses, is a ``ValueError`` (checked for every detector, before any cell runs)."""
     specs = list(sweep.select(chosen).detectors) if chosen else list(sweep.detectors)
     protocol = protocol_of(sweep)
     usable, skipped = [], {}
     for spec in specs:
         try:
             protocol.resolve_detector(spec.name)
-            usable.append(spec)
-        except ValueError as e:
+        except DetectorImportError as e:
             if chosen:
                 raise ValueError(f"detector {spec.key!r} is not available: {e}") from None
             skipped[spec.key] = str(e)
+            continue
+        except ValueError as e:
+            raise ValueError(f"sweep {sweep.name!r}: detector {spec.key!r}: {e}") from None
+        check_detector_params(sweep, spec)
+        usable.append(spec)
     return usable, skipped
+
+
+def check_workers(workers: int | None) -> int | None:
+    """``workers`` if None or a positive int; ``ValueError`` naming it otherwise."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive number of worker processes (or Ray tasks), got {workers!r}")
+    return workers
+
+
+def check_out_dir(out: Path) -> None:
+    """``ValueError`` unless ``out`` is a directory this process can write in, or one it can make
+    (it is not made here): checked before any work."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output directory {out} is a file, not a directory")
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"output directory {out} lies under {existing}, which is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as e:
+        reason = e.strerror or str(e)
+        if existing == out:
+            raise ValueError(f"output directory {out} is not writable ({reason})") from None
+        raise ValueError(f"cannot make output directory {out}: {existing} is not writable ({reason})") from None
+    db = out / DB_NAME
+    if db.is_file() and not os.access(db, os.R_OK | os.W_OK):
+        raise ValueError(f"results store {db} is not writable")
 
 
 def plan_units(sweep: AnySweep, store: ResultStore, detectors: Sequence[DetectorSpec] | None = None,
@@ -179,24 +238,39 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
         journal_mode: The SQLite journal mode of a new store (:data:`~galilai_detect.bench.store.JOURNAL_MODES`):
             ``"wal"`` (default), or ``"delete"`` for a directory that several machines share; an
             existing store keeps its own (None: whichever it has; another: ``ValueError``).
+
+    Raises:
+        ValueError: Before any cell runs: a bad setting (``workers`` or ``cells_per_unit``
+            below 1, say); an output directory that is a file, lies under a file or is not
+            writable; a file at ``out``/results.db that is not a sound results store (empty,
+            corrupt, another database: it is left as it is, see :class:`ResultStore`); a factor
+            or value the env refuses; a detector name no detector has, or params its
+            constructor refuses (:func:`check_detector_params`).
     """
     t0 = time.perf_counter()
     lease_seconds = check_lease_seconds(lease_seconds)
     if journal_mode is not None and journal_mode not in JOURNAL_MODES:
         raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
+    check_workers(workers)
+    if cells_per_unit is not None and cells_per_unit < 1:
+        raise ValueError(f"cells_per_unit must be at least 1, got {cells_per_unit}")
+    out = Path(out)
+    check_out_dir(out)
     protocol = protocol_of(sweep)
     try:
         protocol.check_against_env(sweep)
     except (ImportError, gym.error.Error) as e:
         if executor != "ray":  # on Ray the env may exist only on the cluster's nodes: the workers will say
             raise ValueError(f"cannot load env {sweep.env_id!r}: {type(e).__name__}: {e}") from None
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     specs, skipped = _available(sweep, detectors)
     for label, why in skipped.items():
         warnings.warn(f"skipping detector {label!r}: {why}", stacklevel=2)
     if not specs:
         raise ValueError(f"none of the sweep's detectors can be imported: {skipped}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"cannot make output directory {out}: {e.strerror or e}") from None
     with contextlib.ExitStack() as owned:  # the executors made here, closed (cancelled on error) on leaving
         pool = executor if isinstance(executor, Executor) else None
         if executor == "ray" and workers is None:

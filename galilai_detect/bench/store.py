@@ -46,6 +46,8 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
+import secrets
 import sqlite3
 import time
 import typing
@@ -246,49 +248,73 @@ class ResultStore:
             one the store was created with (``"wal"`` for a new store). A store keeps the mode it
             was created with: every process that opens it uses that one.
 
+    A new store is made whole beside ``path`` and linked into place, so another process never
+    sees it part-made. An existing file is checked before anything is written to it: one that is
+    empty (0 bytes), that SQLite cannot read or that fails its ``quick_check``, or an SQLite
+    database without the store's tables, is refused and left as it is.
+
     Raises:
-        ValueError: The file was written by a newer galilai (a higher schema version), or
-            ``journal_mode`` is unknown or not the store's.
+        ValueError: The file is not a sound results store (see above), was written by a newer
+            galilai (a higher schema version), cannot be opened or created (a read-only
+            directory), or ``journal_mode`` is unknown or not the store's.
     """
 
     def __init__(self, path: str | Path, journal_mode: str | None = None) -> None:
         if journal_mode is not None and journal_mode not in JOURNAL_MODES:
             raise ValueError(f"unknown journal mode {journal_mode!r}; use one of {JOURNAL_MODES}")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"cannot make the directory of results store {self.path}: {_os_reason(e)}") from None
+        _create_if_absent(self.path, journal_mode or "wal")
         # Autocommit mode: transactions are explicit, one per written row.
         self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=LOCK_TIMEOUT)
         self._conn.row_factory = sqlite3.Row
-        recorded = self._recorded_journal_mode()
-        if journal_mode is not None and recorded is not None and journal_mode != recorded:
+        try:
+            self._open(journal_mode)
+        except BaseException:
             self._conn.close()
-            raise ValueError(f"{self.path} uses journal mode {recorded!r}, not {journal_mode!r}: every driver "
-                             "of a store uses the mode the store was created with")
-        #: The SQLite journal mode in use (one of :data:`JOURNAL_MODES`).
-        self.journal_mode = journal_mode or recorded or "wal"
-        mode = self._switch_journal_mode()
-        if mode.lower() != self.journal_mode:
-            self._conn.close()
-            raise RuntimeError(f"{self.path}: SQLite refused journal mode {self.journal_mode!r} ({mode}; is the "
-                               "file open elsewhere in another journal mode?)")
-        self._conn.execute("PRAGMA synchronous=FULL")
-        # One transaction: a new file gets its tables and its version together (an old one neither)
-        self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta VALUES "
-                                 f"('journal_mode', '{self.journal_mode}'); COMMIT;")
-        row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            raise
+
+    def _open(self, journal_mode: str | None) -> None:
+        """Check that the file is a sound store (before anything is written to it), then set its
+        journal mode and bring its tables up to date."""
+        _check_is_store(self.path, self._conn)
+        try:
+            recorded = self._recorded_journal_mode()
+            if journal_mode is not None and recorded is not None and journal_mode != recorded:
+                raise ValueError(f"{self.path} uses journal mode {recorded!r}, not {journal_mode!r}: every driver "
+                                 "of a store uses the mode the store was created with")
+            #: The SQLite journal mode in use (one of :data:`JOURNAL_MODES`).
+            self.journal_mode = journal_mode or recorded or "wal"
+            mode = self._switch_journal_mode()
+            if mode.lower() != self.journal_mode:
+                raise RuntimeError(f"{self.path}: SQLite refused journal mode {self.journal_mode!r} ({mode}; is the "
+                                   "file open elsewhere in another journal mode?)")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            # One transaction: the tables a store of an older version lacks (none of a new store's)
+            self._conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta VALUES "
+                                     f"('journal_mode', '{self.journal_mode}'); COMMIT;")
+            row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        except sqlite3.OperationalError as e:  # a read-only file or directory, a lock held too long
+            raise ValueError(f"cannot open results store {self.path}: {e}") from None
+        if row is None:
+            raise ValueError(f"results store {self.path} is corrupt (it records no schema version); it is left as "
+                             "it is: restore it from a copy, or run into another directory")
         #: The schema version of the file (lower than :data:`SCHEMA_VERSION`: read-only).
         self.schema_version = int(row[0])
         if self.schema_version > SCHEMA_VERSION:
-            self._conn.close()
             raise ValueError(f"{self.path} has schema version {self.schema_version}; "
                              f"this galilai reads up to {SCHEMA_VERSION}")
 
     def _switch_journal_mode(self) -> str:
         """``PRAGMA journal_mode`` to :attr:`journal_mode`: the mode SQLite reports, or its error.
 
-        The switch needs an exclusive lock, and while another connection is mid-write (a second
-        driver creating the tables of the same new store) SQLite answers "database is locked" at
-        once instead of waiting, to rule out a deadlock: retry that for up to :data:`LOCK_TIMEOUT`
+        A store is created in its journal mode (:func:`_create_if_absent`), so this is a no-op
+        except on a store of another mode (refused above unless it recorded none). A real switch
+        needs an exclusive lock, and while another connection is mid-write SQLite answers
+        "database is locked" at once instead of waiting, to rule out a deadlock: retry that for up to :data:`LOCK_TIMEOUT`
         (a lock that outlasts it, as when another process keeps the file open in the other mode,
         is then reported). Any other error is returned at once.
         """
@@ -306,7 +332,7 @@ class ResultStore:
         stores recorded it, which used WAL)."""
         try:
             row = self._conn.execute("SELECT value FROM meta WHERE key = 'journal_mode'").fetchone()
-        except sqlite3.OperationalError:  # no meta table: a new file
+        except sqlite3.OperationalError:  # no meta table (not a store: refused before this)
             return None
         return None if row is None else str(row[0])
 
@@ -502,6 +528,81 @@ class ResultStore:
             self._conn.execute("ROLLBACK")
             raise
         self._conn.execute("COMMIT")
+
+
+def _os_reason(e: OSError) -> str:
+    """An ``OSError`` in a few words: ``"Permission denied"``, ``"Not a directory"``."""
+    return e.strerror or str(e)
+
+
+def _create_if_absent(path: Path, journal_mode: str) -> None:
+    """Create the store ``path`` names, whole, if there is no file there.
+
+    The tables and version are written into a hidden sibling file in ``journal_mode``, which is
+    then hard-linked to ``path`` (an atomic step that fails if ``path`` exists: a driver that
+    loses the race to another uses the other's store). So a file at ``path`` is never one a store
+    is still being made in: an empty or part-made ``results.db`` is not one this code wrote, and
+    :func:`_check_is_store` refuses it.
+    """
+    if path.exists() or path.is_symlink():
+        return
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.new")
+    try:
+        conn = sqlite3.connect(tmp, isolation_level=None, timeout=LOCK_TIMEOUT)
+        try:
+            conn.execute(f"PRAGMA journal_mode={journal_mode.upper()}")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT INTO meta VALUES ('journal_mode', "
+                               f"'{journal_mode}'); COMMIT;")
+        finally:
+            conn.close()  # a WAL file is checkpointed into tmp and removed
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass  # another driver made the store first: this one uses it
+        except OSError:  # a file system without hard links: a rename, unless the store appeared meanwhile
+            if not path.exists():
+                os.replace(tmp, path)
+    except sqlite3.OperationalError as e:
+        raise ValueError(f"cannot create results store {path}: {e} (is {path.parent} writable?)") from None
+    except OSError as e:
+        raise ValueError(f"cannot create results store {path}: {_os_reason(e)}") from None
+    finally:
+        for leftover in (tmp, *(tmp.with_name(tmp.name + end) for end in ("-journal", "-wal", "-shm"))):
+            with contextlib.suppress(OSError):
+                leftover.unlink()
+
+
+def _check_is_store(path: Path, conn: sqlite3.Connection) -> None:
+    """``ValueError`` unless ``path`` (open on ``conn``) is a sound results store; only reads it.
+
+    Refused, and left as they are: a file of zero bytes (SQLite would take it for a new database;
+    a store is never left empty, :func:`_create_if_absent`), a file SQLite cannot read, an SQLite
+    database without the store's ``meta`` table, and one that fails SQLite's ``quick_check``.
+    """
+    if not path.is_file():
+        raise ValueError(f"results store {path} is not a file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"results store {path} is empty (0 bytes), which no galilai store is; it is left as it "
+                         "is: remove it to start a new store there, or run into another directory")
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        problems = [] if "meta" not in tables else [r[0] for r in conn.execute("PRAGMA quick_check(1)")]
+    except sqlite3.OperationalError as e:
+        raise ValueError(f"cannot open results store {path}: {e}") from None
+    except sqlite3.DatabaseError as e:  # not a database at all, or pages SQLite cannot read
+        raise ValueError(f"results store {path} is corrupt ({e}); it is left as it is: restore it from a copy, "
+                         "or run into another directory") from None
+    if not tables:
+        raise ValueError(f"results store {path} holds no tables (a store an earlier galilai began and did not "
+                         "finish, or none); it is left as it is: remove it to start a new store there, or run "
+                         "into another directory")
+    if "meta" not in tables:
+        raise ValueError(f"{path} is an SQLite database but not a galilai results store (it has no meta table); "
+                         "it is left as it is: run into another directory")
+    if problems != ["ok"]:
+        raise ValueError(f"results store {path} is corrupt (SQLite's check: {problems[0]}); it is left as it is: "
+                         "restore it from a copy, or run into another directory")
 
 
 def _table(protocol: str) -> _Table:

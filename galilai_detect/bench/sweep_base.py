@@ -24,7 +24,11 @@ import tomli_w
 from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["DetectorSpec", "SweepBase", "canonical_json", "check_name_and_env", "check_detectors", "check_seeds",
-           "check_env_kwargs", "load_yaml"]
+           "check_env_kwargs", "load_yaml", "MAX_SEED"]
+
+#: The largest seed a sweep may hold. The seeding scheme (:mod:`galilai_detect.seeding`) takes any
+#: non-negative int, but the store keeps a row's seed in an SQLite ``INTEGER`` (signed 64 bits).
+MAX_SEED = 2**63 - 1
 
 
 def canonical_json(value: Any) -> str:
@@ -120,8 +124,14 @@ def check_seeds(sweep_name: str, seeds: object) -> tuple[int, ...]:
         out = tuple(seeds)  # type: ignore[call-overload]
     except TypeError:
         out = ()
-    if not out or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in out):
-        raise ValueError(f"sweep {sweep_name!r}: seeds must be a positive count or a list of non-negative ints")
+    bad = [s for s in out if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+    if not out or bad:
+        got = f", got {bad[0]!r}" if bad else ""
+        raise ValueError(f"sweep {sweep_name!r}: seeds must be a positive count or a list of non-negative ints{got}")
+    big = [s for s in out if s > MAX_SEED]
+    if big:
+        raise ValueError(f"sweep {sweep_name!r}: seed {big[0]} is too large: seeds run from 0 to {MAX_SEED} "
+                         "(2**63 - 1, the largest integer the results store keeps)")
     if len(set(out)) != len(out):
         raise ValueError(f"sweep {sweep_name!r}: seeds repeat: {out}")
     return out
