@@ -168,11 +168,11 @@ def test_a_failing_cell_becomes_an_error_row_and_is_retried(tmp_path, capsys):
     assert all(r["mean_return"] is None and r["harmful"] is None for r in errors)
     assert _run(path, out) == 1  # errors are computed again (and fail again)
     assert {r["attempts"] for r in _rows(out, sweep) if r["status"] == "error"} == {2}
-    # a policy that fails in the probes fails every cell, saying so
+    # a policy whose factory refuses its settings is refused before any cell, as a detector's bad params are
+    capsys.readouterr()
     bad = tiny(policy={"name": "bench_fakes:failing_policy", "settings": {"no_such_setting": 1}}, name="bad")
-    assert _run(bad.save(tmp_path / "bad.toml"), tmp_path / "bad") == 1
-    bad_rows = _rows(tmp_path / "bad", bad)
-    assert len(bad_rows) == 4 and all(r["error"].startswith("probes failed: TypeError") for r in bad_rows)
+    assert _run(bad.save(tmp_path / "bad.toml"), tmp_path / "bad") == 2
+    assert "no_such_setting" in capsys.readouterr().err
 
 
 def test_an_unknown_policy_is_refused_when_the_sweep_runs(tmp_path, capsys):

@@ -71,6 +71,19 @@ class HarmProtocol(SweepProtocol):
 
         return policy_factory(name)
 
+    def build_detector(self, sweep: HarmSweep, detector: DetectorSpec) -> Any:
+        """The sweep's policy built once in an env of the sweep, as a worker builds it (its
+        "detector" is its policy), so that a policy its factory refuses is reported before any cell."""
+        import gymnasium as gym
+
+        from galilai_detect.bench.harm_work import build_policy
+
+        env = gym.make(sweep.env_id, **dict(sweep.env_kwargs))
+        try:
+            return build_policy(detector, env, 0)
+        finally:
+            env.close()
+
     def check_against_env(self, sweep: HarmSweep) -> None:
         check_against_env(sweep)  # type: ignore[arg-type]  (a harm sweep has a pane's fields)
 
