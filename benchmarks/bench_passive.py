@@ -6,8 +6,8 @@
    (the same policy), interleaved in rounds in the same run, as a ratio of step times; with the
    scripted policy, and with an (untrained) SB3 PPO MLP policy's ``predict`` if SB3 is installed.
 3. Detection on 200-step episodes (no early termination, so every episode has the shift) under a
-   scripted policy (``--policy``, default ``standing``: a PD controller holding the standing pose
-   with action noise): shifts of mass and gravity by x1.5 (severe), x1.2 and x1.1 (minor),
+   policy (``--policy``, default ``reference``: the shipped PPO policy with action noise 0.1;
+   ``standing``: a PD controller holding the standing pose with action noise): shifts of mass and gravity by x1.5 (severe), x1.2 and x1.1 (minor),
    injected at a random step in [20, 150] by ``ScheduledIntervention``. Per-step AUROC, and per
    aggregate the alarms at a per-episode false-alarm rate of 1% (calibrated on 100 held-out
    in-distribution episodes): the fraction of shifted episodes alarmed after the shift, the
@@ -17,7 +17,7 @@
 Every section prints the load average it ran under; the last lines compare the figures with the
 targets.
 
-    python benchmarks/bench_passive.py [--quick] [--policy standing|random] [--threads N]
+    python benchmarks/bench_passive.py [--quick] [--policy reference|standing|random] [--threads N]
 """
 
 from __future__ import annotations
@@ -143,7 +143,8 @@ def detection(name: str, det, cal: Transitions, drift_set: Transitions, fresh: T
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small data (a smoke run, not the figures)")
-    parser.add_argument("--policy", default="standing", help="a galilai_detect.passive.policies name (default standing)")
+    parser.add_argument("--policy", default="reference",
+                        help="a galilai_detect.passive.policies name (default reference)")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
