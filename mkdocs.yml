@@ -76,6 +76,7 @@ nav:
       - Active vs passive: active-vs-passive.md
       - Your own detector: detectors/custom.md
   - Deployment with SB3: deployment.md
+  - Reference policies and harm: policies.md
   - Benchmarking: benchmarking.md
   - Results: results.md
   - Reliability: reliability.md
@@ -88,4 +89,5 @@ nav:
       - Passive detectors: api/passive.md
       - Benchmark harness: api/bench.md
       - SB3 integration: api/sb3.md
+      - Policies and harm: api/policies.md
   - Changelog: changelog.md

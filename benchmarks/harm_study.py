@@ -54,12 +54,16 @@ class Args:
     seed: int = 0
     results: str = str(ROOT / "docs" / "results")  # stored detection runs to join on
     out: str = str(ROOT / "docs" / "results" / "harm")
+    reuse: bool = False  # take the returns from a previous run's returns.json (rejoin and redraw only)
 
 
 def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+        if isinstance(f.default, bool):
+            parser.add_argument(f"--{f.name}", action="store_true")
+        else:
+            parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
     return Args(**vars(parser.parse_args()))
 
 
@@ -84,10 +88,12 @@ def pane_cells(pane: dict[str, Any]) -> list[tuple[float, float, bool]]:
 
 def stored_rows(results: Path, pane_name: str) -> dict[str, list[dict[str, str]]]:
     """Finished detection rows of the stored runs of the full pane, by detector label (a label's
-    rows come from the newest run that has it: ``verdicts/`` before ``full/``, then subgrid runs)."""
+    rows come from the newest run that has it: ``verdicts/`` before ``full/``, then subgrid runs,
+    then the pane's ``-quick`` run, whose cells are a few of the pane's and whose searches are reduced)."""
     by_label: dict[str, list[dict[str, str]]] = {}
     runs = [results / folder / pane_name for folder in ("verdicts", "full")]
     runs += sorted((results / "full").glob(f"{pane_name}-*-subgrid"))  # partial runs of one detector
+    runs += [results / "verdicts" / f"{pane_name}-quick"]  # the smoke runs: a few of the pane's cells
     for run in runs:
         csv_path = run / "results.csv"
         if not csv_path.is_file():
@@ -97,8 +103,11 @@ def stored_rows(results: Path, pane_name: str) -> dict[str, list[dict[str, str]]
             for row in csv.DictReader(f):
                 if row["status"] == "ok":
                     here[row["detector"]].append(row)
+        quick = run.name.endswith("-quick")
         for label, rows in here.items():
-            by_label.setdefault(label, rows)
+            if quick and label in by_label:
+                continue  # the pane's full run has this detector
+            by_label.setdefault(f"{label} (quick)" if quick else label, rows)
     return by_label
 
 
@@ -198,12 +207,21 @@ def study(robot: str, args: Args) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     probes: dict[tuple[str, float, float], dict[str, Any]] = {}
+    cache_path = out / "returns.json"  # every measured mean return, so a rerun can rejoin without rolling out
+    cache: dict[str, Any] = json.loads(cache_path.read_text()) if args.reuse and cache_path.is_file() else {}
+    tag = f"episodes={args.episodes},probes={args.probes},seed={args.seed}"
+
+    def measured(key: str, points: list[dict[str, float]]) -> np.ndarray:
+        key = f"{key}|{tag}"
+        if key not in cache:
+            cache[key] = mean_returns(policy, points, env_id, args.episodes, args.seed).tolist()
+        return np.asarray(cache[key])
 
     def reference(factor: str, lo: float, hi: float) -> dict[str, Any]:
         """In-distribution probe returns of ``TaskDistribution(env_id, {factor: (lo, hi)})``."""
         if (factor, lo, hi) not in probes:
             points = TaskDistribution(env_id, {factor: (lo, hi)}).probe_points(args.probes, seed=args.seed)
-            r = mean_returns(policy, points, env_id, args.episodes, args.seed)
+            r = measured(f"probes:{factor}:{lo}:{hi}", points)
             probes[(factor, lo, hi)] = {"values": [p[factor] for p in points], "returns": r,
                                         "threshold": harm_threshold(r, 0.05), "median": float(np.median(r))}
         return probes[(factor, lo, hi)]
@@ -212,8 +230,8 @@ def study(robot: str, args: Args) -> dict[str, Any]:
     own = reference(factor, lo, hi)  # the policy's own training distribution
     threshold, median = own["threshold"], own["median"]
     masses = np.round(np.linspace(0.1, 3.0, 30), 3)
-    curve = mean_returns(policy, [{"mass": float(m)} for m in masses], env_id, args.episodes, args.seed)
-    nominal = float(mean_returns(policy, [{}], env_id, args.episodes, args.seed)[0])
+    curve = measured("return-vs-mass", [{"mass": float(m)} for m in masses])
+    nominal = float(measured("nominal", [{}])[0])
 
     panes: dict[str, dict[str, Any]] = {}
     detections: dict[str, dict[str, list[dict[str, str]]]] = {}
@@ -224,7 +242,7 @@ def study(robot: str, args: Args) -> dict[str, Any]:
         cells = pane_cells(spec)
         ref = reference(spec["seen"]["factor"], float(min(spec["seen"]["train"])), float(max(spec["seen"]["train"])))
         points = [{spec["seen"]["factor"]: s, spec["unseen"]["factor"]: u} for s, u, _ in cells]
-        returns = mean_returns(policy, points, env_id, args.episodes, args.seed)
+        returns = measured(f"pane:{name}", points)
         info = {(s, u): {"in_distribution": ind, "mean_return": float(r), "ratio": float(r / ref["median"]),
                          "harmful": bool(r < ref["threshold"])}
                 for (s, u, ind), r in zip(cells, returns, strict=True)}
@@ -239,7 +257,9 @@ def study(robot: str, args: Args) -> dict[str, Any]:
                 w.writerow([s, u, c["in_distribution"], f"{c['mean_return']:.6g}", f"{c['ratio']:.4f}", c["harmful"]])
         detections[name] = stored_rows(Path(args.results), name)
         judged[name] = {label: judge(rows, info) for label, rows in detections[name].items()}
-    wall = time.perf_counter() - t0
+    cache.setdefault(f"wall_time_s|{tag}", time.perf_counter() - t0)  # the measuring run's, kept on reuse
+    wall = float(cache[f"wall_time_s|{tag}"])
+    cache_path.write_text(json.dumps(cache))
     plot_robot(robot, (masses, curve), threshold, median, panes, detections, out)
     summary = {
         "env_id": env_id, "episodes": args.episodes, "probes": args.probes, "seed": args.seed,
@@ -272,7 +292,8 @@ def report(robot: str, s: dict[str, Any]) -> list[str]:
     """The robot's Markdown section (printed, and written into the summary page)."""
     lines: list[str] = []
     print = lines.append  # noqa: A001 - the section is collected, then printed by the caller
-    print(f"\n### {robot}: nominal return {s['nominal_return']:.0f}, in-distribution median "
+    seeds = f"reset seeds {s['seed']}-{s['seed'] + s['episodes'] - 1}"
+    print(f"\n### {robot}: nominal return {s['nominal_return']:.0f} ({seeds}), in-distribution median "
           f"{s['in_distribution_median']:.0f}, harm threshold {s['harm_threshold']:.0f} "
           f"(probes below it: {s['probe_harmful_share']:.2f}), {s['wall_time_s']:.0f} s")
     print("return vs mass: " + ", ".join(f"{m}:{r:.0f}" for m, r in s["return_vs_mass"].items()))
@@ -338,12 +359,12 @@ def main() -> None:
     after = os.getloadavg()
     print(f"\nload average after: {after}")
     out = Path(args.out)
-    (out / "summary.md").write_text(
+    (out / "summary.txt").write_text(
         f"<!-- written by benchmarks/harm_study.py ({args.probes} probes, {args.episodes} episodes, seed "
         f"{args.seed}; load {before[0]:.1f} -> {after[0]:.1f}) -->\n" + "\n".join(sections).lstrip("\n") + "\n")
     table = Path(ROOT / "docs" / "results" / "policies")
     table.mkdir(parents=True, exist_ok=True)
-    (table / "training-table.md").write_text(training_table())
+    (table / "training-table.txt").write_text(training_table())
 
 
 if __name__ == "__main__":
