@@ -11,7 +11,7 @@ The protocol has no detector: the slot a detector fills in the other protocols (
 ``detector``, the rows' ``detector``, ``detector_config`` and ``detector_name``, ``bench run
 --detectors``) holds the sweep's policy, a :class:`~galilai_detect.bench.sweep_base.DetectorSpec`
 whose ``params`` are the policy's settings. So "resolving a detector" is resolving the policy's
-factory (:func:`~galilai_detect.bench.harm_work.policy_factory`): a sweep whose policy this
+factory (:func:`~galilai_detect.passive.policies.resolve_policy`): a sweep whose policy this
 package lacks is refused when it runs, with the names it has.
 """
 
@@ -67,9 +67,9 @@ class HarmProtocol(SweepProtocol):
 
     def resolve_detector(self, name: str) -> Any:
         """The policy factory ``name`` names (``ValueError``: none)."""
-        from galilai_detect.bench.harm_work import policy_factory
+        from galilai_detect.passive.policies import resolve_policy
 
-        return policy_factory(name)
+        return resolve_policy(name)
 
     def build_detector(self, sweep: HarmSweep, detector: DetectorSpec) -> Any:
         """The sweep's policy built once in an env of the sweep, as a worker builds it (its

@@ -33,8 +33,6 @@ single observation (``"standing"``) works as well as a batched SB3 model; a poli
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import inspect
 import math
 import time
 import traceback
@@ -58,9 +56,10 @@ from galilai_detect.bench.seeds import (
 )
 from galilai_detect.bench.sweep_base import DetectorSpec
 from galilai_detect.harm import HarmReference, episode_returns, harm_threshold
+from galilai_detect.passive.policies import resolve_policy, takes_seed
 from galilai_envs import TaskDistribution
 
-__all__ = ["HarmUnit", "HarmCell", "run_harm_unit", "policy_factory", "build_policy", "probe_points",
+__all__ = ["HarmUnit", "HarmCell", "run_harm_unit", "build_policy", "probe_points",
            "probe_returns", "cell_returns", "harm_outcome"]
 
 #: ``(unseen value, seen test value)``.
@@ -68,39 +67,6 @@ HarmCell = tuple[float, float]
 
 
 # -- policies --------------------------------------------------------------------------------------
-def policy_factory(name: str) -> Callable[..., Any]:
-    """The factory ``(env, **settings) -> policy`` that ``name`` names: a
-    :data:`galilai_detect.passive.policies.POLICIES` name or a ``"package.module:factory"``.
-
-    Raises:
-        ValueError: An unknown name, or a factory that cannot be imported.
-    """
-    from galilai_detect.passive.policies import POLICIES
-
-    if name in POLICIES:
-        return POLICIES[name]
-    if ":" in name:
-        module_name, _, attr = name.partition(":")
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError as e:
-            raise ValueError(f"policy {name!r}: cannot import {module_name!r}: {e}") from None
-        factory = getattr(module, attr, None)
-        if not callable(factory):
-            raise ValueError(f"policy {name!r}: {module_name} has no callable {attr!r}")
-        return factory
-    raise ValueError(f"unknown policy {name!r}; use one of {sorted(POLICIES)} (galilai_detect.passive.policies) "
-                     "or 'package.module:factory'")
-
-
-def _takes_seed(factory: Any) -> bool:
-    try:
-        parameters = inspect.signature(factory).parameters.values()
-    except (TypeError, ValueError):  # no signature to read: do not guess
-        return False
-    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
-
-
 def build_policy(spec: DetectorSpec, env: gym.Env, seed: int) -> Callable[[np.ndarray], np.ndarray]:
     """The policy of ``spec`` for ``env``, seeded with ``seed``, as a batch callable
     ``obs_batch -> actions`` that acts on one observation at a time.
@@ -109,11 +75,11 @@ def build_policy(spec: DetectorSpec, env: gym.Env, seed: int) -> Callable[[np.nd
     factory that takes ``seed`` gets it unless ``spec.params`` sets one. A policy with SB3's
     ``predict`` acts deterministically; any other must be a callable ``obs -> action``.
     """
-    factory = policy_factory(spec.name)
+    factory = resolve_policy(spec.name)
     seed_globals(seed)
     env.action_space.seed(seed)
     settings = dict(spec.params)
-    if _takes_seed(factory):
+    if takes_seed(factory):
         settings.setdefault("seed", seed)
     policy = factory(env, **settings)
     if callable(getattr(policy, "predict", None)):

@@ -24,8 +24,6 @@ factor values nor the shift labels. Same seed, same rows, bit for bit (timings a
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import inspect
 import math
 import time
 import traceback
@@ -54,7 +52,7 @@ from galilai_detect.bench.sweep_base import DetectorSpec
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.passive import AlarmThreshold, Transitions, calibrate_scores, collect_transitions, first_alarms
 from galilai_detect.passive.calibration import aggregate_scores
-from galilai_detect.passive.policies import POLICIES
+from galilai_detect.passive.policies import resolve_policy, takes_seed
 from galilai_detect.registry import make_passive_detector, resolve_passive_detector_class
 from galilai_envs import ScheduledIntervention
 
@@ -94,26 +92,8 @@ def make_policy(spec: PolicySpec) -> Any:
         if cls is None or not hasattr(cls, "load"):
             raise ValueError(f"policy {spec.name!r}: stable_baselines3 has no algorithm {spec.algorithm!r}")
         return cls.load(str(path), device="cpu")
-    if spec.name in POLICIES:
-        factory = POLICIES[spec.name]
-        return _Factory(factory, dict(spec.params), _takes_seed(factory))
-    module_name, _, attr = spec.name.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"policy {spec.name!r}: cannot import {module_name!r}: {e}") from e
-    factory = getattr(module, attr, None)
-    if not callable(factory):
-        raise ValueError(f"policy {spec.name!r}: {module_name} has no callable {attr!r}")
-    return _Factory(factory, dict(spec.params), _takes_seed(factory))
-
-
-def _takes_seed(function: Any) -> bool:
-    try:
-        parameters = inspect.signature(function).parameters.values()
-    except (TypeError, ValueError):  # no signature to read: do not guess
-        return False
-    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+    factory = resolve_policy(spec.name)
+    return _Factory(factory, dict(spec.params), takes_seed(factory))
 
 
 @dataclass(frozen=True)

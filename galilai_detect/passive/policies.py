@@ -25,6 +25,7 @@ with :func:`make_policy`. Policies draw their noise from a generator of their ow
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -34,7 +35,7 @@ import numpy as np
 from galilai_detect.passive.transitions import RandomPolicy
 
 __all__ = ["Policy", "PDPosePolicy", "NoisyPolicy", "POLICIES", "standing_policy", "reference_policy",
-           "random_policy", "make_policy"]
+           "random_policy", "resolve_policy", "takes_seed", "make_policy"]
 
 #: What a policy is: a callable from an observation to an action.
 Policy = Callable[[Any], Any]
@@ -172,6 +173,39 @@ POLICIES: dict[str, Callable[..., Policy]] = {"standing": standing_policy, "refe
                                               "random": random_policy}
 
 
+def resolve_policy(name: str) -> Callable[..., Policy]:
+    """The factory ``(env, **settings) -> policy`` that ``name`` names: a :data:`POLICIES` name or a
+    ``"package.module:factory"`` (what sweep files name; the one rule for both).
+
+    Raises:
+        ValueError: Not a non-empty string, an unknown name, or a factory that cannot be imported.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a policy name must be a non-empty string, got {name!r}")
+    if name in POLICIES:
+        return POLICIES[name]
+    if ":" not in name:
+        raise ValueError(f"unknown policy {name!r}; valid: {sorted(POLICIES)} or 'package.module:factory'")
+    module, _, attr = name.partition(":")
+    try:
+        loaded = importlib.import_module(module)
+    except ImportError as e:
+        raise ValueError(f"cannot import the policy factory {name!r}: {e}") from None
+    factory = getattr(loaded, attr, None)
+    if not callable(factory):
+        raise ValueError(f"cannot import the policy factory {name!r}: {module} has no callable {attr!r}")
+    return factory
+
+
+def takes_seed(factory: Callable[..., Any]) -> bool:
+    """Whether ``factory`` takes a ``seed`` keyword (or any keyword): then a collection passes its seed."""
+    try:
+        parameters = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):  # no signature to read: do not guess
+        return False
+    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+
+
 def make_policy(name: str, env: gym.Env, **settings: Any) -> Policy:
     """The policy called ``name`` for ``env``: a :data:`POLICIES` name or a ``"package.module:factory"``.
 
@@ -180,19 +214,7 @@ def make_policy(name: str, env: gym.Env, **settings: Any) -> Policy:
     Raises:
         ValueError: Unknown name, a factory that cannot be imported, or one that returns no callable.
     """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a policy name must be a non-empty string, got {name!r}")
-    if name in POLICIES:
-        factory = POLICIES[name]
-    elif ":" in name:
-        module, _, attr = name.partition(":")
-        try:
-            factory = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as e:
-            raise ValueError(f"cannot import the policy factory {name!r}: {e}") from None
-    else:
-        raise ValueError(f"unknown policy {name!r}; valid: {sorted(POLICIES)} or 'package.module:factory'")
-    policy = factory(env, **settings)
+    policy = resolve_policy(name)(env, **settings)
     if not callable(policy):
         raise ValueError(f"the policy factory {name!r} returned {policy!r}, not a callable obs -> action")
     return policy
