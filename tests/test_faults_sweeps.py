@@ -269,6 +269,26 @@ def test_a_seed_the_store_cannot_keep_is_refused(tmp_path):
     assert not out.exists() and not log.exists()
 
 
+def test_a_seed_count_no_sweep_could_run_is_refused_at_once(tmp_path):
+    """``seeds = 10**12`` used to build a list of 10**12 seeds (memory, then a hang) before any check."""
+    _, log = _logged_sweep(tmp_path)
+    text = (tmp_path / "bad-input.toml").read_text().replace("seeds = 1", f"seeds = {10**12}")
+    sweep = tmp_path / "many-seeds.toml"
+    sweep.write_text(text)
+    out = tmp_path / "out"
+    line = _refused(_cli("run", str(sweep), "--out", str(out), "--no-progress"), str(10**12), "100,000")
+    assert not out.exists() and not log.exists()
+    line = _refused(_cli("run", str(tmp_path / "bad-input.toml"), "--seeds", str(10**12), "--out", str(out),
+                         "--no-progress"), str(10**12))
+    assert not out.exists()
+
+
+def test_a_report_without_bootstrap_resamples_is_refused(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    _refused(_cli("report", str(out), "--bootstrap", "0"), "--bootstrap must be at least 1")
+
+
 @pytest.mark.parametrize("where", ["is a file", "lies under a file"])
 def test_an_output_directory_that_is_a_file_or_under_one_is_refused(tmp_path, where):
     sweep, log = _logged_sweep(tmp_path)

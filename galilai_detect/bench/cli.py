@@ -115,6 +115,8 @@ def _report(args: argparse.Namespace) -> int:
     from galilai_detect.bench.report import make_report
 
     try:
+        if args.bootstrap < 1:  # no resample gives no interval: a typo, not a wish
+            raise ValueError(f"--bootstrap must be at least 1, got {args.bootstrap}")
         report = make_report(args.dir, n_bootstrap=args.bootstrap, seed=args.bootstrap_seed, plots=not args.no_plots)
     except ValueError as e:
         print(f"galilai bench report: {e}", file=sys.stderr)

@@ -16,7 +16,7 @@ import dataclasses
 import hashlib
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence, Sized
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -26,11 +26,14 @@ import tomli_w
 from galilai_detect.jsonable import to_jsonable
 
 __all__ = ["DetectorSpec", "SweepBase", "canonical_json", "check_name_and_env", "check_detectors", "check_seeds",
-           "check_env_kwargs", "check_values", "load_yaml", "MAX_SEED"]
+           "check_env_kwargs", "check_values", "load_yaml", "MAX_SEED", "MAX_SEEDS"]
 
 #: The largest seed a sweep may hold. The seeding scheme (:mod:`galilai_detect.seeding`) takes any
 #: non-negative int, but the store keeps a row's seed in an SQLite ``INTEGER`` (signed 64 bits).
 MAX_SEED = 2**63 - 1
+#: The most seeds a sweep may hold: each is a fit per detector, so a count beyond it is a typo, and
+#: building its list would exhaust memory before any cell ran.
+MAX_SEEDS = 100_000
 
 
 def canonical_json(value: Any) -> str:
@@ -121,7 +124,12 @@ def check_detectors(sweep_name: str, detectors: Sequence[Any]) -> tuple[Detector
 def check_seeds(sweep_name: str, seeds: object) -> tuple[int, ...]:
     """A sweep's ``seeds`` (a count or a list) as a tuple of distinct non-negative ints; ``ValueError`` otherwise."""
     if isinstance(seeds, int) and not isinstance(seeds, bool):
+        if seeds > MAX_SEEDS:
+            raise ValueError(f"sweep {sweep_name!r}: {seeds} seeds is more than a sweep may hold ({MAX_SEEDS:,}: each "
+                             "seed is a fit of every detector)")
         seeds = range(seeds)
+    elif isinstance(seeds, Sized) and len(seeds) > MAX_SEEDS:
+        raise ValueError(f"sweep {sweep_name!r}: {len(seeds)} seeds is more than a sweep may hold ({MAX_SEEDS:,})")
     try:
         out = tuple(seeds)  # type: ignore[call-overload]
     except TypeError:
@@ -226,7 +234,7 @@ class SweepBase:
         if n_seeds is not None:
             if n_seeds < 1:
                 raise ValueError("--seeds must be at least 1")
-            out = dataclasses.replace(out, seeds=tuple(range(n_seeds)))  # type: ignore[type-var]
+            out = dataclasses.replace(out, seeds=check_seeds(self.name, n_seeds))  # type: ignore[type-var]
         return out
 
     def content(self) -> dict[str, Any]:
