@@ -43,7 +43,7 @@ from typing import Any
 from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase, check_values
 from galilai_envs.factors import env_factor_specs
 
-__all__ = ["Sweep", "is_nominal", "check_against_env"]
+__all__ = ["Sweep", "is_nominal", "check_pane", "check_against_env"]
 
 _SWEEP_KEYS = {"name", "description", "env", "env_kwargs", "seeds", "seen", "unseen", "detectors", "calibration",
                "protocol"}
@@ -53,6 +53,24 @@ _CALIBRATION_KEYS = {"probes"}
 def is_nominal(value: float, nominal: float) -> bool:
     """Whether an unseen-factor value is the nominal one (its column is in distribution)."""
     return math.isclose(value, nominal, rel_tol=1e-9, abs_tol=1e-12)
+
+
+def check_pane(sweep: Any) -> None:
+    """Check the pane fields every sweep over a (seen x unseen) grid has (the active and the harm
+    protocol's): two distinct factor names, the values as tuples of floats, at least two training
+    values; the checked values are written back into the frozen ``sweep``."""
+    where = f"sweep {sweep.name!r}"
+    for what in ("seen_factor", "unseen_factor"):
+        if not isinstance(getattr(sweep, what), str) or not getattr(sweep, what):
+            raise ValueError(f"{where}: {what} must be a factor name")
+    if sweep.seen_factor == sweep.unseen_factor:
+        raise ValueError(f"{where}: the seen and unseen factor are both {sweep.seen_factor!r}")
+    for attr, key in (("train_values", "seen.train"), ("seen_test_values", "seen.test"),
+                      ("unseen_values", "unseen.values")):
+        object.__setattr__(sweep, attr, check_values(getattr(sweep, attr), f"{where} {key}"))
+    object.__setattr__(sweep, "nominal", check_values([sweep.nominal], f"{where} unseen.nominal")[0])
+    if len(sweep.train_values) < 2:
+        raise ValueError(f"{where}: needs at least two training values")
 
 
 @dataclass(frozen=True)
@@ -96,17 +114,7 @@ class Sweep(SweepBase):
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         self._check_shared_fields()
-        for what in ("seen_factor", "unseen_factor"):
-            if not isinstance(getattr(self, what), str) or not getattr(self, what):
-                raise ValueError(f"sweep {self.name!r}: {what} must be a factor name")
-        if self.seen_factor == self.unseen_factor:
-            raise ValueError(f"sweep {self.name!r}: the seen and unseen factor are both {self.seen_factor!r}")
-        set_("train_values", check_values(self.train_values, f"sweep {self.name!r} seen.train"))
-        set_("seen_test_values", check_values(self.seen_test_values, f"sweep {self.name!r} seen.test"))
-        set_("unseen_values", check_values(self.unseen_values, f"sweep {self.name!r} unseen.values"))
-        set_("nominal", check_values([self.nominal], f"sweep {self.name!r} unseen.nominal")[0])
-        if len(self.train_values) < 2:
-            raise ValueError(f"sweep {self.name!r}: needs at least two training values")
+        check_pane(self)
         if isinstance(self.probes, bool) or not isinstance(self.probes, int) or self.probes < 0:
             raise ValueError(f"sweep {self.name!r}: calibration probes must be a non-negative int (0: no calibration), "
                              f"got {self.probes!r}")

@@ -57,14 +57,13 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 from galilai_detect import conformal
-from galilai_detect.bench.active_sweep import is_nominal
+from galilai_detect.bench.active_sweep import check_pane, is_nominal
 from galilai_detect.bench.sweep_base import (
     DetectorSpec,
     SweepBase,
     check_env_kwargs,
     check_name_and_env,
     check_seeds,
-    check_values,
 )
 
 __all__ = ["HarmSweep", "HARM_PROTOCOL", "DEFAULT_POLICY", "policy_spec"]
@@ -159,17 +158,7 @@ class HarmSweep(SweepBase):
         set_("env_kwargs", check_env_kwargs(self.name, self.env_kwargs))
         if not isinstance(self.policy, DetectorSpec):
             set_("policy", policy_spec(self.policy))
-        for what in ("seen_factor", "unseen_factor"):
-            if not isinstance(getattr(self, what), str) or not getattr(self, what):
-                raise ValueError(f"{where}: {what} must be a factor name")
-        if self.seen_factor == self.unseen_factor:
-            raise ValueError(f"{where}: the seen and unseen factor are both {self.seen_factor!r}")
-        set_("train_values", check_values(self.train_values, f"{where} seen.train"))
-        set_("seen_test_values", check_values(self.seen_test_values, f"{where} seen.test"))
-        set_("unseen_values", check_values(self.unseen_values, f"{where} unseen.values"))
-        set_("nominal", check_values([self.nominal], f"{where} unseen.nominal")[0])
-        if len(self.train_values) < 2:
-            raise ValueError(f"{where}: needs at least two training values (the probes' range)")
+        check_pane(self)  # the training values are also the probes' range
         _count(self.episodes, f"{where}: [harm] episodes", 1)
         _count(self.probes, f"{where}: [harm] probes", 1)
         if self.max_steps is not None:

@@ -32,7 +32,6 @@ single observation (``"standing"``) works as well as a batched SB3 model; a poli
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 import traceback
@@ -45,6 +44,7 @@ import numpy as np
 
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
 from galilai_detect.bench.active_sweep import is_nominal
+from galilai_detect.bench.protocol import UnitCells
 from galilai_detect.bench.provenance import package_versions, worker_id
 from galilai_detect.bench.row import HarmRow, RowStatus, utc_now
 from galilai_detect.bench.seeds import (
@@ -141,7 +141,7 @@ def harm_outcome(returns: np.ndarray, reference: HarmReference) -> dict[str, Any
 
 # -- units -----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class HarmUnit:
+class HarmUnit(UnitCells):
     """One policy, one seed, some cells: the unit of scheduling of a harm sweep.
 
     Attributes:
@@ -182,15 +182,6 @@ class HarmUnit:
     seed: int
     cells: tuple[HarmCell, ...]
     unit_id: int = 0
-
-    def with_cells(self, cells: Sequence[HarmCell], unit_id: int) -> "HarmUnit":
-        """A copy for other cells, under another id."""
-        return dataclasses.replace(self, cells=tuple(cells), unit_id=unit_id)
-
-    def keys(self, cells: Sequence[HarmCell]) -> list[tuple[Any, ...]]:
-        """The store keys of ``cells``."""
-        spec = self.detector
-        return [(self.task_id, spec.key, spec.config_id(), self.seed, u, s) for u, s in cells]
 
     def cell_row(self, cell: HarmCell, **outcome: Any) -> HarmRow:
         """The row of ``cell``: the unit's and the cell's identity, and ``outcome`` (the other fields)."""

@@ -23,7 +23,6 @@ factor values nor the shift labels. Same seed, same rows, bit for bit (timings a
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 import traceback
@@ -38,6 +37,7 @@ import numpy as np
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
 from galilai_detect.bench.metrics import auroc, average_precision, fpr_at_tpr
 from galilai_detect.bench.passive_sweep import AggregateSpec, AlarmSpec, EpisodeSpec, PolicySpec
+from galilai_detect.bench.protocol import UnitCells
 from galilai_detect.bench.provenance import package_versions, worker_id
 from galilai_detect.bench.row import PassiveRow, RowStatus, utc_now
 from galilai_detect.bench.seeds import (
@@ -208,7 +208,7 @@ def cell_metrics(scores: Any, transitions: Transitions, calibration: AlarmThresh
 
 # -- units -----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class PassiveUnit:
+class PassiveUnit(UnitCells):
     """One passive detector, one seed, some cells: the unit of scheduling of a passive sweep.
 
     Attributes:
@@ -241,15 +241,6 @@ class PassiveUnit:
     seed: int
     cells: tuple[PassiveCell, ...]
     unit_id: int = 0
-
-    def with_cells(self, cells: Sequence[PassiveCell], unit_id: int) -> "PassiveUnit":
-        """A copy for other cells, under another id."""
-        return dataclasses.replace(self, cells=tuple(cells), unit_id=unit_id)
-
-    def keys(self, cells: Sequence[PassiveCell]) -> list[tuple[Any, ...]]:
-        """The store keys of ``cells``."""
-        spec = self.detector
-        return [(self.task_id, spec.key, spec.config_id(), self.seed, *c) for c in cells]
 
     def cell_row(self, cell: PassiveCell, **outcome: Any) -> PassiveRow:
         """The row of ``cell``: the unit's and the cell's identity, and ``outcome`` (the other fields)."""

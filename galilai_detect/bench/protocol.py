@@ -23,6 +23,7 @@ tuples of its row class's :attr:`~galilai_detect.bench.row.Row.cell_fields`.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -32,7 +33,7 @@ if TYPE_CHECKING:
     from galilai_detect.bench.row import Row
     from galilai_detect.bench.sweep_base import DetectorSpec, SweepBase
 
-__all__ = ["SweepProtocol", "WorkUnitLike", "ReportSection"]
+__all__ = ["SweepProtocol", "WorkUnitLike", "UnitCells", "ReportSection"]
 
 
 class WorkUnitLike(Protocol):
@@ -53,6 +54,21 @@ class WorkUnitLike(Protocol):
 
     def cell_row(self, cell: Any, **outcome: Any) -> Row:
         """The row of ``cell`` with the other fields from ``outcome``."""
+
+
+class UnitCells:
+    """The cell handling every protocol's work unit shares (mixed into their frozen dataclasses):
+    a unit's copies for other cells, and the row keys ``(task_id, detector, detector_config,
+    seed, *cell)`` of its cells."""
+
+    def with_cells(self, cells: Sequence[Any], unit_id: int) -> Any:
+        """A copy for other cells, under another id."""
+        return dataclasses.replace(self, cells=tuple(cells), unit_id=unit_id)  # type: ignore[type-var]
+
+    def keys(self, cells: Sequence[Any]) -> list[tuple[Any, ...]]:
+        """The store keys of ``cells``."""
+        spec = self.detector  # type: ignore[attr-defined]
+        return [(self.task_id, spec.key, spec.config_id(), self.seed, *c) for c in cells]  # type: ignore[attr-defined]
 
 
 class ReportSection(abc.ABC):

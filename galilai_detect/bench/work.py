@@ -30,7 +30,6 @@ They are not part of the detector's identity.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import time
 import traceback
 from collections.abc import Iterator, Mapping, Sequence
@@ -42,6 +41,7 @@ import numpy as np
 
 import galilai_envs  # noqa: F401  (registers the GalilAI ids in worker processes)
 from galilai_detect.bench.active_sweep import is_nominal
+from galilai_detect.bench.protocol import UnitCells
 from galilai_detect.bench.provenance import package_versions, worker_id
 from galilai_detect.bench.row import ResultRow, RowStatus, utc_now
 from galilai_detect.bench.seeds import (
@@ -103,7 +103,7 @@ def probe_values(train_values: Sequence[float], n: int, seed: int) -> tuple[floa
 
 # -- work units ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class WorkUnit:
+class WorkUnit(UnitCells):
     """One detector, one seed, a group of cells: the unit of scheduling.
 
     Attributes:
@@ -140,15 +140,6 @@ class WorkUnit:
 
     #: The unit's protocol (:mod:`~galilai_detect.bench.active_protocol`).
     protocol: ClassVar[str] = "active"
-
-    def with_cells(self, cells: tuple[Cell, ...], unit_id: int) -> "WorkUnit":
-        """A copy for other cells, under another id."""
-        return dataclasses.replace(self, cells=tuple(cells), unit_id=unit_id)
-
-    def keys(self, cells: Sequence[Cell]) -> list[tuple[Any, ...]]:
-        """The store keys of ``cells``."""
-        spec = self.detector
-        return [(self.task_id, spec.key, spec.config_id(), self.seed, u, s) for u, s in cells]
 
     def cell_row(self, cell: Cell, **outcome: Any) -> ResultRow:
         """The row of ``cell``: the unit's and the cell's identity, and ``outcome`` (the other fields)."""

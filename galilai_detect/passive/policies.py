@@ -24,7 +24,6 @@ with :func:`make_policy`. Policies draw their noise from a generator of their ow
 
 from __future__ import annotations
 
-import importlib
 import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -186,12 +185,15 @@ def resolve_policy(name: str) -> Callable[..., Policy]:
         return POLICIES[name]
     if ":" not in name:
         raise ValueError(f"unknown policy {name!r}; valid: {sorted(POLICIES)} or 'package.module:factory'")
+    from galilai_detect.registry import DetectorImportError, import_named
+
     module, _, attr = name.partition(":")
     try:
-        loaded = importlib.import_module(module)
-    except ImportError as e:
-        raise ValueError(f"cannot import the policy factory {name!r}: {e}") from None
-    factory = getattr(loaded, attr, None)
+        factory = import_named(name, f"the policy factory {name!r}")
+    except DetectorImportError as e:  # a policy is not a detector: a plain ValueError, not one a sweep skips
+        raise ValueError(str(e)) from None
+    except ValueError:  # no such attribute
+        factory = None
     if not callable(factory):
         raise ValueError(f"cannot import the policy factory {name!r}: {module} has no callable {attr!r}")
     return factory
