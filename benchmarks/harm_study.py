@@ -182,7 +182,8 @@ def plot_robot(robot: str, curve: tuple[np.ndarray, np.ndarray], threshold: floa
                     if acc.get((s, u)):
                         rate[i, j] = np.mean(acc[(s, u)])
             im = axes[0, k].imshow(rate, origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=1)
-            axes[0, k].set_title(f"{label}: detection rate", fontsize=8)
+            blank = "\n(blank: cell not in the stored run)" if np.isnan(rate).any() else ""
+            axes[0, k].set_title(f"{label}: detection rate{blank}", fontsize=8)
             fig.colorbar(im, ax=axes[0, k], fraction=0.046)
         for ax in axes[0]:
             ax.set_xticks(range(len(seen)), [f"{s:g}" for s in seen], fontsize=6, rotation=90)
