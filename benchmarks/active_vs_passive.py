@@ -93,7 +93,9 @@ class Config:
         detector_params: Passive detector keyword arguments on top of :data:`PASSIVE_DETECTOR`'s.
         window: The window of the passive window-mean aggregate.
         overhead_steps: Steps per round of the monitor-overhead measurement (0: skip it).
-        n_probes: GalilAI's calibration probes (``None``: its default, 99 at alpha 5%).
+        n_probes: GalilAI's calibration probes (``None``: its default, 158 at alpha 5% under the
+            conditional guarantee, 99 under the marginal one).
+        guarantee: GalilAI's guarantee (``"marginal"``: as the published runs were made).
         policy: The policy acting in the passive episodes, a :mod:`galilai_detect.passive.policies`
             name: ``"reference"`` (the robot's shipped PPO policy, with action noise 0.1) or
             ``"standing"`` (the PD controller of earlier runs).
@@ -115,6 +117,7 @@ class Config:
     window: int = 10
     overhead_steps: int = 500
     n_probes: int | None = None
+    guarantee: str = "conditional"
     policy: str = "reference"
 
     def __post_init__(self) -> None:
@@ -214,7 +217,8 @@ def active_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
     skip = frame_skip(env_id)
     dist = TaskDistribution(env_id, SEEN)
     detector = GalilAIDetector(search=CEMConfig(n_plans=config.n_plans, n_iterations=config.n_iterations),
-                               alpha=config.alpha, n_probes=config.n_probes, progress=False)
+                               alpha=config.alpha, n_probes=config.n_probes, guarantee=config.guarantee,
+                               n_check=0, progress=False)
     t = time.perf_counter()
     with counting_rollouts() as fit_count:
         detector.fit(dist, seed=seed)

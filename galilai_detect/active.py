@@ -29,19 +29,26 @@ from typing import Any, TypeVar
 import gymnasium as gym
 import numpy as np
 
-from galilai_detect.backends import BACKENDS, check_backend_name
+from galilai_detect.backends import BACKENDS, backend_for, check_backend_name
 from galilai_detect.checks import check_bool, check_optional_int
-from galilai_detect.conformal import Calibration, check_alpha, min_probes
+from dataclasses import replace
+
+from galilai_detect.conformal import (Calibration, RateEstimate, check_alpha, check_delta, min_probes,
+                                      min_probes_conditional)
 from galilai_detect.detection import Detection
 from galilai_detect.persistence import DetectorState, Persistent
-from galilai_detect.seeding import Stream, derive_seed, resolve_seed
+from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
+from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
-__all__ = ["ActiveDetector", "VERDICTS", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
+__all__ = ["ActiveDetector", "VERDICTS", "GUARANTEES", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
            "check_threads", "check_detect_seed"]
 
 #: ``verdict=`` values: a conformal test at a false-positive rate ``alpha``, or the paper's rule.
 VERDICTS = ("calibrated", "paper")
+#: ``guarantee=`` values: the calibrated verdict's rate on average over probe draws, or for this fit
+#: with probability ``1 - delta``.
+GUARANTEES = ("marginal", "conditional")
 #: The most probe envs a default probe count may plan: each probe is one detection (a fit of a
 #: small alpha would otherwise make billions of envs). Above it, pass ``n_probes`` explicitly.
 MAX_DEFAULT_PROBES = 10_000
@@ -83,10 +90,24 @@ class ActiveDetector(Persistent, ABC):
         verdict: one of :data:`VERDICTS`.
         alpha: the calibrated verdict's false-positive rate, in (0, 1).
         n_probes: probe envs ``fit`` draws from a :class:`~galilai_envs.TaskDistribution`
-            (default :attr:`probe_count`); at least ``min_probes(alpha)``.
+            (default :attr:`probe_count`); at least ``min_probes(alpha)`` (with ``delta``,
+            ``min_probes_conditional(alpha, delta)``).
         backend: force an experiment backend by name (default: the fastest that runs the env).
         n_threads: workers of the experiment backend (default: every core), at most :func:`max_threads`.
         progress: show progress bars.
+        guarantee: what the calibrated verdict's rate holds for, one of :data:`GUARANTEES`:
+            ``"marginal"``, at most ``alpha`` on average over probe draws; ``"conditional"``, with
+            probability at least ``1 - delta`` over the probes drawn, this fit's own rate is at
+            most ``alpha`` (the threshold is a higher probe: see :class:`~galilai_detect.conformal.Calibration`).
+        delta: the conditional guarantee's ``delta``, in (0, 1).
+        grid_size: training envs per seen factor when ``fit`` gets a distribution; the paper's is 9.
+        placement: where ``fit`` puts them, one of :data:`~galilai_detect.galilai.placement.PLACEMENTS`:
+            ``"even"``, evenly spaced values (:meth:`~galilai_envs.TaskDistribution.grid_envs`,
+            the paper's); ``"outcome"``, spaced evenly in what a few random experiments see
+            (:func:`~galilai_detect.galilai.placement.outcome_axes`, seeded from the fit's seed).
+        n_check: held-out in-distribution envs ``fit`` draws from a distribution, after the
+            probes, to report this fit's own false-positive rate with an exact interval
+            (``calibration.held_out``); 0: none (default: :attr:`check_count`).
 
     Raises:
         ValueError: any argument out of its range, and (calibrated verdict) an ``alpha`` whose
@@ -95,15 +116,28 @@ class ActiveDetector(Persistent, ABC):
     """
 
     def __init__(self, *, verdict: str, alpha: float, n_probes: int | None, backend: str | None,
-                 n_threads: int | None, progress: bool) -> None:
+                 n_threads: int | None, progress: bool, guarantee: str = "marginal", delta: float = 0.1,
+                 grid_size: int = 9, placement: str = "even", n_check: int | None = 0) -> None:
         if not isinstance(verdict, str) or verdict not in VERDICTS:
             raise ValueError(f"unknown verdict {verdict!r}; known: {list(VERDICTS)}")
         self.verdict = verdict
         self.alpha = check_alpha(alpha)
+        if not isinstance(guarantee, str) or guarantee not in GUARANTEES:
+            raise ValueError(f"unknown guarantee {guarantee!r}; known: {list(GUARANTEES)}")
+        self.guarantee = guarantee
+        self.delta = check_delta(delta)
         self.n_probes = check_optional_int("n_probes", n_probes)
-        if self.n_probes is not None and self.n_probes < min_probes(self.alpha):
-            raise ValueError(f"alpha={self.alpha} needs at least {min_probes(self.alpha)} probes, "
+        if self.n_probes is not None and self.n_probes < self.fewest_probes:
+            raise ValueError(f"alpha={self.alpha}{self._guarantee_words} needs at least {self.fewest_probes} probes, "
                              f"n_probes={self.n_probes}")
+        self.grid_size = check_optional_int("grid_size", grid_size)
+        if self.grid_size is None or self.grid_size < 2:
+            raise ValueError(f"grid_size must be an int of at least 2 (training envs per seen factor), got {grid_size!r}")
+        if not isinstance(placement, str) or placement not in PLACEMENTS:
+            raise ValueError(f"unknown placement {placement!r}; known: {list(PLACEMENTS)}")
+        self.placement = placement
+        self.n_check = check_optional_int("n_check", n_check, minimum=0)
+        self.grid_axes: dict[str, list[float]] | None = None  # the last fit(dist)'s training values per factor
         check_backend_name(backend)
         self.backend = backend
         self.n_threads = check_threads(n_threads)
@@ -130,6 +164,41 @@ class ActiveDetector(Persistent, ABC):
     def calibration(self) -> Calibration | None:
         """The probe statistics of the calibrated verdict (``None`` until calibrated)."""
         return self._calibration
+
+    @property
+    def calibration_delta(self) -> float | None:
+        """The ``delta`` the calibrations hold to (``None``: the marginal guarantee, or the paper's
+        verdict, whose calibration only reports p-values)."""
+        return self.delta if self.guarantee == "conditional" and self.verdict == "calibrated" else None
+
+    @property
+    def fewest_probes(self) -> int:
+        """The fewest probes the verdict's guarantee allows: ``min_probes(alpha)``, or for the
+        conditional one :func:`~galilai_detect.conformal.min_probes_conditional`."""
+        if self.calibration_delta is None:
+            return min_probes(self.alpha)
+        return max(min_probes(self.alpha), min_probes_conditional(self.alpha, self.delta))
+
+    @property
+    def _guarantee_words(self) -> str:
+        return "" if self.calibration_delta is None else f" with the conditional guarantee (delta={self.delta})"
+
+    @property
+    def check_count(self) -> int:
+        """Held-out envs ``fit`` draws from a distribution to estimate the fit's own rate: ``n_check``,
+        or the detector's default (none unless the detector says otherwise)."""
+        return self.n_check if self.n_check is not None else self._default_check_count()
+
+    def check(self, envs: Sequence[gym.Env]) -> RateEstimate:
+        """The share of ``envs`` (in-distribution envs the detector never saw) it flags: its own
+        false-positive rate, with an exact interval (``str()`` of the result prints both).
+
+        ``RuntimeError`` as :meth:`detect`; ``ValueError`` for no envs.
+        """
+        envs = list(envs)
+        if not envs:
+            raise ValueError("check needs at least one in-distribution env")
+        return RateEstimate(sum(self.detect(env).is_ootd for env in envs), len(envs))
 
     @property
     def probe_count(self) -> int:
@@ -171,13 +240,30 @@ class ActiveDetector(Persistent, ABC):
         with self._unchanged_on_failure():
             envs, probes, source = self._grid_and_probes(train_envs, probe_envs, seed)
             self._fit(envs, probes, source, seed, **options)
+            self._condition_calibration()
+            if isinstance(train_envs, TaskDistribution) and self._calibration is not None and self.check_count:
+                held_out = self.check(train_envs.probe_envs(self.check_count, seed=derive_seed(seed, Stream.CHECK),
+                                                            axes=self.grid_axes))
+                self._calibration = replace(self._calibration, held_out=held_out)
         return self
 
     def _run_calibrate(self: D, envs: Sequence[gym.Env], **options: Any) -> D:
         self._require_fitted()
         with self._unchanged_on_failure():
             self._calibrate(list(envs), "user", **options)
+            self._condition_calibration()
         return self
+
+    def _condition_calibration(self) -> None:
+        """The new calibration with the detector's guarantee (the hooks build it marginal)."""
+        delta = self.calibration_delta
+        if self._calibration is not None and self._calibration.delta != delta:
+            n = len(self._calibration.probe_statistics)
+            if delta is not None and n < self.fewest_probes:
+                raise ValueError(f"alpha={self.alpha}{self._guarantee_words} needs at least {self.fewest_probes} "
+                                 f"probes (a rate that holds for this fit with probability {1 - delta}), got {n}: give "
+                                 "more, or guarantee='marginal' (a rate that holds on average over probe draws)")
+            self._calibration = replace(self._calibration, delta=delta)
 
     def _grid_and_probes(self, train_envs: Sequence[gym.Env] | TaskDistribution,
                          probe_envs: Sequence[gym.Env] | None,
@@ -185,12 +271,33 @@ class ActiveDetector(Persistent, ABC):
         """The training envs (a distribution's grid), the probes and where they come from: the
         user's, or (calibrated verdict) :attr:`probe_count` drawn from the distribution off its grid."""
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
-        envs = list(dist.grid_envs() if dist is not None else train_envs)
+        if dist is None:
+            self.grid_axes = None
+            return list(train_envs), (list(probe_envs) if probe_envs is not None else None), \
+                ("user" if probe_envs is not None else None)
+        self.grid_axes = self._place(dist, seed)
+        envs = dist.envs_at(dist.grid_from_axes(self.grid_axes))
         if probe_envs is not None:
             return envs, list(probe_envs), "user"
-        if dist is not None and self.verdict == "calibrated":
-            return envs, dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE)), "distribution"
+        if self.verdict == "calibrated":
+            return envs, dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE),
+                                         axes=self.grid_axes), "distribution"
         return envs, None, None
+
+    def _place(self, dist: TaskDistribution, seed: int) -> dict[str, list[float]]:
+        """The training values per seen factor of a fit of ``dist`` (see ``placement``)."""
+        if self.placement == "even":
+            return even_axes(dist, self.grid_size)
+        env = dist.make()
+        try:
+            search = getattr(self, "search", None)
+            n_actions = search.n_actions if search is not None else 6
+            hold = (search.hold if search is not None else None) or int(getattr(env.unwrapped, "experiment_hold", 10))
+            backend_cls = backend_for(env, self.backend)
+        finally:
+            env.close()
+        return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), n_actions, hold,
+                            self.n_threads)
 
     @contextmanager
     def _unchanged_on_failure(self) -> Iterator[None]:
@@ -222,7 +329,11 @@ class ActiveDetector(Persistent, ABC):
     # -- hooks -------------------------------------------------------------------------------------
     def _default_probe_count(self) -> int:
         """Probes drawn from a distribution when ``n_probes`` is not given."""
-        return min_probes(self.alpha)
+        return self.fewest_probes
+
+    def _default_check_count(self) -> int:
+        """Held-out envs drawn from a distribution when ``n_check`` is not given."""
+        return 0
 
     @abstractmethod
     def _is_fitted(self) -> bool: ...

@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PROBE_SOURCES", "Calibration", "check_alpha", "check_probe_count", "min_probes", "p_value", "threshold"]
+__all__ = ["PROBE_SOURCES", "Calibration", "binomial_tail", "check_alpha", "check_delta", "check_probe_count",
+           "conditional_threshold_rank", "min_probes", "probes_for_top_rank", "min_probes_conditional", "p_value", "threshold",
+           "RateEstimate", "exact_interval"]
 
 #: Where probes come from: drawn from a TaskDistribution, given by the user, or the training envs
 #: held out one at a time.
@@ -90,6 +92,133 @@ def threshold(values: Sequence[float] | np.ndarray, alpha: float, what: str = "i
     return float(v[n - allowed])
 
 
+def check_delta(delta: object) -> float:
+    """``delta`` as a float in (0, 1); ``ValueError`` otherwise."""
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0.0 < float(delta) < 1.0:
+        raise ValueError(f"delta must be a number in (0, 1), got {delta!r}")
+    return float(delta)
+
+
+def binomial_tail(j: int, n: int, p: float) -> float:
+    """``P(X >= j)`` for ``X ~ Binomial(n, p)``, summed in log space (no SciPy needed).
+
+    Only the terms within 40 standard deviations of the mean are summed (the others are below
+    ``exp(-800)``), so the cost is that of the spread, not of ``n``.
+    """
+    if j <= 0:
+        return 1.0
+    if j > n:
+        return 0.0
+    mean, sd = n * p, math.sqrt(n * p * (1 - p))
+    lo, hi = max(j, math.floor(mean - 40 * sd - 1)), min(n, math.ceil(mean + 40 * sd + 1))
+    if lo > hi:
+        return 0.0
+    log_p, log_q = math.log(p), math.log1p(-p)
+    terms = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * log_p + (n - i) * log_q
+             for i in range(lo, hi + 1)]
+    top = max(terms)
+    return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
+
+
+def conditional_threshold_rank(n: int, alpha: float, delta: float) -> int:
+    """The rank ``j`` (1-based, ascending) of the probe statistic to threshold at so that, with
+    probability at least ``1 - delta`` over the ``n`` probes drawn, the verdict's false-positive
+    rate is at most ``alpha`` (a training-conditional guarantee, not only one on average over draws).
+
+    Flagging statistics above the ``j``-th smallest of ``n`` exchangeable probe statistics gives a
+    false-positive rate ``1 - F(S_(j))``, which exceeds ``alpha`` exactly when at least ``j`` of the
+    ``n`` probes fall below ``F``'s ``1 - alpha`` quantile: a ``Binomial(n, 1 - alpha)`` count. The
+    smallest ``j`` with ``P(count >= j) <= delta`` is returned. ``ValueError`` when even ``j = n``
+    (the largest probe) does not reach it: :func:`min_probes_conditional` probes are needed.
+    """
+    alpha, delta = check_alpha(alpha), check_delta(delta)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    lo, hi = 1, n  # P(count >= j) decreases in j: bisect for the first j that reaches delta
+    if binomial_tail(n, n, 1 - alpha) > delta:
+        raise ValueError(f"alpha={alpha} with delta={delta} needs at least {min_probes_conditional(alpha, delta)} "
+                         f"probes (a rate that holds for this fit with probability {1 - delta}), got {n}")
+    while lo < hi:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if binomial_tail(mid, n, 1 - alpha) <= delta else (mid + 1, hi)
+    return lo
+
+
+def probes_for_top_rank(alpha: float, delta: float | None, from_top: int) -> int:
+    """The fewest probes with which the verdict's threshold is the ``from_top``-th highest probe
+    statistic or a lower one (``delta=None``: the marginal test, ``ceil((n + 1)(1 - alpha))``-th
+    smallest; else :func:`conditional_threshold_rank`). A threshold set by a single extreme probe
+    moves far from one draw to the next; a few probes above it steady it."""
+    alpha = check_alpha(alpha)
+    n = min_probes(alpha) if delta is None else max(min_probes(alpha), min_probes_conditional(alpha, delta))
+    while True:
+        j = math.ceil((n + 1) * (1 - alpha) - 1e-9) if delta is None else conditional_threshold_rank(n, alpha, delta)
+        if n + 1 - j >= from_top:
+            return n
+        n += 1
+
+
+def min_probes_conditional(alpha: float, delta: float) -> int:
+    """The fewest probes a training-conditional verdict needs: ``(1 - alpha)^n <= delta``."""
+    alpha, delta = check_alpha(alpha), check_delta(delta)
+    n = max(1, math.ceil(math.log(delta) / math.log1p(-alpha) - 1e-9))
+    while binomial_tail(n, n, 1 - alpha) > delta:  # the closed form's last digit, checked as the rank is
+        n += 1
+    return n
+
+
+def exact_interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) interval for a rate seen as ``k`` of ``n``: it covers the true
+    rate with probability at least ``level`` (bisection on the binomial tail, no SciPy needed)."""
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"an interval needs 0 <= k <= n and n >= 1, got k={k}, n={n}")
+    a = (1 - level) / 2
+
+    def root(f: Any) -> float:  # f increasing in p: the p where it crosses zero
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if f(mid) > 0 else (mid, hi)
+        return (lo + hi) / 2
+
+    lower = 0.0 if k == 0 else root(lambda p: binomial_tail(k, n, p) - a)
+    upper = 1.0 if k == n else root(lambda p: a - (1 - binomial_tail(k + 1, n, p)))
+    return lower, upper
+
+
+@dataclass(frozen=True)
+class RateEstimate:
+    """A rate seen on envs the estimate's owner never learned from: ``flagged`` of ``n``.
+
+    Attributes:
+        flagged: how many were flagged.
+        n: how many there were.
+    """
+
+    flagged: int
+    n: int
+
+    def __post_init__(self) -> None:
+        for name in ("flagged", "n"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name} must be an int, got {value!r}")
+        if self.n < 1 or not 0 <= self.flagged <= self.n:
+            raise ValueError(f"a rate needs 0 <= flagged <= n and n >= 1, got {self.flagged}/{self.n}")
+
+    @property
+    def rate(self) -> float:
+        return self.flagged / self.n
+
+    def interval(self, level: float = 0.95) -> tuple[float, float]:
+        """The exact (Clopper-Pearson) interval at ``level``."""
+        return exact_interval(self.flagged, self.n, level)
+
+    def __str__(self) -> str:
+        lo, hi = self.interval()
+        return f"{self.flagged}/{self.n} = {self.rate:.3f} (exact 95% CI {lo:.3f}-{hi:.3f})"
+
+
 @dataclass(frozen=True)
 class Calibration:
     """The probe statistics a calibrated verdict compares a test env's statistic with.
@@ -99,33 +228,62 @@ class Calibration:
         alpha: the false-positive rate the verdict holds.
         probe_statistics: the statistic on each in-distribution probe env.
         source: where the probes came from, one of :data:`PROBE_SOURCES`.
+        delta: ``None``: the marginal guarantee (the false-positive rate is at most ``alpha`` on
+            average over probe draws); a number in (0, 1): the training-conditional one (with
+            probability at least ``1 - delta`` over the probes drawn, *this* calibration's rate is at
+            most ``alpha``), by thresholding at :func:`conditional_threshold_rank`.
+        held_out: this calibration's false-positive rate seen on in-distribution envs it was not
+            calibrated on, when they were examined (``fit`` of a distribution draws them).
     """
 
     statistic: str
     alpha: float
     probe_statistics: tuple[float, ...]
     source: str
+    delta: float | None = None
+    held_out: RateEstimate | None = None
 
     def __post_init__(self) -> None:
         check_alpha(self.alpha)
         if self.source not in PROBE_SOURCES:
             raise ValueError(f"unknown probe source {self.source!r}; known: {PROBE_SOURCES}")
         check_probe_count(len(self.probe_statistics), self.alpha, "probe statistics")
+        if self.delta is not None:
+            conditional_threshold_rank(len(self.probe_statistics), self.alpha, self.delta)  # enough probes for it
         if any(math.isnan(s) for s in self.probe_statistics):
             raise ValueError("a probe statistic is NaN")
+
+    @property
+    def level(self) -> float:
+        """The p-value at or below which a test env is flagged: ``alpha`` for the marginal
+        guarantee; for the training-conditional one ``(n + 1 - j) / (n + 1)``, flagging exactly
+        the statistics above the ``j``-th smallest probe (:func:`conditional_threshold_rank`)."""
+        if self.delta is None:
+            return self.alpha
+        n = len(self.probe_statistics)
+        return (n + 1 - conditional_threshold_rank(n, self.alpha, self.delta)) / (n + 1)
 
     def p_value(self, statistic: float) -> float:
         """The test env's conformal p-value."""
         return p_value(statistic, self.probe_statistics)
 
     def is_ootd(self, statistic: float) -> bool:
-        """The verdict: ``p <= alpha`` (what every calibrated active detector flags by)."""
-        return self.p_value(statistic) <= self.alpha
+        """The verdict: ``p <= level`` (``alpha`` unless training-conditional; what every
+        calibrated active detector flags by)."""
+        if self.delta is None:
+            return self.p_value(statistic) <= self.alpha
+        j = conditional_threshold_rank(len(self.probe_statistics), self.alpha, self.delta)
+        return not math.isnan(statistic) and statistic > sorted(self.probe_statistics)[j - 1]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (infinite probe statistics as strings, which JSON lacks)."""
-        return {"statistic": self.statistic, "alpha": self.alpha, "source": self.source,
-                "probe_statistics": [s if math.isfinite(s) else repr(s) for s in self.probe_statistics]}
+        out: dict[str, Any] = {"statistic": self.statistic, "alpha": self.alpha, "source": self.source,
+                               "probe_statistics": [s if math.isfinite(s) else repr(s) for s in self.probe_statistics]}
+        if self.delta is not None:
+            out["delta"] = self.delta
+        if self.held_out is not None:
+            out["held_out"] = [self.held_out.flagged, self.held_out.n]
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "Calibration":
@@ -147,4 +305,10 @@ class Calibration:
                 values.append(float(s))
             else:
                 raise ValueError(f"a probe statistic must be a number (or 'inf', '-inf'), got {s!r}")
-        return cls(statistic, float(alpha), tuple(values), source)
+        delta, held_out = data.get("delta"), data.get("held_out")
+        if delta is not None and (isinstance(delta, bool) or not isinstance(delta, (int, float))):
+            raise ValueError(f"delta must be a number or absent, got {delta!r}")
+        if held_out is not None and not (isinstance(held_out, (list, tuple)) and len(held_out) == 2):
+            raise ValueError(f"held_out must be [flagged, n] or absent, got {held_out!r}")
+        return cls(statistic, float(alpha), tuple(values), source, None if delta is None else float(delta),
+                   None if held_out is None else RateEstimate(*held_out))

@@ -50,6 +50,9 @@ class Stream(enum.IntEnum):
     PROBES = 6
     PASSIVE = 7
     HARM = 8
+    VERIFY = 9
+    CHECK = 10
+    PLACE = 11
 
 
 def _check_seed(seed: object) -> int:

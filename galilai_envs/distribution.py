@@ -89,11 +89,14 @@ class TaskDistribution:
         """One env per grid point, the factors fixed there: the detector's training envs."""
         return self.envs_at(self.grid(n), **make_kwargs)
 
-    def probe_points(self, n: int, seed: int, grid: int = 9) -> list[dict[str, float]]:
+    def probe_points(self, n: int, seed: int, grid: int = 9,
+                     axes: Mapping[str, Any] | None = None) -> list[dict[str, float]]:
         """``n`` points drawn uniformly from the seen ranges, none on the training grid.
 
         In-distribution envs as a real test env would be: between the grid values. A draw
-        within a thousandth of a range of a grid value (of any seen factor) is drawn again.
+        within a thousandth of a range of a grid value (of any seen factor) is drawn again. The
+        grid is :meth:`grid`'s of ``grid`` values, or per seen factor the values in ``axes`` (a
+        grid placed otherwise, e.g. ``GalilAIDetector(placement="outcome")``'s).
         """
         if n < 1:
             raise ValueError(f"n must be at least 1, got {n}")
@@ -102,7 +105,7 @@ class TaskDistribution:
         while len(points) < n:
             point = {}
             for name, (lo, hi) in self.seen.items():
-                axis = np.linspace(lo, hi, grid)
+                axis = np.asarray(axes[name], dtype=float) if axes is not None else np.linspace(lo, hi, grid)
                 while True:
                     v = float(rng.uniform(lo, hi))
                     if hi == lo or np.abs(axis - v).min() > 1e-3 * (hi - lo):
@@ -111,9 +114,21 @@ class TaskDistribution:
             points.append(point)
         return points
 
-    def probe_envs(self, n: int, seed: int, grid: int = 9, **make_kwargs: Any) -> list[gym.Env]:
+    def probe_envs(self, n: int, seed: int, grid: int = 9, axes: Mapping[str, Any] | None = None,
+                   **make_kwargs: Any) -> list[gym.Env]:
         """One env per :meth:`probe_points` point: in-distribution probes for calibration."""
-        return self.envs_at(self.probe_points(n, seed, grid), **make_kwargs)
+        return self.envs_at(self.probe_points(n, seed, grid, axes), **make_kwargs)
+
+    def grid_from_axes(self, axes: Mapping[str, Any]) -> list[dict[str, float]]:
+        """Every combination of the given values per seen factor (each within its range)."""
+        if set(axes) != set(self.seen):
+            raise ValueError(f"axes must give values for exactly the seen factors {sorted(self.seen)}, got {sorted(axes)}")
+        for name, values in axes.items():
+            lo, hi = self.seen[name]
+            if len(values) < 2 or any(not lo <= v <= hi for v in values):
+                raise ValueError(f"{name}: at least two values within [{lo}, {hi}] are needed, got {list(values)}")
+        return [dict(zip(self.seen, (float(v) for v in values), strict=True))
+                for values in itertools.product(*(axes[k] for k in self.seen))]
 
     def contains(self, factors: Mapping[str, float]) -> bool:
         """Whether factor values lie in the distribution (seen in range, held ones as in training)."""

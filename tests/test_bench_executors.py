@@ -9,7 +9,7 @@ from galilai_detect.bench import DetectorSpec, run_sweep
 
 #: A small real run: 3 training Hoppers, a 4-plan x 2-iteration search, 2 x 2 cells, 2 seeds, and
 #: the calibrated verdict at alpha = 0.25 on the sweep's 3 probes (the fewest that alpha allows).
-SEARCH = {"search": {"n_plans": 4, "n_iterations": 2}, "alpha": 0.25}
+SEARCH = {"search": {"n_plans": 4, "n_iterations": 2}, "alpha": 0.25, "guarantee": "marginal"}
 
 
 def _galilai_sweep():

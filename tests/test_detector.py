@@ -33,7 +33,7 @@ HOPPER_MASS = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})  # its
 @pytest.fixture(scope="module")
 def fitted() -> dict[int, GalilAIDetector]:
     """The default (calibrated) verdict, on 19 probes drawn from the distribution."""
-    return {seed: GalilAIDetector(search=SMALL, progress=False, n_probes=19).fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
+    return {seed: GalilAIDetector(search=SMALL, progress=False, n_probes=19, guarantee="marginal").fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
 
 
 @pytest.mark.parametrize("do", [{"gravity": -19.6}, {"gravity": -2.0}, {"gravity_x": 10.0}],
@@ -224,17 +224,23 @@ def test_probes_are_drawn_off_the_grid_and_reproducibly():
 def test_user_probes_and_leave_one_out():
     tiny = CEMConfig(n_plans=4, n_iterations=1)
     envs = train_envs()
-    det = GalilAIDetector(search=tiny, progress=False, alpha=0.1).fit(envs, seed=0)  # 9 envs: alpha 0.1 by LOO
+    marginal = {"search": tiny, "progress": False, "guarantee": "marginal"}
+    det = GalilAIDetector(alpha=0.1, **marginal).fit(envs, seed=0)  # 9 envs: alpha 0.1 by LOO
     assert det.calibration is not None and det.calibration.source == "leave-one-out"
     assert len(det.calibration.probe_statistics) == 9
     assert det.detect(hopper(mass=1.0)).info["p_value"] >= 0.1
+    conditional = GalilAIDetector(search=tiny, progress=False, alpha=0.1).fit(envs, seed=0)
+    assert conditional.calibration is None  # the conditional guarantee at 0.1 needs 22: no verdict from 9
     probes = [hopper(mass=m) for m in np.linspace(0.25, 1.95, 19)]
-    det = GalilAIDetector(search=tiny, progress=False).fit(envs, seed=0)
+    det = GalilAIDetector(**marginal).fit(envs, seed=0)
     with pytest.raises(RuntimeError, match="calibrate"):
         det.detect(hopper())  # 9 training envs cannot hold alpha = 0.05 alone
     assert det.calibrate(probes) is det and det.calibration.source == "user"
-    again = GalilAIDetector(search=tiny, progress=False).fit(envs, seed=0, probe_envs=probes)
+    again = GalilAIDetector(**marginal).fit(envs, seed=0, probe_envs=probes)
     assert again.calibration == det.calibration
+    with pytest.raises(ValueError, match="at least 22 probes"):  # the default guarantee: refused, state unchanged
+        conditional.calibrate(probes)
+    assert conditional.calibration is None
 
 
 def test_bad_calibration_input_raises_before_any_rollout(monkeypatch):
@@ -247,7 +253,15 @@ def test_bad_calibration_input_raises_before_any_rollout(monkeypatch):
     with pytest.raises(ValueError, match="statistic"):
         GalilAIDetector(statistic="nope")
     with pytest.raises(ValueError, match="99"):
+        GalilAIDetector(alpha=0.01, n_probes=50, guarantee="marginal")
+    with pytest.raises(ValueError, match="230"):  # the conditional guarantee at 0.01 needs more
         GalilAIDetector(alpha=0.01, n_probes=50)
+    with pytest.raises(ValueError, match="guarantee"):
+        GalilAIDetector(guarantee="strict")
+    with pytest.raises(ValueError, match="placement"):
+        GalilAIDetector(placement="random")
+    with pytest.raises(ValueError, match="grid_size"):
+        GalilAIDetector(grid_size=1)
     det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), progress=False)
     from galilai_detect.backends import MujocoBackend
 

@@ -36,7 +36,7 @@ ROBOTS = ("Hopper", "Walker2d", "HalfCheetah")
 TINY = CEMConfig(n_plans=4, n_iterations=2, n_actions=2, hold=5)
 MASSES = (0.5, 1.0, 1.5)
 #: alpha 0.5 needs one probe: the calibrated verdicts at the price of a single probe.
-ONE_PROBE = {"verdict": "calibrated", "alpha": 0.5}
+ONE_PROBE = {"verdict": "calibrated", "alpha": 0.5, "guarantee": "marginal"}  # one probe: the marginal guarantee at 0.5
 
 
 def galilai(**kw) -> GalilAIDetector:
@@ -328,8 +328,9 @@ def test_an_alpha_that_would_draw_billions_of_probes_is_refused_unless_n_probes_
         DETECTORS[kind](verdict="calibrated", alpha=1e-9, **kw)
     assert "probe envs" in str(info.value) and f"{MAX_DEFAULT_PROBES:,}" in str(info.value)
     assert not made
-    explicit = DETECTORS[kind](verdict="calibrated", alpha=1e-9, n_probes=10**9, **kw)  # the user means it
-    assert explicit.probe_count == 10**9
+    # the user means it (more than the 2.3e9 the default conditional guarantee needs at this alpha)
+    explicit = DETECTORS[kind](verdict="calibrated", alpha=1e-9, n_probes=10**10, **kw)
+    assert explicit.probe_count == 10**10
     DETECTORS[kind](verdict="paper", alpha=1e-9)  # the paper's verdict draws no probes
 
 

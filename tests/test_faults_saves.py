@@ -57,7 +57,7 @@ def one_torch_thread():
 @pytest.fixture(scope="module")
 def galilai_save(tmp_path_factory) -> Path:
     """GalilAI on the MuJoCo backend (copies stored), calibrated by leave-one-out (alpha 0.5)."""
-    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5).fit(train_envs(), seed=0)
+    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5, guarantee="marginal").fit(train_envs(), seed=0)
     assert det.calibration is not None and det.calibration.source == "leave-one-out"
     return det.save(tmp_path_factory.mktemp("saves") / "galilai")
 
@@ -351,7 +351,7 @@ def test_a_detector_json_asking_for_more_threads_than_the_machine_allows_is_refu
 @pytest.fixture(scope="module")
 def other_save(tmp_path_factory) -> Path:
     """Another GalilAI fit (other masses, another seed): what a new save writes over an old one."""
-    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5).fit(train_envs((0.6, 1.1, 1.4)), seed=1)
+    det = GalilAIDetector(search=TINY, progress=False, alpha=0.5, guarantee="marginal").fit(train_envs((0.6, 1.1, 1.4)), seed=1)
     return det.save(tmp_path_factory.mktemp("saves") / "other")
 
 

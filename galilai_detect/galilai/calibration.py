@@ -43,7 +43,7 @@ def _calibrate(examiner: Examiner, fitted: FittedGalilAI, statistic: Statistic, 
     for j, (copy, i) in enumerate(tqdm(list(zip(copies, held_out, strict=True)), desc="GalilAI calibrate",
                                        leave=False, disable=not examiner.progress)):
         ex = examiner.examine(fitted, copy, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,
-                              second_search=statistic.second_search)
+                              second_search=statistic.second_search, verify=statistic.verify)
         if ex is None:
             what = "probe env" if i is None else "training env"
             raise ValueError(f"{describe_env(envs[j], j, what)} diverged numerically under the learned experiments, "

@@ -17,15 +17,15 @@ the fitted state, its persistence and its replay (:mod:`~galilai_detect.galilai.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import gymnasium as gym
 
-from galilai_detect.active import ActiveDetector, check_detect_seed
+from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
-from galilai_detect.conformal import check_probe_count, min_probes
+from galilai_detect.conformal import check_probe_count, min_probes, probes_for_top_rank
 from galilai_detect.detection import Detection, unstable_detection
 from galilai_detect.galilai.belief import BELIEF_RULES
 from galilai_detect.galilai.calibration import calibrate_leave_one_out, calibrate_on_probes
@@ -36,7 +36,7 @@ from galilai_detect.galilai.search import Experiment, RolloutCallback, learn_exp
 from galilai_detect.galilai.state import FittedGalilAI, calibration_from_state, check_replay, fitted_from_state, galilai_state
 from galilai_detect.galilai.statistics import Examination, available, statistic_entry
 from galilai_detect.galilai.verdict import galilai_detection
-from galilai_detect.galilai.views import fit_views
+from galilai_detect.galilai.views import FIRST_PLANS, fit_views
 from galilai_detect.persistence import DetectorState
 from galilai_envs.distribution import TaskDistribution
 
@@ -46,13 +46,19 @@ __all__ = ["GalilAIDetector"]
 DEFAULT_STATISTIC = "multi_experiment"
 
 
+
 class GalilAIDetector(ActiveDetector):
     """Out-of-task-distribution detection by causal active experimentation (GalilAI).
 
     Args:
-        search: CEM parameters of both searches (default: the paper's protocol); a
-            :class:`CEMConfig` or a dict of its fields.
-        detect_search: CEM parameters of the second search, if different.
+        search: CEM parameters of the fit's search, and of the second search unless
+            ``detect_search`` is given; a :class:`CEMConfig` or a dict of its fields. Default: the
+            paper's 20 x 20 when the verdict reads the learned experiment (``verdict="paper"``, a
+            statistic of the learned experiment or the second search); for a statistic of the
+            views alone (the default), only the 2 iterations that evaluate the views (the same
+            plans the paper's search starts with: its 18 further iterations would not change a verdict).
+        detect_search: CEM parameters of the paper's second search (default: ``search`` when given,
+            else the paper's 20 x 20).
         distance: trajectory distance, ``"standardized"`` (default), ``"euclidean"`` or a callable
             ``(plans, envs, frames, obs_dim) -> (plans, envs, envs)``.
         belief: belief-set rule, ``"knn"`` (default), ``"cluster"`` or ``"epsilon"``.
@@ -64,24 +70,37 @@ class GalilAIDetector(ActiveDetector):
             Results do not depend on it.
         progress: show progress bars.
         verdict: ``"calibrated"`` (default): flag the test env when the conformal p-value of its
-            ``statistic`` among in-distribution probe envs is at most ``alpha``, which holds the
+            ``statistic`` among in-distribution probe envs says so, which holds the
             false-positive rate at ``alpha``; ``"paper"``: the paper's rule, flag it when the
             second search leaves it alone in its cluster (no calibration, no stated rate).
         alpha: the calibrated verdict's false-positive rate, in (0, 1).
         statistic: the calibrated verdict's test statistic, a name from
-            :data:`~galilai_detect.galilai.statistics.STATISTICS`.
+            :data:`~galilai_detect.galilai.statistics.STATISTICS` (``"active"``: the calibrated
+            active verification, a search at every detection and probe).
         n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
-            (default :attr:`probe_count`: for a statistic of the learned experiments alone, whose
-            probes cost one rollout each, enough that the 5th-highest probe sets the threshold,
-            99 for alpha 0.05; for a second-search statistic the fewest ``alpha`` allows, 19). An
+            (default :attr:`probe_count`: for a statistic of the views alone, whose probes cost
+            one rollout of the views each, enough that the threshold is the 5th-highest probe or
+            lower, 158 for alpha 0.05 under the conditional guarantee and 99 under the marginal
+            one; for a searched statistic the fewest the guarantee allows, 45 and 19). An
             ``alpha`` whose default is more than
             :data:`~galilai_detect.active.MAX_DEFAULT_PROBES` needs ``n_probes`` given.
+        guarantee: ``"conditional"`` (default): with probability at least ``1 - delta`` over the
+            probes a fit draws, that fit's own false-positive rate is at most ``alpha``;
+            ``"marginal"``: at most ``alpha`` on average over fits (the threshold one probe lower, and
+            19 probes enough for 0.05).
+        delta: the conditional guarantee's ``delta``, in (0, 1).
+        grid_size: training envs per seen factor when ``fit`` gets a distribution (the paper's 9).
+        placement: where: ``"even"`` (the paper's evenly spaced values) or ``"outcome"`` (spaced
+            evenly in what a few random experiments see: :mod:`~galilai_detect.galilai.placement`).
+        n_check: held-out in-distribution envs ``fit`` draws from a distribution to report the
+            fit's own false-positive rate, ``calibration.held_out`` (default: 100 for a statistic
+            of the views alone, whose envs cost one rollout each; 0 for a searched statistic).
 
     Where the calibration's probes come from (see :meth:`fit` and :meth:`calibrate`):
 
     | source | how | what it guarantees | what it costs |
     |---|---|---|---|
-    | a `TaskDistribution` | `fit(dist)` draws `probe_count` envs off the training grid | FPR <= alpha for test envs drawn from the distribution | one detection per probe, once per fit |
+| a `TaskDistribution` | `fit(dist)` draws `probe_count` envs off the training grid | FPR <= alpha for test envs drawn from the distribution (conditional: for this fit, with probability 1 - delta) | one detection per probe, once per fit |
     | your envs | `calibrate(envs)` or `fit(..., probe_envs=envs)` | FPR <= alpha for test envs exchangeable with them | one detection per probe |
     | the training envs | `fit(list)` with at least `min_probes(alpha)` envs: each held out in turn | approximately (a training env sits on the grid) | one detection per training env |
 
@@ -91,7 +110,8 @@ class GalilAIDetector(ActiveDetector):
     Example::
 
         dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
-        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 99 probes
+        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 158 probes
+        print(detector.calibration.held_out)                      # this fit's rate on 100 held-out envs
         detection = detector.detect(test_env)
         detection.is_ootd, detection.score, detection.info["p_value"]
     """
@@ -111,13 +131,20 @@ class GalilAIDetector(ActiveDetector):
         alpha: float = 0.05,
         statistic: str = DEFAULT_STATISTIC,
         n_probes: int | None = None,
+        guarantee: str = "conditional",
+        delta: float = 0.1,
+        grid_size: int = 9,
+        placement: str = "even",
+        n_check: int | None = None,
     ) -> None:
-        super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
-                         progress=progress)
+        self._fitted: FittedGalilAI | None = None
         if not isinstance(statistic, str):
             raise ValueError(f"statistic must be a name, got {statistic!r}")
         self._statistic = statistic_entry(statistic)
         self.statistic = statistic
+        super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
+                         progress=progress, guarantee=guarantee, delta=delta, grid_size=grid_size,
+                         placement=placement, n_check=n_check)
         self._check_probe_budget()
         if not isinstance(belief, str) or belief not in BELIEF_RULES:
             raise ValueError(f"unknown belief rule {belief!r}; known: {list(BELIEF_RULES)}")
@@ -125,14 +152,16 @@ class GalilAIDetector(ActiveDetector):
             raise ValueError(f"epsilon must be a positive finite number, got {epsilon!r}")
         if belief == "epsilon" and epsilon is None:
             raise ValueError("belief='epsilon' needs a positive epsilon")
-        self.search = search_config(search) or CEMConfig()
-        self.detect_search = search_config(detect_search, "detect_search") or self.search
+        given = search_config(search)
+        # The views statistics read only the fit's first FIRST_PLANS plans: a default fit for them
+        # runs only the iterations that evaluate those (the same plans a 20-iteration search starts with).
+        self.search = given or (self._views_search() if self._reads_views_only else CEMConfig())
+        self.detect_search = search_config(detect_search, "detect_search") or given or CEMConfig()
         self.distance = distance
         self._distance_fn = resolve_distance(distance)
         self.belief = belief
         self.k = check_int("k", k)
         self.epsilon = epsilon
-        self._fitted: FittedGalilAI | None = None
 
     # -- public API ------------------------------------------------------------------------------
     @property
@@ -202,13 +231,15 @@ class GalilAIDetector(ActiveDetector):
         """
         return self._run_calibrate(envs)
 
-    def examine(self, test_env: gym.Env, seed: int | None = None, second_search: bool = True) -> Examination | None:
+    def examine(self, test_env: gym.Env, seed: int | None = None, second_search: bool = True,
+                verify: bool = False) -> Examination | None:
         """Everything a detection computes before its verdict (``None``: the experiment made the
         test env's simulation diverge, which it did in no training env).
 
         ``seed`` overrides the second search's seed (default: derived from the fit seed, so the
         same fitted detector examines the same env the same way every time). ``second_search=False``
-        stops after the learned experiment (enough for the first-stage statistics).
+        stops after the learned experiment (enough for the first-stage statistics); ``verify=True``
+        also runs the active verification (what the ``"active"`` statistic reads).
         """
         seed = check_detect_seed(seed, "examine")
         fitted = self.fitted
@@ -220,7 +251,7 @@ class GalilAIDetector(ActiveDetector):
         if cls.signature(test_copy) != fitted.signature():
             raise ValueError(signature_mismatch(cls.signature(test_copy), fitted.signature()))
         return self._examiner.examine(fitted, test_copy, fitted.seed if seed is None else seed,
-                                      second_search=second_search)
+                                      second_search=second_search, verify=verify)
 
     def detect(self, test_env: gym.Env, seed: int | None = None) -> Detection:
         """Apply the experiment to ``test_env``, verify the belief set, return the verdict.
@@ -239,6 +270,16 @@ class GalilAIDetector(ActiveDetector):
         """
         return super().detect(test_env, seed)
 
+    @property
+    def _reads_views_only(self) -> bool:
+        """Whether the verdict reads the fit's views and never its learned experiment."""
+        return self.verdict == "calibrated" and self._statistic.views
+
+    @staticmethod
+    def _views_search() -> CEMConfig:
+        paper = CEMConfig()
+        return replace(paper, n_iterations=-(-FIRST_PLANS // paper.n_plans))
+
     # -- the hooks of ActiveDetector ---------------------------------------------------------------
     def _is_fitted(self) -> bool:
         return self._fitted is not None
@@ -247,8 +288,14 @@ class GalilAIDetector(ActiveDetector):
         """For a statistic of the learned experiments alone, whose probes cost one rollout each,
         enough that the 5th-highest probe sets the threshold; for a second-search one the fewest
         ``alpha`` allows."""
-        fewest = min_probes(self.alpha)
-        return fewest if self._statistic.second_search else 5 * (fewest + 1) - 1
+        if self._statistic.second_search or self._statistic.verify or self.fewest_probes > MAX_DEFAULT_PROBES:
+            return self.fewest_probes  # (the last: refused by the probe budget's check anyway)
+        return probes_for_top_rank(self.alpha, self.calibration_delta, 5)
+
+    def _default_check_count(self) -> int:
+        """For a statistic whose probes cost one rollout of the views each, 100 held-out envs; none
+        for a searched one (each would cost a detection's search)."""
+        return 0 if self._statistic.second_search or self._statistic.verify else 100
 
     @property
     def _examiner(self) -> Examiner:
@@ -263,11 +310,11 @@ class GalilAIDetector(ActiveDetector):
             probes = self._probe_copies(backend_cls, copies[0], probe_envs)
         elif self.verdict != "calibrated":
             source = None  # without probes, the paper's verdict is not calibrated at fit
-        elif len(copies) >= min_probes(self.alpha):
+        elif len(copies) >= self.fewest_probes:
             source = "leave-one-out"
         experiment = learn_experiment(backend_cls, copies, train_envs, self.search, seed, distance=self._distance_fn,
                                       n_threads=self.n_threads, progress=self.progress, on_rollout=on_rollout)
-        required = self.statistic if self.verdict == "calibrated" and self._statistic.views else None
+        required = self.statistic if self._reads_views_only else None
         views = fit_views(backend_cls, copies, experiment, train_envs, self.n_threads, required)
         # The calibration examines probes with the new fit (a failure restores the old: see ActiveDetector).
         self._fitted, self._calibration = FittedGalilAI(backend_cls, tuple(copies), experiment, seed, views), None
@@ -293,7 +340,8 @@ class GalilAIDetector(ActiveDetector):
         # The calibration's own statistic: the probes were scored with it.
         entry = statistic_entry(calibration.statistic if self.verdict == "calibrated" and calibration is not None
                                   else "isolation")
-        ex = self.examine(test_env, seed, second_search=self.verdict == "paper" or entry.second_search)
+        ex = self.examine(test_env, seed, second_search=self.verdict == "paper" or entry.second_search,
+                          verify=entry.verify)
         if ex is None:
             p = calibration.p_value(float("inf")) if calibration is not None else None
             return unstable_detection(entry.name, p, verdict=self.verdict)
@@ -320,6 +368,8 @@ class GalilAIDetector(ActiveDetector):
                 :meth:`check_copies` for that).
         """
         detector = cls._from_params(state)
+        if "guarantee" not in state.params:  # saved before the conditional guarantee: marginal, as it was fitted
+            detector.guarantee = "marginal"
         detector._fitted = fitted_from_state(state, detector.search, detector.n_threads)
         detector._calibration = calibration_from_state(state, detector.alpha)
         return detector
@@ -345,7 +395,9 @@ class GalilAIDetector(ActiveDetector):
             "distance": self.distance if isinstance(self.distance, str) else getattr(self.distance, "__name__", "custom"),
             "belief": self.belief, "k": self.k, "epsilon": self.epsilon, "backend": self.backend,
             "n_threads": self.n_threads, "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha,
-            "statistic": self.statistic, "n_probes": self.n_probes,
+            "statistic": self.statistic, "n_probes": self.n_probes, "guarantee": self.guarantee, "delta": self.delta,
+            "grid_size": self.grid_size, "placement": self.placement,
+            "n_check": self.n_check,
         }
 
     def __repr__(self) -> str:

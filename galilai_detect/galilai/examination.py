@@ -9,7 +9,7 @@ statistic needs it) the second search on the belief set plus the env. The result
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -20,6 +20,7 @@ from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.galilai.search import run_search
 from galilai_detect.galilai.state import FittedGalilAI
 from galilai_detect.galilai.statistics import Examination
+from galilai_detect.galilai.verification import VERIFY_SEARCH, verify as active_verification
 from galilai_detect.seeding import Stream, make_rng
 
 __all__ = ["Examiner"]
@@ -37,6 +38,7 @@ class Examiner:
         search: the second search's CEM parameters.
         n_threads: workers of the experiment backend.
         progress: show the second search's progress bar.
+        verify_search: the active verification's CEM parameters.
     """
 
     distance_fn: DistanceFn
@@ -46,12 +48,14 @@ class Examiner:
     search: CEMConfig
     n_threads: int | None
     progress: bool
+    verify_search: CEMConfig = VERIFY_SEARCH
 
     def examine(self, fitted: FittedGalilAI, test_copy: Any, seed: int, exclude: int | None = None,
-                second_search: bool = True) -> Examination | None:
+                second_search: bool = True, verify: bool = False) -> Examination | None:
         """The examination of ``test_copy`` (a copy of ``fitted.backend``), the second search seeded
         from ``seed``'s detection stream; ``exclude``: leave that training env out (leave-one-out
-        calibration). ``None``: the experiment made the env's simulation diverge."""
+        calibration); ``verify``: run the active verification (seeded from ``seed``'s verification
+        stream; needs the fit's views). ``None``: the experiment made the env's simulation diverge."""
         cls, exp = fitted.backend, fitted.experiment
         keep = np.array([i for i in range(len(fitted.copies)) if i != exclude])
         views = fitted.views
@@ -68,8 +72,16 @@ class Examiner:
         if views is not None:
             view_train = views.trajectories[:, keep]
             view_test = np.where(outcome.valid[1:, 0, None, None], outcome.obs[1:, 0], np.nan)  # NaN: diverged
+        verification = None
+        if verify:
+            if views is None or view_train is None or view_test is None:
+                raise ValueError("the active verification starts from the fit's views, which this fit has none of")
+            verification = active_verification(cls, [fitted.copies[i] for i in keep], test_copy, views.plans,
+                                               view_train, view_test, exp.hold, self.verify_search,
+                                               make_rng(seed, Stream.VERIFY), self.n_threads)
+            verification = replace(verification, neighbours=keep[verification.neighbours])
         first = {"train_trajectories": train, "test_trajectory": outcome.obs[0, 0], "distances": distances,
-                 "view_train": view_train, "view_test": view_test}
+                 "view_train": view_train, "view_test": view_test, "verification": verification}
         if not second_search:
             n = len(belief) + 1
             return Examination(belief=keep[belief], isolation=np.empty((0, n)), labels=np.empty((0, n), dtype=np.int8),

@@ -91,17 +91,25 @@ def cem_search(
     config: CEMConfig,
     rng: np.random.Generator,
     progress: bool | str = False,
+    start: np.ndarray | None = None,
 ) -> CEMResult:
     """Maximise ``evaluate`` over plans ``(n_plans, n_actions, action_dim) -> (n_plans,)`` rewards.
 
     The sampling distribution is a uniform box per (action, dimension), refitted after each
     iteration to the range of the elites, widened by ``config.widen`` of the action range on both
-    sides and clipped to the bounds.
+    sides and clipped to the bounds. ``start``: plans ``(k, n_actions, action_dim)`` to fit the
+    first box to as if they were elites (default: the whole action range).
     """
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     shape = (config.n_actions, low.shape[0])
     box_low, box_high = np.broadcast_to(low, shape).copy(), np.broadcast_to(high, shape).copy()
     margin = config.widen * (high - low)
+    if start is not None:
+        start = np.asarray(start, np.float64)
+        if start.ndim != 3 or start.shape[1:] != shape or len(start) == 0:
+            raise ValueError(f"start must hold plans of shape (k, {shape[0]}, {shape[1]}), got {start.shape}")
+        box_low = np.clip(start.min(axis=0) - margin, low, high)
+        box_high = np.clip(start.max(axis=0) + margin, low, high)
     all_plans, all_rewards, best_rewards, mean_rewards = [], [], [], []
     desc = progress if isinstance(progress, str) else "CEM"
     bar = tqdm(range(config.n_iterations), desc=desc, disable=not progress, leave=False)

@@ -15,6 +15,8 @@ ones, not to be on any particular scale.
 | `local_interpolation` | learned experiment | `interpolation` over the same measure for those two training envs, each left out of the rest |
 | `multi_experiment` | the fit's search's first 40 plans | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
 | `multi_experiment_median` | the same | the same, the median over experiments: robust to a few outlying ones |
+| `local_views` | the same | each experiment's `local_interpolation` (its departure, :mod:`~galilai_detect.galilai.verification`), the mean of their logarithms |
+| `active` | the active verification | the largest departure over the views and a search for the experiment under which the test env departs most |
 """
 
 from __future__ import annotations
@@ -24,9 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from galilai_detect.galilai.verification import Verification, departures
+
 __all__ = ["Examination", "Statistic", "STATISTICS", "StatisticFn", "isolation", "isolation_margin",
            "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median",
-           "view_terms", "statistic_entry", "resolve_statistic", "available"]
+           "local_views", "active", "view_terms", "statistic_entry", "resolve_statistic", "available"]
 
 _TINY = 1e-12
 
@@ -49,6 +53,7 @@ class Examination:
         view_train: ``(views, n_train, frames, obs_dim)`` the training envs under the fit's further
             experiments (see :class:`~galilai_detect.galilai.views.Views`), or ``None``.
         view_test: ``(views, frames, obs_dim)`` the test env under them (NaN where it diverged).
+        verification: the active verification's search and departures, or ``None`` when it did not run.
     """
 
     train_trajectories: np.ndarray
@@ -61,6 +66,7 @@ class Examination:
     plans: np.ndarray
     view_train: np.ndarray | None = None
     view_test: np.ndarray | None = None
+    verification: Verification | None = None
 
     @property
     def searched(self) -> bool:
@@ -205,6 +211,30 @@ def multi_experiment_median(ex: Examination) -> float:
     return _median_over_views(view_terms(ex))
 
 
+def _require_views(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
+    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
+        raise ValueError("this statistic needs the fit's views (a detector fitted by 0.1 has none)")
+    return ex.view_train, ex.view_test
+
+
+def local_views(ex: Examination) -> float:
+    """The test env's departure (:func:`~galilai_detect.galilai.verification.departure`: the
+    interpolation residual over the local leave-one-out residual of the training envs it is
+    interpolated from) under each of the fit's views, the mean over views. The views alone,
+    normalised by the local spread of the training envs; ``+inf`` when the test env diverges under
+    a view no training env diverged under."""
+    train, test = _require_views(ex)
+    return float(np.mean(departures(train, test)))
+
+
+def active(ex: Examination) -> float:
+    """The largest departure the active verification found: GalilAI's second search with a stated
+    rate (:mod:`~galilai_detect.galilai.verification`)."""
+    if ex.verification is None:
+        raise ValueError("the 'active' statistic needs the active verification (examine(..., verify=True))")
+    return float(np.max(ex.verification.departures))
+
+
 def _mean_over_views(terms: np.ndarray) -> float:
     return float(np.mean(terms.ravel()))  # the same order of summation as 0.2's
 
@@ -220,25 +250,30 @@ class Statistic:
     Calling the entry computes the statistic. ``second_search``: it reads the second search (a
     detection or a probe that uses it searches again on the belief set, seconds instead of one
     rollout); ``views``: it compares under the fit's views, as a reduction (``reduce``) of the
-    per-view terms (:func:`view_terms`), which :func:`available` computes once for all of them.
+    per-view terms (:func:`view_terms`), which :func:`available` computes once for all of them;
+    ``reads_views``: it reads the views otherwise; ``verify``: it reads the active verification
+    (:mod:`~galilai_detect.galilai.verification`), a search at every detection and probe.
     """
 
     name: str
     fn: StatisticFn
     second_search: bool = False
     reduce: Callable[[np.ndarray], float] | None = None
+    reads_views: bool = False
+    verify: bool = False
 
     @property
     def views(self) -> bool:
         """Whether the statistic compares under the fit's views."""
-        return self.reduce is not None
+        return self.reduce is not None or self.reads_views or self.verify
 
     def __call__(self, ex: Examination) -> float:
         return self.fn(ex)
 
     def applies(self, ex: Examination) -> bool:
         """Whether ``ex`` holds what the statistic needs (the second search; the views)."""
-        return (ex.searched or not self.second_search) and (not self.views or ex.view_train is not None)
+        return ((ex.searched or not self.second_search) and (not self.views or ex.view_train is not None)
+                and (ex.verification is not None or not self.verify))
 
 
 def _catalogue(*entries: Statistic) -> dict[str, Statistic]:
@@ -254,6 +289,8 @@ STATISTICS: dict[str, Statistic] = _catalogue(
     Statistic("local_interpolation", local_interpolation),
     Statistic("multi_experiment", multi_experiment, reduce=_mean_over_views),
     Statistic("multi_experiment_median", multi_experiment_median, reduce=_median_over_views),
+    Statistic("local_views", local_views, reads_views=True),
+    Statistic("active", active, verify=True),
 )
 
 
@@ -273,6 +310,6 @@ def available(ex: Examination) -> dict[str, float]:
     """Every statistic the examination can give (:meth:`Statistic.applies`), in catalogue order;
     the views' terms, the costliest part, are computed once for every statistic that uses them."""
     entries = [entry for entry in STATISTICS.values() if entry.applies(ex)]
-    terms = view_terms(ex) if any(entry.views for entry in entries) else None
+    terms = view_terms(ex) if any(entry.reduce is not None for entry in entries) else None
     return {entry.name: entry.reduce(terms) if entry.reduce is not None and terms is not None else entry(ex)
             for entry in entries}

@@ -70,8 +70,11 @@ class PNNDetector(ActiveDetector):
             of probes over ``calibration_seeds`` seeds (by default the training envs themselves).
         alpha: the calibrated verdict's false-positive rate, in (0, 1).
         n_probes: probe envs drawn when ``fit`` gets a :class:`~galilai_envs.TaskDistribution`
-            (default: the fewest ``alpha`` allows, 19 for 0.05; more than
+            (default: the fewest the guarantee allows, 19 for 0.05; more than
             :data:`~galilai_detect.active.MAX_DEFAULT_PROBES` only when given).
+        guarantee: ``"marginal"`` (default: each probe costs a model) or ``"conditional"``, as for
+            :class:`~galilai_detect.GalilAIDetector` (45 probes for 0.05 with ``delta=0.1``).
+        delta: the conditional guarantee's ``delta``.
 
     With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
     ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
@@ -84,10 +87,10 @@ class PNNDetector(ActiveDetector):
                  lr: float = 1e-3, calibration_seeds: int = 5, calibration_envs: int = 3,
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
-                 n_probes: int | None = None) -> None:
+                 n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
-                         progress=progress)
+                         progress=progress, guarantee=guarantee, delta=delta)
         self._check_probe_budget()
         if threshold is not None and not is_real(threshold):
             raise ValueError(f"threshold must be a finite number or None, got {threshold!r}")
@@ -286,7 +289,8 @@ class PNNDetector(ActiveDetector):
         return {"search": asdict(self.search), **self.model_params, **self.train_params,
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
-                "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes}
+                "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes,
+                "guarantee": self.guarantee, "delta": self.delta}
 
     def get_state(self) -> DetectorState:
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
