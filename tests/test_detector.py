@@ -11,6 +11,8 @@ import pytest
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
+from galilai_detect.conformal import conditional_threshold_rank
+from galilai_detect.seeding import Stream, derive_seed
 from galilai_envs import TaskDistribution
 from galilai_envs.locomotion import CausalHopperEnv
 
@@ -32,8 +34,11 @@ HOPPER_MASS = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})  # its
 
 @pytest.fixture(scope="module")
 def fitted() -> dict[int, GalilAIDetector]:
-    """The default (calibrated) verdict, on 19 probes drawn from the distribution."""
-    return {seed: GalilAIDetector(search=SMALL, progress=False, n_probes=19, guarantee="marginal").fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
+    """The default (calibrated) verdict's statistic on the paper's 9 even training values, on 19
+    probes drawn from the distribution under the marginal guarantee (the default fit's own grid and
+    guarantee are tested below)."""
+    return {seed: GalilAIDetector(search=SMALL, progress=False, n_probes=19, guarantee="marginal", n_check=0,
+                                  grid_size=9, placement="even").fit(HOPPER_MASS, seed=seed) for seed in SEEDS}
 
 
 @pytest.mark.parametrize("do", [{"gravity": -19.6}, {"gravity": -2.0}, {"gravity_x": 10.0}],
@@ -195,7 +200,9 @@ def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
     det = fitted[0]
     cal = det.calibration
     assert cal is not None and cal.source == "distribution" and len(cal.probe_statistics) == det.probe_count == 19
-    assert GalilAIDetector().probe_count == 99 and GalilAIDetector(statistic="isolation").probe_count == 19
+    assert GalilAIDetector().probe_count == 158 and GalilAIDetector(guarantee="marginal").probe_count == 99
+    assert GalilAIDetector(statistic="isolation").probe_count == 45
+    assert GalilAIDetector(statistic="isolation", guarantee="marginal").probe_count == 19
     for do in ({"gravity_x": 10.0}, {"mass": 1.3}):
         d = det.detect(hopper(**do))
         p = d.info["p_value"]
@@ -203,6 +210,61 @@ def test_calibrated_verdict_reports_its_p_value_and_statistic(fitted):
         assert p == (1 + sum(s >= d.score for s in cal.probe_statistics)) / 20
         assert d.is_ootd == (p <= det.alpha)
         assert d.info["paper_verdict"] is None  # the default statistic needs no second search
+
+
+def test_the_default_fit_holds_its_rate_for_this_fit_and_measures_it_on_held_out_envs():
+    det = GalilAIDetector(search=SMALL, progress=False, grid_size=5, n_probes=45, n_check=12).fit(HOPPER_MASS, seed=3)
+    cal = det.calibration
+    assert cal.delta == 0.1 and cal.level < det.alpha  # the conditional threshold: a higher probe
+    assert len(det.fitted.copies) == 5 and sorted(det.grid_axes["mass"]) == det.grid_axes["mass"]
+    assert det.grid_axes["mass"][0] == 0.2 and det.grid_axes["mass"][-1] == 2.0
+    held = HOPPER_MASS.probe_envs(12, seed=derive_seed(3, Stream.CHECK), axes=det.grid_axes)
+    assert cal.held_out is not None and cal.held_out.n == 12
+    assert cal.held_out.flagged == sum(det.detect(env).is_ootd for env in held) == det.check(held).flagged
+    for d in (det.detect(hopper(gravity_x=10.0)), det.detect(hopper(mass=1.3))):
+        assert d.is_ootd == cal.is_ootd(d.score)
+        assert d.is_ootd == (d.score > sorted(cal.probe_statistics)[conditional_threshold_rank(45, 0.05, 0.1) - 1])
+
+
+def test_the_outcome_placement_is_seeded_within_the_range_and_the_probes_avoid_it():
+    a = GalilAIDetector(search=SMALL, progress=False, grid_size=7)._place(HOPPER_MASS, 0)
+    assert a == GalilAIDetector(search=SMALL, progress=False, grid_size=7)._place(HOPPER_MASS, 0)
+    values = a["mass"]
+    assert len(values) == 7 == len(set(values)) and values == sorted(values) and values[0] == 0.2 and values[-1] == 2.0
+    assert values != HOPPER_MASS.grid(7)  # not the even grid: the outcome moves faster at the light end
+    probes = HOPPER_MASS.probe_points(200, seed=1, axes=a)
+    assert min(abs(p["mass"] - v) for p in probes for v in values) > 1e-3 * 1.8
+
+
+def test_the_views_default_fit_runs_only_the_search_iterations_its_verdict_reads():
+    """The views are the search's first 40 plans: a 2-iteration search evaluates the same ones a
+    longer search starts with, so the verdict is the same at a fraction of the fit."""
+    envs, probes = train_envs(), [hopper(mass=m) for m in np.linspace(0.25, 1.95, 19)]
+    short = GalilAIDetector(progress=False, guarantee="marginal")
+    assert short.search.n_iterations == 2 and short.detect_search == CEMConfig()  # the paper's second search
+    assert GalilAIDetector(verdict="paper").search == CEMConfig()  # the paper's method, by name
+    short.fit(envs, seed=0, probe_envs=probes)
+    longer = GalilAIDetector(search=CEMConfig(n_iterations=4), progress=False, guarantee="marginal")
+    longer.fit(envs, seed=0, probe_envs=probes)
+    assert np.array_equal(short.fitted.views.plans, longer.fitted.views.plans)
+    assert short.calibration.probe_statistics == longer.calibration.probe_statistics
+    test = hopper(gravity=-14.0, mass=0.9)
+    assert short.detect(test).score == longer.detect(test).score
+
+
+def test_the_active_verification_searches_in_the_test_env_and_its_probes_search_too():
+    det = GalilAIDetector(search=SMALL, progress=False, statistic="active", alpha=0.1, guarantee="marginal")
+    probes = [hopper(mass=m) for m in np.linspace(0.25, 1.95, 9)]
+    det.fit(train_envs(), seed=0, probe_envs=probes)
+    ex = det.examine(hopper(gravity_x=10.0), second_search=False, verify=True)
+    v = ex.verification
+    n_views = len(det.fitted.views.plans)
+    assert len(v.plans) == len(v.departures) == n_views + 60  # the views, then 3 iterations of 20
+    assert len(v.neighbours) == 5 and set(v.neighbours) <= set(range(len(TRAIN_MASSES)))
+    d = det.detect(hopper(gravity_x=10.0))
+    assert d.score == float(np.max(v.departures)) == d.info["statistics"]["active"] and d.is_ootd
+    assert len(set(det.calibration.probe_statistics)) == 9  # each probe searched with its own seed
+    assert GalilAIDetector(statistic="active").check_count == 0  # each held-out env would cost a search
 
 
 def test_a_second_search_statistic_reports_the_papers_verdict_too():
@@ -277,11 +339,12 @@ def test_bad_calibration_input_raises_before_any_rollout(monkeypatch):
 
 def test_a_first_stage_statistic_needs_no_second_search():
     probes = [hopper(mass=m) for m in np.linspace(0.25, 1.95, 19)]
-    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), statistic="nearest_ratio", progress=False)
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), statistic="nearest_ratio", progress=False,
+                          guarantee="marginal")
     det.fit(train_envs(), seed=0, probe_envs=probes)
     d = det.detect(hopper(gravity_x=10.0))
     assert d.info["paper_verdict"] is None and "labels" not in d.info  # no second search ran
     assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment",
-                                         "multi_experiment_median"}
+                                         "multi_experiment_median", "local_views"}  # not "active": no verification
     assert d.info["p_value"] is not None
     assert d.score == d.info["statistics"]["nearest_ratio"]

@@ -43,7 +43,9 @@ from galilai_envs.distribution import TaskDistribution
 __all__ = ["GalilAIDetector"]
 
 #: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
-DEFAULT_STATISTIC = "multi_experiment"
+DEFAULT_STATISTIC = "local_views"
+#: Training envs per seen factor a views statistic's fit of a distribution takes by default.
+VIEWS_GRID = 17
 
 
 
@@ -89,9 +91,13 @@ class GalilAIDetector(ActiveDetector):
             ``"marginal"``: at most ``alpha`` on average over fits (the threshold one probe lower, and
             19 probes enough for 0.05).
         delta: the conditional guarantee's ``delta``, in (0, 1).
-        grid_size: training envs per seen factor when ``fit`` gets a distribution (the paper's 9).
-        placement: where: ``"even"`` (the paper's evenly spaced values) or ``"outcome"`` (spaced
-            evenly in what a few random experiments see: :mod:`~galilai_detect.galilai.placement`).
+        grid_size: training envs per seen factor when ``fit`` gets a distribution. Default: 17 for
+            a statistic of the views alone (its fit costs two search iterations, and a denser grid
+            is what evens its power over the seen range: see the docs' measurements); the paper's 9
+            otherwise.
+        placement: where: ``"even"`` (the paper's evenly spaced values) or ``"outcome"`` (closer
+            where the outcome moves fast: :mod:`~galilai_detect.galilai.placement`). Default:
+            ``"outcome"`` for a statistic of the views alone, ``"even"`` otherwise.
         n_check: held-out in-distribution envs ``fit`` draws from a distribution to report the
             fit's own false-positive rate, ``calibration.held_out`` (default: 100 for a statistic
             of the views alone, whose envs cost one rollout each; 0 for a searched statistic).
@@ -133,8 +139,8 @@ class GalilAIDetector(ActiveDetector):
         n_probes: int | None = None,
         guarantee: str = "conditional",
         delta: float = 0.1,
-        grid_size: int = 9,
-        placement: str = "even",
+        grid_size: int | None = None,
+        placement: str | None = None,
         n_check: int | None = None,
     ) -> None:
         self._fitted: FittedGalilAI | None = None
@@ -142,6 +148,9 @@ class GalilAIDetector(ActiveDetector):
             raise ValueError(f"statistic must be a name, got {statistic!r}")
         self._statistic = statistic_entry(statistic)
         self.statistic = statistic
+        views_only = verdict == "calibrated" and self._statistic.views
+        grid_size = grid_size if grid_size is not None else (VIEWS_GRID if views_only else 9)
+        placement = placement if placement is not None else ("outcome" if views_only else "even")
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
                          progress=progress, guarantee=guarantee, delta=delta, grid_size=grid_size,
                          placement=placement, n_check=n_check)
