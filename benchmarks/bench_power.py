@@ -49,6 +49,7 @@ VARIANTS = {
     "outcome17": (17, "outcome", "multi_experiment"),
     "local17": (17, "even", "local_views"),
     "local-outcome17": (17, "outcome", "local_views"),
+    "local-outcome25": (25, "outcome", "local_views"),
     "active9": (9, "even", "active"),
     "active17": (17, "even", "active"),
 }
@@ -156,12 +157,23 @@ def _rate(k: int, n: int) -> str:
     return f"{k:3d}/{n:<3d} {k / n:.2f} [{lo:.2f},{hi:.2f}]"
 
 
+def _rows(paths: list[Path], variants: list[str] | None, robots: list[str] | None) -> list[dict]:
+    """The finished groups' rows; a group finished in several files (the same seeded run) read from the first."""
+    rows, seen = [], set()
+    for path in paths:
+        found = [json.loads(line) for line in path.read_text().splitlines()]
+        done = {tuple(r["group"]) for r in found if r.get("done")} - seen
+        rows += [r for r in found if tuple(r["group"]) in done and (variants is None or r["group"][3] in variants)
+                 and (robots is None or r["group"][0] in robots)]
+        seen |= done
+    return rows
+
+
 def report(paths: list[Path], alpha: float, delta: float, rules: list[str] | None = None,
-           plot: Path | None = None) -> None:
-    rows = [json.loads(line) for path in paths for line in path.read_text().splitlines()]
+           plot: Path | None = None, variants: list[str] | None = None, robots: list[str] | None = None,
+           compact: bool = False) -> None:
+    rows = _rows(paths, variants, robots)
     figures: dict = {}  # (robot, variant) -> the first rule's tallies
-    done = {tuple(r["group"]) for r in rows if r.get("done")}
-    rows = [r for r in rows if tuple(r["group"]) in done]
     print(f"load average {tuple(round(x, 2) for x in os.getloadavg())}; alpha {alpha}; rows {len(rows)}")
     all_rules = verdict_rules(alpha, delta)
     for robot in dict.fromkeys(r["group"][0] for r in rows):
@@ -209,8 +221,23 @@ def report(paths: list[Path], alpha: float, delta: float, rules: list[str] | Non
                 parts.append(f"{factor} {size:.0%} {k}/{n}")
             print("    per factor (first rule): " + ", ".join(parts))
     print(f"\ncolumns: fifths of the seen range, lightest first, then pooled; k/n rate [exact 95% CI]")
+    if compact:
+        print_compact(figures, (rules or list(all_rules))[0])
     if plot is not None and figures:
         draw(figures, alpha, (rules or list(all_rules))[0], plot)
+
+
+def print_compact(figures: dict, rule: str) -> None:
+    """One line per robot, variant and kind of test env: the rate per fifth, then pooled (k/n)."""
+    print(f"\n{rule}; rate per fifth of the seen range (lightest first) | pooled")
+    print(f"{'robot':11s} {'variant':16s} {'seeds':>5s} {'':10s} " + " ".join(f"{f'{k + 1}':>5s}" for k in range(FIFTHS))
+          + "   pooled")
+    for (robot, variant), (tallies, n_seeds) in figures.items():
+        for what, label in (("id", "false pos."), ("25%", "25% shift"), ("50%", "50% shift")):
+            cells = [tallies.get((what, f), (0, 0)) for f in range(FIFTHS)]
+            k, n = tallies.get((what, "all"), (0, 0))
+            print(f"{robot:11s} {variant:16s} {n_seeds:5d} {label:10s} "
+                  + " ".join(f"{a / b:5.2f}" if b else "    -" for a, b in cells) + f"   {k}/{n} = {k / max(n, 1):.3f}")
 
 
 def draw(figures: dict, alpha: float, rule: str, path: Path) -> None:
@@ -268,9 +295,12 @@ if __name__ == "__main__":
     parser.add_argument("--out", default="docs/results/power/power.jsonl")
     parser.add_argument("--report", nargs="+", default=None, help="only print the report of JSON-lines files")
     parser.add_argument("--plot", default=None, help="also draw the first rule's rates per fifth here (PNG)")
+    parser.add_argument("--compact", action="store_true", help="also print the first rule's rates, one line each")
     a = parser.parse_args()
     if a.report:
-        report([Path(p) for p in a.report], a.alpha, a.delta, a.rules, Path(a.plot) if a.plot else None)
+        report([Path(p) for p in a.report], a.alpha, a.delta, a.rules, Path(a.plot) if a.plot else None,
+               a.variants if "--variants" in os.sys.argv else None, a.robots if "--robots" in os.sys.argv else None,
+               a.compact)
     else:
         run(a)
         report([Path(a.out)], a.alpha, a.delta, a.rules, Path(a.plot) if a.plot else None)

@@ -1,11 +1,13 @@
 """Demo: intervene on causal factors of GalilAI/Hopper-v0, then detect out-of-task-distribution envs.
 
 Part 1 replays the same open-loop actions under gravity and wind interventions: every difference
-in the trajectory is the factor's effect. Part 2 fits a GalilAI detector on Hoppers of varied mass
-(the training distribution of a transfer policy), calibrates its verdict on 99 fresh Hoppers of
-that distribution (a false-positive rate of at most 1%), and asks it about test envs: some of a
-mass it never saw (in distribution) and some with a factor it never saw varied (out of
-distribution).
+in the trajectory is the factor's effect. Part 2 fits the default GalilAI detector on Hoppers of
+varied mass (the training distribution of a transfer policy): 17 training masses placed where the
+outcome moves fast, its verdict calibrated on 158 fresh Hoppers of that distribution so that, with
+probability 0.9, this fit's false-positive rate is at most 5%, and that rate measured on 100 more.
+It then asks about test envs: some of a mass it never saw (in distribution) and some with a factor
+it never saw varied (out of distribution), beside the paper's own rule (its 9 training masses and
+its second search per test env).
 
     python examples/demo.py [--seed 0] [--gif experiment.gif]
 """
@@ -13,7 +15,6 @@ distribution).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import gymnasium as gym
@@ -32,7 +33,6 @@ INTERVENTIONS = {
     "wind +20 m/s (air)": {"wind": 20.0},
 }
 DIST = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
-TRAIN_MASSES = np.round(np.linspace(0.2, 2.0, 9), 3)  # DIST's grid
 TEST_ENVS = {
     "mass 1.0 (in distribution)": {"mass": 1.0},
     "mass 1.6 (in distribution)": {"mass": 1.6},
@@ -70,36 +70,36 @@ def interventions(seed: int) -> None:
 
 
 def detection(seed: int, gif: str | None) -> None:
-    print(f"\nPart 2. GalilAI detector trained on Hopper masses {TRAIN_MASSES.tolist()} (x nominal)\n")
+    print("\nPart 2. GalilAI detector for Hoppers of mass 0.2-2.0 x nominal\n")
     t = time.perf_counter()
-    # At most 1% false alarms: a guard that rarely stops a policy for nothing. 99 probes are the
-    # fewest that allow 0.01 (the default, 0.05, draws 99 and flags above the 5th-highest).
-    detector = GalilAIDetector(alpha=0.01, n_probes=99).fit(DIST, seed=seed)  # the 9-mass grid, 99 probes off it
-    # The paper's own rule on the same fitted experiment: a second search per test env.
-    state = detector.get_state()
-    paper = GalilAIDetector.from_state(dataclasses.replace(state, params={**state.params, "verdict": "paper",
-                                                                           "progress": False}))
+    detector = GalilAIDetector().fit(DIST, seed=seed)  # the default: see the docstring
+    masses = [round(m, 3) for m in detector.grid_axes["mass"]]
     cal = detector.calibration
-    print(f"  fit and calibration: {time.perf_counter() - t:.1f} s, experiment reward {detector.experiment.reward:.3f}, "
-          f"training clusters {detector.experiment.labels.tolist()}")
-    print(f"  calibrated on {len(cal.probe_statistics)} probe Hoppers: {cal.statistic} from "
-          f"{min(cal.probe_statistics):.3f} to {max(cal.probe_statistics):.3f}\n")
-    print(f"  {'test env':32s} {'OOTD?':>6s} {'score':>7s} {'p-value':>8s} {'paper rule':>10s}  {'belief set (masses)':24s} {'time':>6s}")
+    print(f"  fit: {time.perf_counter() - t:.1f} s; training masses {masses}")
+    print(f"  calibrated on {len(cal.probe_statistics)} probe Hoppers ({cal.statistic}); this fit's false positives "
+          f"on {cal.held_out.n} more: {cal.held_out}")
+    t = time.perf_counter()
+    paper = GalilAIDetector(verdict="paper", progress=False).fit(DIST, seed=seed)  # the paper's method, by name
+    print(f"  the paper's fit (9 masses, a 20 x 20 search): {time.perf_counter() - t:.1f} s\n")
+    print(f"  {'test env':32s} {'OOTD?':>6s} {'score':>7s} {'p-value':>8s} {'paper rule':>10s}  {'nearest masses':22s} {'time':>6s}")
     for label, do in TEST_ENVS.items():
         test_env = gym.make("GalilAI/Hopper-v0", do=do)
         t = time.perf_counter()
         d = detector.detect(test_env)
         elapsed = time.perf_counter() - t
-        belief = [float(TRAIN_MASSES[i]) for i in d.info["belief_set"]]
+        belief = [masses[i] for i in d.info["belief_set"]]
         rule = "OOTD" if paper.detect(test_env).is_ootd else "in dist."
         print(f"  {label:32s} {'yes' if d.is_ootd else 'no':>6s} {d.score:7.3f} {d.info['p_value']:8.3f} {rule:>10s}  "
-              f"{str(belief):24s} {elapsed:5.2f}s")
+              f"{str(belief):22s} {elapsed:5.2f}s")
         if gif and do == {"gravity_x": 10.0}:
             from galilai_detect.render import render_detection
-            print(f"    (experiment in the belief set and the test env written to {render_detection(detector, test_env, d, gif)})")
-    print(f"\n  score: the {cal.statistic} statistic (higher = more OOTD); OOTD when its p-value among the probes is "
-          f"at most alpha = {detector.alpha}.\n  paper rule: the paper's verdict, OOTD when its second search leaves "
-          "the test env alone in its cluster (GalilAIDetector(verdict='paper'), no stated false-alarm rate).")
+            print(f"    (experiment in the belief set and the test env written to {render_detection(paper, test_env, paper.detect(test_env), gif)})")
+    print(f"\n  score: the {cal.statistic} statistic (higher = more OOTD): under each of 40 experiments, how far the "
+          "test env's\n  trajectory lies from its two nearest training masses', over how well those interpolate each "
+          "other;\n  OOTD when it exceeds the threshold the probes set (p-value at most "
+          f"{cal.level:.3f}, the conditional guarantee's level for alpha = {detector.alpha}).\n  paper rule: the "
+          "paper's verdict, OOTD when its second search leaves the test env alone in its cluster\n  "
+          "(GalilAIDetector(verdict='paper'), no stated false-alarm rate).")
 
 
 def main() -> None:

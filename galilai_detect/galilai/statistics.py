@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from galilai_detect.galilai.verification import Verification, departures
+from galilai_detect.galilai.verification import segment_residual as _segment_residual
 
 __all__ = ["Examination", "Statistic", "STATISTICS", "StatisticFn", "isolation", "isolation_margin",
            "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median",
@@ -123,17 +124,6 @@ def _standardize(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def _standardized(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
     return _standardize(ex.train_trajectories, ex.test_trajectory)
-
-
-def _segment_residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
-    """Distance from ``point`` to the segment joining its two nearest ``candidates``, over the
-    segment's length; and those two."""
-    near = candidates[np.argsort(np.linalg.norm(z[candidates] - point, axis=1), kind="stable")[:2]]
-    a, b = z[near[0]], z[near[1]]
-    ab = b - a
-    length2 = max(float(ab @ ab), _TINY)
-    lam = float(np.clip((point - a) @ ab / length2, 0.0, 1.0))
-    return float(np.linalg.norm(point - (a + lam * ab)) / np.sqrt(length2)), int(near[0]), int(near[1])
 
 
 def interpolation(ex: Examination) -> float:

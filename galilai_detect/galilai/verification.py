@@ -29,7 +29,8 @@ import numpy as np
 from galilai_detect.backends import ExperimentBackend
 from galilai_detect.galilai.planner import CEMConfig, cem_search, expand_plan
 
-__all__ = ["VERIFY_SEARCH", "NEIGHBOURS", "Verification", "departure", "departures", "nearest_by_views", "verify"]
+__all__ = ["VERIFY_SEARCH", "NEIGHBOURS", "Verification", "departure", "departures", "nearest_by_views",
+           "segment_residual", "verify"]
 
 #: The active verification's search: short, because it starts where the views say the test env
 #: departs most rather than from the whole action range.
@@ -68,7 +69,7 @@ def _standardize(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.nd
     return ((train - mean) / std).reshape(len(train), -1), ((test - mean) / std).ravel()
 
 
-def _residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
+def segment_residual(z: np.ndarray, point: np.ndarray, candidates: np.ndarray) -> tuple[float, int, int]:
     """Distance from ``point`` to the segment joining its two nearest ``candidates``, over the
     segment's length; and those two."""
     near = candidates[np.argsort(np.linalg.norm(z[candidates] - point, axis=1), kind="stable")[:2]]
@@ -91,10 +92,10 @@ def departure(train: np.ndarray, test: np.ndarray) -> float:
         return float("inf")
     z, t = _standardize(train, test)
     everyone = np.arange(len(z))
-    residual, a, b = _residual(z, t, everyone)
+    residual, a, b = segment_residual(z, t, everyone)
     if len(z) < 3:  # no training env can be interpolated from two others
         return float(np.log(residual + _TINY))
-    local = max(_residual(z, z[j], everyone[everyone != j])[0] for j in (a, b))
+    local = max(segment_residual(z, z[j], everyone[everyone != j])[0] for j in (a, b))
     return float(np.log(residual + _TINY) - np.log(local + _TINY))
 
 
