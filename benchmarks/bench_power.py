@@ -220,7 +220,7 @@ def report(paths: list[Path], alpha: float, delta: float, rules: list[str] | Non
                     k, n = k + int(f.sum()), n + len(tests)
                 parts.append(f"{factor} {size:.0%} {k}/{n}")
             print("    per factor (first rule): " + ", ".join(parts))
-    print(f"\ncolumns: fifths of the seen range, lightest first, then pooled; k/n rate [exact 95% CI]")
+    print(f"\ncolumns: fifths of the seen range, lowest first, then pooled; k/n rate [exact 95% CI]")
     if compact:
         print_compact(figures, (rules or list(all_rules))[0])
     if plot is not None and figures:
@@ -229,7 +229,7 @@ def report(paths: list[Path], alpha: float, delta: float, rules: list[str] | Non
 
 def print_compact(figures: dict, rule: str) -> None:
     """One line per robot, variant and kind of test env: the rate per fifth, then pooled (k/n)."""
-    print(f"\n{rule}; rate per fifth of the seen range (lightest first) | pooled")
+    print(f"\n{rule}; rate per fifth of the seen range (lowest first) | pooled")
     print(f"{'robot':11s} {'variant':16s} {'seeds':>5s} {'':10s} " + " ".join(f"{f'{k + 1}':>5s}" for k in range(FIFTHS))
           + "   pooled")
     for (robot, variant), (tallies, n_seeds) in figures.items():
@@ -272,9 +272,10 @@ def draw(figures: dict, alpha: float, rule: str, path: Path) -> None:
             ax.tick_params(labelsize=7)
             ax.set_xticks(x, [f"{k + 1}" for k in x])
             if i == len(robots) - 1:
-                ax.set_xlabel("fifth of the seen range (1: lightest)", fontsize=7)
+                ax.set_xlabel("fifth of the seen range (1: lowest)", fontsize=7)
         axes[i, 0].legend(fontsize=6, loc="upper right", frameon=False)
-    fig.suptitle(f"rate per fifth, exact 95% intervals; dashed: the target ({rule})", fontsize=8)
+    fig.suptitle(f"rate per fifth of the seen factor (mass or friction), both panes pooled; exact 95% intervals; "
+                 f"dashed: the target ({rule})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     print(f"figure: {path}")
