@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -220,7 +219,7 @@ def report(paths: list[Path], alpha: float, delta: float, rules: list[str] | Non
                     k, n = k + int(f.sum()), n + len(tests)
                 parts.append(f"{factor} {size:.0%} {k}/{n}")
             print("    per factor (first rule): " + ", ".join(parts))
-    print(f"\ncolumns: fifths of the seen range, lowest first, then pooled; k/n rate [exact 95% CI]")
+    print("\ncolumns: fifths of the seen range, lowest first, then pooled; k/n rate [exact 95% CI]")
     if compact:
         print_compact(figures, (rules or list(all_rules))[0])
     if plot is not None and figures:

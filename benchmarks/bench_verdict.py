@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -28,27 +27,13 @@ from views_study import with_views
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
+from galilai_detect.conformal import exact_interval
 from galilai_detect.seeding import Stream, derive_seed
 from galilai_envs import TaskDistribution
 
 
-def _binom_cdf(k: int, n: int, p: float) -> float:
-    return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1))
-
-
-def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
-    """The exact binomial interval for ``k`` successes in ``n`` trials (bisection on the CDF)."""
-    a = (1 - level) / 2
-
-    def solve(f, lo: float = 0.0, hi: float = 1.0) -> float:  # f decreasing in p: the root of f(p) = 0
-        for _ in range(60):
-            mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
-        return (lo + hi) / 2
-
-    lower = 0.0 if k == 0 else solve(lambda p: a - (1 - _binom_cdf(k - 1, n, p)))
-    upper = 1.0 if k == n else solve(lambda p: _binom_cdf(k, n, p) - a)
-    return lower, upper
+#: the exact binomial interval (kept under its old name for the scripts that import it from here)
+clopper_pearson = exact_interval
 
 
 def run(args: argparse.Namespace) -> list[dict]:

@@ -24,6 +24,7 @@ import os
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -31,13 +32,12 @@ import numpy as np
 
 from galilai_detect.backends import BACKENDS, backend_for, check_backend_name
 from galilai_detect.checks import check_bool, check_optional_int
-from dataclasses import replace
-
-from galilai_detect.conformal import (Calibration, RateEstimate, check_alpha, check_delta, min_probes,
-                                      min_probes_conditional)
+from galilai_detect.conformal import Calibration, RateEstimate, check_alpha, check_delta, fewest_probes, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.persistence import DetectorState, Persistent
 from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
+from galilai_detect.galilai.planner import CEMConfig
+from galilai_detect.galilai.search import experiment_hold
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
@@ -175,9 +175,7 @@ class ActiveDetector(Persistent, ABC):
     def fewest_probes(self) -> int:
         """The fewest probes the verdict's guarantee allows: ``min_probes(alpha)``, or for the
         conditional one :func:`~galilai_detect.conformal.min_probes_conditional`."""
-        if self.calibration_delta is None:
-            return min_probes(self.alpha)
-        return max(min_probes(self.alpha), min_probes_conditional(self.alpha, self.delta))
+        return fewest_probes(self.alpha, self.calibration_delta)
 
     @property
     def _guarantee_words(self) -> str:
@@ -271,15 +269,11 @@ class ActiveDetector(Persistent, ABC):
         """The training envs (a distribution's grid), the probes and where they come from: the
         user's, or (calibrated verdict) :attr:`probe_count` drawn from the distribution off its grid."""
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
-        if dist is None:
-            self.grid_axes = None
-            return list(train_envs), (list(probe_envs) if probe_envs is not None else None), \
-                ("user" if probe_envs is not None else None)
-        self.grid_axes = self._place(dist, seed)
-        envs = dist.envs_at(dist.grid_from_axes(self.grid_axes))
+        self.grid_axes = self._place(dist, seed) if dist is not None else None
+        envs = list(dist.envs_at(dist.grid_from_axes(self.grid_axes)) if dist is not None else train_envs)
         if probe_envs is not None:
             return envs, list(probe_envs), "user"
-        if self.verdict == "calibrated":
+        if dist is not None and self.verdict == "calibrated":
             return envs, dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE),
                                          axes=self.grid_axes), "distribution"
         return envs, None, None
@@ -288,15 +282,13 @@ class ActiveDetector(Persistent, ABC):
         """The training values per seen factor of a fit of ``dist`` (see ``placement``)."""
         if self.placement == "even":
             return even_axes(dist, self.grid_size)
+        search = getattr(self, "search", None) or CEMConfig()  # both detectors' experiments are the search's
         env = dist.make()
         try:
-            search = getattr(self, "search", None)
-            n_actions = search.n_actions if search is not None else 6
-            hold = (search.hold if search is not None else None) or int(getattr(env.unwrapped, "experiment_hold", 10))
-            backend_cls = backend_for(env, self.backend)
+            hold, backend_cls = experiment_hold(search, env), backend_for(env, self.backend)
         finally:
             env.close()
-        return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), n_actions, hold,
+        return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), search.n_actions, hold,
                             self.n_threads)
 
     @contextmanager

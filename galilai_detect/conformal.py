@@ -25,6 +25,7 @@ training env sits on the grid, and the learned experiment has seen it).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["PROBE_SOURCES", "Calibration", "binomial_tail", "check_alpha", "check_delta", "check_probe_count",
-           "conditional_threshold_rank", "min_probes", "probes_for_top_rank", "min_probes_conditional", "p_value", "threshold",
+           "conditional_threshold_rank", "fewest_probes", "min_probes", "probes_for_top_rank", "min_probes_conditional", "p_value", "threshold",
            "RateEstimate", "exact_interval"]
 
 #: Where probes come from: drawn from a TaskDistribution, given by the user, or the training envs
@@ -120,6 +121,7 @@ def binomial_tail(j: int, n: int, p: float) -> float:
     return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
 
 
+@functools.lru_cache(maxsize=256)  # pure, and asked at every detection of a conditional calibration
 def conditional_threshold_rank(n: int, alpha: float, delta: float) -> int:
     """The rank ``j`` (1-based, ascending) of the probe statistic to threshold at so that, with
     probability at least ``1 - delta`` over the ``n`` probes drawn, the verdict's false-positive
@@ -150,12 +152,20 @@ def probes_for_top_rank(alpha: float, delta: float | None, from_top: int) -> int
     smallest; else :func:`conditional_threshold_rank`). A threshold set by a single extreme probe
     moves far from one draw to the next; a few probes above it steady it."""
     alpha = check_alpha(alpha)
-    n = min_probes(alpha) if delta is None else max(min_probes(alpha), min_probes_conditional(alpha, delta))
+    n = fewest_probes(alpha, delta)
     while True:
         j = math.ceil((n + 1) * (1 - alpha) - 1e-9) if delta is None else conditional_threshold_rank(n, alpha, delta)
         if n + 1 - j >= from_top:
             return n
         n += 1
+
+
+def fewest_probes(alpha: float, delta: float | None) -> int:
+    """The fewest probes a verdict at ``alpha`` allows: :func:`min_probes` for the marginal guarantee
+    (``delta=None``), the larger of it and :func:`min_probes_conditional` for the conditional one."""
+    if delta is None:
+        return min_probes(alpha)
+    return max(min_probes(alpha), min_probes_conditional(alpha, delta))
 
 
 def min_probes_conditional(alpha: float, delta: float) -> int:

@@ -25,7 +25,7 @@ import gymnasium as gym
 from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
-from galilai_detect.conformal import check_probe_count, min_probes, probes_for_top_rank
+from galilai_detect.conformal import check_probe_count, probes_for_top_rank
 from galilai_detect.detection import Detection, unstable_detection
 from galilai_detect.galilai.belief import BELIEF_RULES
 from galilai_detect.galilai.calibration import calibrate_leave_one_out, calibrate_on_probes
@@ -46,7 +46,6 @@ __all__ = ["GalilAIDetector"]
 DEFAULT_STATISTIC = "local_views"
 #: Training envs per seen factor a views statistic's fit of a distribution takes by default.
 VIEWS_GRID = 17
-
 
 
 class GalilAIDetector(ActiveDetector):
@@ -106,9 +105,9 @@ class GalilAIDetector(ActiveDetector):
 
     | source | how | what it guarantees | what it costs |
     |---|---|---|---|
-| a `TaskDistribution` | `fit(dist)` draws `probe_count` envs off the training grid | FPR <= alpha for test envs drawn from the distribution (conditional: for this fit, with probability 1 - delta) | one detection per probe, once per fit |
+    | a `TaskDistribution` | `fit(dist)` draws `probe_count` envs off the training grid | FPR <= alpha for test envs drawn from the distribution (conditional: for this fit, with probability 1 - delta) | one detection per probe, once per fit |
     | your envs | `calibrate(envs)` or `fit(..., probe_envs=envs)` | FPR <= alpha for test envs exchangeable with them | one detection per probe |
-    | the training envs | `fit(list)` with at least `min_probes(alpha)` envs: each held out in turn | approximately (a training env sits on the grid) | one detection per training env |
+    | the training envs | `fit(list)` with at least `fewest_probes` envs: each held out in turn | approximately (a training env sits on the grid) | one detection per training env |
 
     With fewer training envs than that and no probes, ``fit`` learns the experiment and
     :meth:`detect` asks for :meth:`calibrate` first.
@@ -116,7 +115,7 @@ class GalilAIDetector(ActiveDetector):
     Example::
 
         dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
-        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 9 training envs, 158 probes
+        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 17 training envs, 158 probes
         print(detector.calibration.held_out)                      # this fit's rate on 100 held-out envs
         detection = detector.detect(test_env)
         detection.is_ootd, detection.score, detection.info["p_value"]

@@ -18,7 +18,6 @@ their ranges; the grid is their product.
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 

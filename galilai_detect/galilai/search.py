@@ -23,8 +23,8 @@ from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.planner import CEMConfig, CEMResult, cem_search, expand_plan
 from galilai_detect.seeding import Stream, make_rng
 
-__all__ = ["Experiment", "RolloutCallback", "DEFAULT_HOLD", "search_config", "training_copies", "learn_experiment",
-           "run_search"]
+__all__ = ["Experiment", "RolloutCallback", "DEFAULT_HOLD", "search_config", "training_copies", "experiment_hold",
+           "learn_experiment", "run_search"]
 
 #: Frames an action is held unless the env says otherwise (the paper's MuJoCo protocol).
 DEFAULT_HOLD = 10
@@ -102,6 +102,11 @@ def training_copies(train_envs: Sequence[gym.Env],
     return backend_cls, [backend_cls.copy_env(env) for env in train_envs]
 
 
+def experiment_hold(config: CEMConfig, env: gym.Env) -> int:
+    """Frames each action of a plan is held: the search's ``hold``, else the env's own, else :data:`DEFAULT_HOLD`."""
+    return config.hold or int(getattr(env.unwrapped, "experiment_hold", DEFAULT_HOLD))
+
+
 def learn_experiment(backend_cls: type[ExperimentBackend], copies: list[Any], train_envs: Sequence[gym.Env],
                      config: CEMConfig, seed: int, *, distance: str | DistanceFn = "standardized",
                      n_threads: int | None = None, progress: bool = True,
@@ -116,7 +121,7 @@ def learn_experiment(backend_cls: type[ExperimentBackend], copies: list[Any], tr
         ValueError: naming a training env that diverged under every experiment the search tried
             (a plan that makes some env diverge is only scored worst).
     """
-    hold = config.hold or int(getattr(train_envs[0].unwrapped, "experiment_hold", DEFAULT_HOLD))
+    hold = experiment_hold(config, train_envs[0])
     experiment = run_search(backend_cls, copies, hold, config, make_rng(seed, Stream.FIT), resolve_distance(distance),
                             n_threads=n_threads, desc="GalilAI fit" if progress else None, on_rollout=on_rollout)
     _check_learned(experiment, train_envs)

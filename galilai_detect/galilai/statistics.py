@@ -160,10 +160,9 @@ def view_terms(ex: Examination) -> np.ndarray:
     """Per view (the fit's further experiments), the test env's log interpolation residual and log
     nearest-neighbour ratio: shape ``(views, 2)``; all ``+inf`` when the test env diverges under a
     view no training env diverged under."""
-    if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
-        raise ValueError("the multi_experiment statistics need the fit's views (a detector fitted by 0.1 has none)")
+    view_train, view_test = _require_views(ex)
     terms = []
-    for train, test in zip(ex.view_train, ex.view_test, strict=True):
+    for train, test in zip(view_train, view_test, strict=True):
         if not np.isfinite(test).all():
             return np.full((len(ex.view_train), 2), np.inf)
         z, t = _standardize(train, test)
@@ -203,7 +202,7 @@ def multi_experiment_median(ex: Examination) -> float:
 
 def _require_views(ex: Examination) -> tuple[np.ndarray, np.ndarray]:
     if ex.view_train is None or ex.view_test is None or len(ex.view_train) == 0:
-        raise ValueError("this statistic needs the fit's views (a detector fitted by 0.1 has none)")
+        raise ValueError("the views statistics need the fit's views (a detector fitted by 0.1 has none)")
     return ex.view_train, ex.view_test
 
 
