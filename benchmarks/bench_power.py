@@ -32,7 +32,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 from bench_verdict import clopper_pearson
-from verdict_study import PANES, ROBOTS, SHIFTS
+from verdict_study import PANES as LOCOMOTION_PANES
+from verdict_study import ROBOTS as LOCOMOTION
+from verdict_study import SHIFTS
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, GalilAIDetector
@@ -53,6 +55,15 @@ VARIANTS = {
     "active17": (17, "even", "active"),
 }
 FIFTHS = 5
+#: robot -> (env id, gym.make keyword arguments): the locomotion robots and TriFinger on both engines
+ROBOTS = {**{name: (env_id, {}) for name, env_id in LOCOMOTION.items()},
+          "trifinger": ("GalilAI/TriFingerPush-v0", {}), "trifinger-mujoco": ("GalilAI/TriFingerPush-v0", {"engine": "mujoco"})}
+#: TriFinger's block-mass pane: block mass unseen (nominal 0.5 kg, a 25% shift is 0.125 kg), block size seen over
+#: the shipped pane's training range
+PANES = {**LOCOMOTION_PANES, "block_mass": ("block_size", (0.047, 0.087), {"block_mass": (0.5, 0.5)})}
+#: robot -> the panes that apply to it
+ROBOT_PANES = {**{name: tuple(LOCOMOTION_PANES) for name in LOCOMOTION}, "trifinger": ("block_mass",),
+               "trifinger-mujoco": ("block_mass",)}
 
 
 def off_grid(rng: np.random.Generator, low: float, high: float, grid: np.ndarray) -> float:
@@ -99,14 +110,15 @@ def run(args: argparse.Namespace) -> None:
     for robot in args.robots:
         for seed in args.seeds:
             for pane, (seen, (lo, hi), _) in PANES.items():
-                if pane not in args.panes:
+                if pane not in args.panes or pane not in ROBOT_PANES[robot]:
                     continue
                 for variant in args.variants:
                     group = (robot, seed, pane, variant)
                     if group in done:
                         continue
                     n_grid, placement, statistic = VARIANTS[variant]
-                    dist = TaskDistribution(ROBOTS[robot], {seen: (lo, hi)})
+                    env_id, env_kwargs = ROBOTS[robot]
+                    dist = TaskDistribution(env_id, {seen: (lo, hi)}, env_kwargs)
                     # marginal and unchecked: the report applies each guarantee's rule to the stored probes
                     det = GalilAIDetector(search=CEMConfig(n_iterations=2), statistic=statistic, alpha=args.alpha,
                                           grid_size=n_grid, placement=placement, n_probes=args.probes,
@@ -120,7 +132,7 @@ def run(args: argparse.Namespace) -> None:
                               "fit_time": fit_time, "calibration_time": calibration_time, "axes": det.grid_axes}]
                     t0 = time.perf_counter()
                     for case in cases(pane, args.n_id, args.repeats, seed):
-                        d = det.detect(gym.make(ROBOTS[robot], do=case["do"]))
+                        d = det.detect(gym.make(env_id, do=case["do"], **env_kwargs))
                         lines.append({"group": group, **case, "score": d.score, "flagged": d.is_ootd,
                                       "statistics": d.info.get("statistics", {})})
                     detect_time = (time.perf_counter() - t0) / (len(lines) - 1)

@@ -127,9 +127,9 @@ def test_shipped_sweeps_load_and_validate():
     panes = [f"{e}-{p}" for e in envs for p in ("gravity_x-mass", "gravity-mass", "mass-friction")]
     panes += ["trifinger-damping-block_mass", "trifinger-block_mass-block_size", "trifinger-perception_frequency-block_mass"]
     trifinger = [p for p in panes if p.startswith("trifinger")]
-    mujoco_engine = {p.replace("trifinger-", "trifinger-mujoco-") + "-quick" for p in trifinger}
+    mujoco_engine = {p.replace("trifinger-", "trifinger-mujoco-") + suffix for p in trifinger for suffix in ("", "-quick")}
     assert set(sweeps) == set(panes) | {p + "-quick" for p in panes} | mujoco_engine
-    for name in mujoco_engine:  # the same quick panes on the other engine, for the results page
+    for name in mujoco_engine:  # the same panes on the other engine, for the results page
         twin = sweeps[name.replace("trifinger-mujoco-", "trifinger-")]
         assert sweeps[name].env_kwargs == {"engine": "mujoco"}
         assert (sweeps[name].train_values, sweeps[name].detectors) == (twin.train_values, twin.detectors)
