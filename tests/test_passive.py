@@ -301,3 +301,64 @@ def test_monitor_rejects_what_it_cannot_use(fitted, data):
     assert info["ootd_alarm"] and info["ootd_alarm_step"] == 0 and info["ootd_statistic"] == info["ootd_score"]
     env.reset()
     assert env.alarm_step is None
+
+
+class CountingStepDetector:
+    """A stand-in passive detector: the score of a transition is how many it has scored this episode
+    (so the alarm's step is known), and it keeps the actions it saw."""
+
+    is_fitted = True
+
+    def __init__(self) -> None:
+        self.actions: list[np.ndarray] = []
+
+    def score_step(self, obs, action, next_obs):
+        self.actions.append(np.asarray(action, dtype=np.float64))
+        return float(len(self.actions))
+
+
+def test_monitor_responses_to_its_alarm_are_the_probe_wrappers():
+    # threshold 2.5 on the raw score: the alarm is raised at step 2, the response acts from step 3 on
+    det = CountingStepDetector()
+    stopped = OODMonitorWrapper(hopper(), det, 2.5, response="stop")
+    obs, _ = stopped.reset(seed=0)
+    infos = [stopped.step(np.zeros(3))[4] for _ in range(3)]
+    assert [i["ootd_response"] for i in infos] == ["none", "none", "stop"] and stopped.alarm_step == 2
+    out_obs, reward, terminated, truncated, info = stopped.step(np.zeros(3))
+    assert truncated and not terminated and reward == 0.0 and len(det.actions) == 3  # not stepped, not scored
+    assert info["ootd_score"] is None and info["ootd_alarm"] and info["ootd_response"] == "stop"
+    assert stopped.reset(seed=0)[1] is not None and stopped.active_response is None
+
+    fallen_back = OODMonitorWrapper(hopper(), CountingStepDetector(), 2.5, response="fallback",
+                                    fallback=lambda obs: np.full(3, 0.25))
+    twin = hopper()
+    fallen_back.reset(seed=1)
+    twin.reset(seed=1)
+    for t in range(5):
+        obs, *_, info = fallen_back.step(np.zeros(3))
+        expected = twin.step(np.zeros(3) if t < 3 else np.full(3, 0.25))[0]
+        np.testing.assert_array_equal(obs, expected)  # the fallback acted from the step after the alarm
+    np.testing.assert_array_equal(fallen_back.detector.actions[-1], np.full(3, 0.25))  # and was scored
+    assert info["ootd_response"] == "fallback"
+
+    calls = []
+    handled = OODMonitorWrapper(hopper(), CountingStepDetector(), 2.5, response="handler",
+                                on_ootd=lambda detection, wrapper: calls.append((detection, wrapper)))
+    handled.reset(seed=0)
+    for _ in range(5):
+        info = handled.step(np.zeros(3))[4]
+    (detection, wrapper), = calls  # once, at the alarm
+    assert detection.is_ootd and detection.score == 3.0 and detection.info["alarm_step"] == 2
+    assert wrapper is handled and info["ootd_response"] == "handler"
+
+
+def test_monitor_refuses_bad_response_choices_before_touching_the_env():
+    det = CountingStepDetector()
+    with pytest.raises(ValueError, match="on_ootd"):
+        OODMonitorWrapper(hopper(), det, 1.0, response="handler")
+    with pytest.raises(ValueError, match="keyed on"):
+        OODMonitorWrapper(hopper(), det, 1.0, response={"harmful": "stop"})  # the monitor has no harm verdict
+    with pytest.raises(ValueError, match="response must be one of"):
+        OODMonitorWrapper(hopper(), det, 1.0, response="panic")
+    with pytest.raises(ValueError, match="fallback"):
+        OODMonitorWrapper(hopper(), det, 1.0, response="fallback", fallback=3)

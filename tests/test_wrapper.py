@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 
 import galilai_envs  # noqa: F401
 from galilai_detect import CEMConfig, Detection, GalilAIDetector, OOTDProbeWrapper
+from galilai_detect.wrapper import StaleVerdictWarning
 
 
 class CountingDetector:
@@ -106,3 +109,80 @@ def test_bad_arguments():
         OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), GalilAIDetector())
     with pytest.raises(ValueError, match="detect"):
         OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), object())
+
+
+# -- a reset that changes the env: the verdict is of the env as it was probed -----------------------
+class FactorReadingDetector(CountingDetector):
+    """Flags a Hopper whose horizontal gravity is not nominal (a stand-in: a real detector never
+    reads the factors; this one makes a stale verdict visible)."""
+
+    def detect(self, test_env, seed=None):
+        self.calls += 1
+        flagged = test_env.unwrapped.causal_factors["gravity_x"] != 0.0
+        return Detection(flagged, 1.0 if flagged else -1.0, {})
+
+
+def test_a_reset_that_changes_the_interventions_reprobes_by_default():
+    det = FactorReadingDetector()
+    wrapped = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), det)
+    assert wrapped.reset(seed=0)[1]["ootd"] is False
+    _, info = wrapped.reset(options={"do": {"gravity_x": 10.0}})
+    assert info["ootd"] is True and det.calls == 2 and not wrapped.stale
+    wrapped.reset()  # the do stays in force: nothing changed, no probe
+    wrapped.reset(options={"do": {"gravity_x": 10.0}})  # the same value again: no change either
+    assert det.calls == 2
+    _, info = wrapped.reset(options={"undo": True})
+    assert info["ootd"] is False and det.calls == 3
+
+
+def test_a_mid_episode_intervention_ends_at_reset_and_a_new_draw_is_no_change():
+    det = FactorReadingDetector()
+    wrapped = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0", randomize={"mass": (0.5, 1.5)}), det)
+    wrapped.reset(seed=0)
+    wrapped.env.unwrapped.intervene({"gravity_x": 5.0})
+    wrapped.step(wrapped.action_space.sample())
+    for seed in (1, 2):  # the intervention ended; each reset draws another mass from the same range
+        wrapped.reset(seed=seed)
+    assert det.calls == 1 and not wrapped.stale
+
+
+def test_on_change_warn_keeps_the_verdict_and_says_it_is_stale():
+    det = FactorReadingDetector()
+    wrapped = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), det, on_change="warn")
+    wrapped.reset(seed=0)
+    with pytest.warns(StaleVerdictWarning, match="probe"):
+        _, info = wrapped.reset(options={"do": {"gravity_x": 10.0}})
+    assert info["ootd"] is False and wrapped.stale and det.calls == 1
+    assert wrapped.probe().is_ootd and not wrapped.stale
+
+
+def test_on_change_ignore_and_manual_probing():
+    det = FactorReadingDetector()
+    ignoring = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), det, on_change="ignore")
+    ignoring.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert ignoring.reset(options={"do": {"gravity_x": 10.0}})[1]["ootd"] is False
+    assert det.calls == 1 and ignoring.stale
+    manual = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), det, when="manual")
+    assert manual.on_change == "warn"  # the wrapper never probes by itself unless asked to
+    manual.reset(options={"do": {"gravity_x": 10.0}})  # nothing probed yet: nothing stale
+    manual.probe()
+    with pytest.warns(StaleVerdictWarning):
+        manual.reset(options={"undo": True})
+    asked = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), FactorReadingDetector(), when="manual", on_change="reprobe")
+    asked.reset(seed=0)
+    asked.probe()
+    assert asked.reset(options={"do": {"gravity_x": 10.0}})[1]["ootd"] is True
+    with pytest.raises(ValueError, match="on_change"):
+        OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), det, on_change="sometimes")
+
+
+def test_an_env_without_causal_factors_counts_a_reset_with_options_as_a_change():
+    det = CountingDetector()
+    wrapped = OOTDProbeWrapper(gym.make("Pendulum-v1"), det)
+    wrapped.reset(seed=0)
+    wrapped.reset()
+    assert det.calls == 1
+    wrapped.reset(options={"x_init": 0.5, "y_init": 0.5})  # the user changed how the env starts
+    assert det.calls == 2

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import numbers
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from galilai_detect.detection import Detection
 from galilai_detect.passive.aggregates import Aggregate, Raw
 from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.calibration import AlarmThreshold
 from galilai_detect.passive.transitions import Transitions
+from galilai_detect.wrapper import ResponseMixin
 
 __all__ = ["OODMonitorWrapper"]
 
@@ -37,8 +40,8 @@ def _width(env: gym.Env, space: gym.Space, what: str) -> int:
     return 1 if isinstance(space, spaces.Discrete) else int(np.prod(space.shape, dtype=np.int64))
 
 
-class OODMonitorWrapper(gym.Wrapper):
-    """Watch an env's transitions with a fitted passive detector; raise a sticky alarm.
+class OODMonitorWrapper(ResponseMixin, gym.Wrapper):
+    """Watch an env's transitions with a fitted passive detector; raise a sticky alarm; respond to it.
 
     Every ``step`` scores the transition it just made, ``(previous obs, action, new obs)``, feeds the
     score to the aggregate's running state and compares the statistic with the threshold. The
@@ -49,12 +52,25 @@ class OODMonitorWrapper(gym.Wrapper):
     * ``"ootd_alarm"``: True from the first step whose statistic exceeded the threshold to the end
       of the episode (sticky);
     * ``"ootd_alarm_step"``: that step's index in the episode (from 0, as
-      :class:`galilai_envs.ScheduledIntervention` counts), or None before any alarm.
+      :class:`galilai_envs.ScheduledIntervention` counts), or None before any alarm;
+    * ``"ootd_response"``: ``"none"`` (the policy has control) or the response in force.
 
-    ``reset`` clears the aggregate, the alarm and the step count. The wrapper only observes: the
-    env's observations, rewards and episodes are unchanged. Each step costs one call of the
-    detector's ``score_step`` (its cheap one-row path), or of ``score`` on a one-row batch for a
-    detector without one.
+    ``reset`` clears the aggregate, the alarm, the response and the step count. The response to
+    the alarm is chosen as for :class:`~galilai_detect.wrapper.OOTDProbeWrapper` (the same
+    machinery), from the step after the alarm to the end of the episode:
+
+    | response | effect |
+    |---|---|
+    | `"report"` | only report (default): the wrapper only observes, the env's observations, rewards and episodes are unchanged |
+    | `"stop"` | the next step ends the episode (`truncated=True`, reward 0) without acting; its info has `ootd_score` None (no transition was made) |
+    | `"fallback"` | actions passed to `step` are replaced by `fallback(obs)` (default: :class:`~galilai_detect.wrapper.SafeStop`); the monitor scores the transitions the fallback makes |
+    | `"handler"` | only `on_ootd` is called |
+
+    ``on_ootd(detection, wrapper)`` is called once per episode, at the alarm, whatever the
+    response, with a :class:`~galilai_detect.detection.Detection`: ``is_ootd`` True, ``score`` the
+    statistic, and ``info`` with ``alarm_step``, ``threshold`` and the step's ``score``. Each step
+    costs one call of the detector's ``score_step`` (its cheap one-row path), or of ``score`` on a
+    one-row batch for a detector without one.
 
     Args:
         env: An env with flat vector observations and actions of the shapes the detector was fitted on.
@@ -63,16 +79,23 @@ class OODMonitorWrapper(gym.Wrapper):
             are used, as :func:`~galilai_detect.passive.calibrate` set them) or a threshold as a number.
         aggregate: The aggregate for a numeric threshold (default :class:`Raw`); with an
             :class:`~galilai_detect.passive.AlarmThreshold` it must be None or the threshold's own.
+        response: ``"report"`` (default), ``"stop"``, ``"fallback"`` or ``"handler"``, or a
+            mapping ``{"ootd": ...}`` (the monitor has no harm verdict).
+        fallback: for ``"fallback"``: a callable ``obs -> action`` or a model with
+            ``predict(obs, deterministic=True)`` (any Stable-Baselines3 model).
+        on_ootd: called as ``on_ootd(detection, wrapper)`` at the alarm.
 
     Raises:
         ValueError: The detector is not fitted, the env's observations or actions are not vectors
             of numbers (a ``Dict`` observation space, say) or not of the widths the detector was
-            fitted on (an env of another robot), the threshold is not a finite number, or the
-            aggregate disagrees with the threshold's; all before the env is touched.
+            fitted on (an env of another robot), the threshold is not a finite number, the
+            aggregate disagrees with the threshold's, or the response choices are malformed
+            (``"handler"`` without ``on_ootd``, say); all before the env is touched.
     """
 
     def __init__(self, env: gym.Env, detector: PassiveDetector, threshold: AlarmThreshold | float,
-                 aggregate: Aggregate | None = None) -> None:
+                 aggregate: Aggregate | None = None, response: str | Mapping[str, str] = "report",
+                 fallback: Any = None, on_ootd: Callable[[Detection, "OODMonitorWrapper"], None] | None = None) -> None:
         if not getattr(detector, "is_fitted", False):
             raise ValueError("the detector must be fitted before it monitors an env")
         widths = (_width(env, env.observation_space, "observations"), _width(env, env.action_space, "actions"))
@@ -93,29 +116,40 @@ class OODMonitorWrapper(gym.Wrapper):
             raise ValueError(f"threshold must be an AlarmThreshold or a finite number, got {threshold!r}")
         if not callable(getattr(aggregate, "online", None)):
             raise ValueError(f"aggregate must have online(), got {aggregate!r}")
-        super().__init__(env)
+        self._init_responses(env, response, fallback, on_ootd, verdicts=("ootd",))
+        gym.Wrapper.__init__(self, env)
         self.detector, self.threshold, self.aggregate = detector, threshold, aggregate
         self._state = aggregate.online()
         self._obs: np.ndarray | None = None
         self._t = 0
         self._alarm_step: int | None = None
+        self._statistic: float | None = None
 
     @property
     def alarm_step(self) -> int | None:
         """The step of this episode's alarm, or None."""
         return self._alarm_step
 
+    @property
+    def active_response(self) -> str | None:
+        """The response in force: the chosen one once this episode's alarm is raised, else ``None``."""
+        return self.responses["ootd"] if self._alarm_step is not None else None
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._state.reset()
         self._obs = np.asarray(obs, dtype=np.float64).reshape(-1)
-        self._t, self._alarm_step = 0, None
+        self._last_obs = obs
+        self._t, self._alarm_step, self._statistic = 0, None, None
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        obs, reward, terminated, truncated, info = self.env.step(action)
+        stepped = self._respond(action, self.active_response)
+        if stepped is None:  # "stop": no transition to score
+            return self._last_obs, 0.0, False, True, self._report({}, None)
+        action, (obs, reward, terminated, truncated, info) = stepped
         next_obs = np.asarray(obs, dtype=np.float64).reshape(-1)
         score_step = getattr(self.detector, "score_step", None)
         if callable(score_step):  # one row without a Transitions, and a detector's cheap path for it
@@ -123,12 +157,21 @@ class OODMonitorWrapper(gym.Wrapper):
         else:  # any detector with fit and score
             row = Transitions(self._obs[None], np.asarray(action, dtype=np.float64).reshape(1, -1), next_obs[None])
             score = float(self.detector.score(row)[0])
-        statistic = self._state.update(score)
-        if self._alarm_step is None and statistic > self.threshold:
+        self._statistic = statistic = self._state.update(score)
+        raised = self._alarm_step is None and statistic > self.threshold
+        if raised:
             self._alarm_step = self._t
+        self._obs, self._t = next_obs, self._t + 1
+        info = self._report(info, score)
+        if raised:
+            self._handle(Detection(True, float(statistic), {"alarm_step": self._alarm_step, "threshold": self.threshold,
+                                                            "score": score}))
+        return obs, reward, terminated, truncated, info
+
+    def _report(self, info: dict[str, Any], score: float | None) -> dict[str, Any]:
         info["ootd_score"] = score
-        info["ootd_statistic"] = statistic
+        info["ootd_statistic"] = self._statistic
         info["ootd_alarm"] = self._alarm_step is not None
         info["ootd_alarm_step"] = self._alarm_step
-        self._obs, self._t = next_obs, self._t + 1
-        return obs, reward, terminated, truncated, info
+        info["ootd_response"] = self.active_response or "none"
+        return info
