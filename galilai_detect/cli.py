@@ -11,6 +11,9 @@ import galilai_envs
 from galilai_detect.bench.cli import add_bench_parser
 from galilai_envs.factors import env_factor_specs, factor_table
 
+DESCRIPTION = ("GalilAI: out-of-task-distribution detection for transfer RL. List the envs and their causal "
+               "factors, or run and report the benchmark sweeps.")
+
 
 def _envs(_: argparse.Namespace) -> int:
     for env_id in galilai_envs.ENV_IDS:
@@ -25,7 +28,8 @@ def _envs(_: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``galilai`` console script."""
-    parser = argparse.ArgumentParser(prog="galilai", description=__doc__)
+    # Plain text: argparse prints a description as it is, so no reST markup (the module docstring has it).
+    parser = argparse.ArgumentParser(prog="galilai", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("envs", help="list the registered envs and their causal factors").set_defaults(run=_envs)
     add_bench_parser(sub)

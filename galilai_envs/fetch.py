@@ -25,9 +25,12 @@ import numpy as np
 from galilai_envs.factors import factor_table, intervention_table
 from galilai_envs.fetch_factors import FETCH_FACTORS, FetchFactorWriter
 from galilai_envs.mujoco_env import MujocoFactorsMixin
+from galilai_envs.quiet import import_without_notices
 
 try:
-    from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+    # gymnasium-robotics prints a notice about its AdroitHand envs' rewards on import (none is used here)
+    MujocoFetchPushEnv = import_without_notices("gymnasium_robotics.envs.fetch.push",
+                                                ("AdroitHand",)).MujocoFetchPushEnv
 except ImportError as err:  # pragma: no cover - exercised in a subprocess by the tests
     raise gym.error.DependencyNotInstalled(
         f"{err}. GalilAI/FetchPush-v0 needs gymnasium-robotics: "

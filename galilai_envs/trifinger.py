@@ -20,6 +20,7 @@ from gymnasium import spaces
 
 from galilai_envs.factors import CausalFactorsMixin, check_action, factor_table, intervention_table
 from galilai_envs.perception import refresh
+from galilai_envs.quiet import import_without_notices
 from galilai_envs.structure import hash_structure
 from galilai_envs.trifinger_factors import (
     EXTRA_HINT,
@@ -35,7 +36,7 @@ from galilai_envs.trifinger_factors import (
 )
 
 try:
-    import pybullet as pb
+    pb = import_without_notices("pybullet", ("pybullet build time",))  # printed on every import
 except ImportError as err:  # pragma: no cover - exercised in a subprocess by the tests
     raise gym.error.DependencyNotInstalled(
         f"{err}. GalilAI/TriFingerPush-v0 needs pybullet and robot-properties-fingers: {EXTRA_HINT}"

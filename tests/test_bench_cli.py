@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
+import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +72,29 @@ def test_list_and_envs(capsys):
     assert "hopper-gravity_x-mass " in out and "hopper-gravity_x-mass-quick" in out and "trifinger-" in out
     assert main(["envs"]) == 0
     assert "GalilAI/Hopper-v0" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", [[], ["envs"], ["bench"], ["bench", "list"], ["bench", "run"], ["bench", "plan"],
+                                     ["bench", "report"]])
+def test_help_is_plain_text(command, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([*command, "--help"])
+    out = capsys.readouterr().out
+    assert done.value.code == 0 and out.startswith("usage: galilai")
+    assert not any(markup in out for markup in ("``", ":class:", ":func:", ":mod:")), out
+
+
+@pytest.mark.skipif(not all(importlib.util.find_spec(m) for m in ("pybullet", "gymnasium_robotics")),
+                    reason="the manipulation extra is not installed")
+def test_envs_prints_only_the_tables():
+    # pybullet prints its build time and gymnasium-robotics a notice about AdroitHand when imported
+    code = "import galilai_envs.trifinger\nfrom galilai_detect.cli import main\nmain(['envs'])"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path(__file__).parents[1]),
+                                                                    os.environ.get("PYTHONPATH")])))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout.startswith("## GalilAI/Hopper-v0") and "## GalilAI/FetchPush-v0" in done.stdout
+    assert "build time" not in done.stdout and "Adroit" not in done.stdout
 
 
 @pytest.mark.parametrize("n_detectors", [1, 3])
