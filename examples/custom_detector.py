@@ -74,16 +74,26 @@ class RandomProbeNN:
         return Detection(score > self.margin, score, {"nearest_distance": nearest, "scale": self._scale})
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default after its description."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, every option described and with its default."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--out", default="runs/custom-detector", help="run directory (results.db, metrics, heatmaps)")
+    parser.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 of the sweep to run")
+    parser.add_argument("--sweep", default="hopper-gravity_x-mass-quick",
+                        help="a shipped sweep (galilai bench list) whose PNN the custom detector is set against")
+    return parser
+
+
 def main() -> None:
     from galilai_detect.bench.report import format_table, make_report
     from galilai_detect.bench.runner import run_sweep
     from galilai_detect.bench.sweep import DetectorSpec, resolve_sweep
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="runs/custom-detector")
-    parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--sweep", default="hopper-gravity_x-mass-quick")
-    args = parser.parse_args()
+    args = build_parser().parse_args()
     base = resolve_sweep(args.sweep)
     pnn = next(d for d in base.detectors if d.name == "pnn")
     # This file is importable as `custom_detector` when run as a script (its folder is on sys.path).

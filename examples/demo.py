@@ -102,11 +102,20 @@ def detection(seed: int, gif: str | None) -> None:
           "(GalilAIDetector(verdict='paper'), no stated false-alarm rate).")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seed", type=int, default=0)
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default after its description."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, every option described and with its default."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser.add_argument("--seed", type=int, default=0, help="seeds the actions replayed, the fit and the detections")
     parser.add_argument("--gif", default=None, help="render the gravity_x experiment to this GIF (needs MUJOCO_GL=egl without a display)")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     interventions(args.seed)
     detection(args.seed, args.gif)
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -57,22 +57,32 @@ TEST_ENVS = {
 
 @dataclass
 class Args:
-    robot: str = "GalilAI/Hopper-v0"  # one of galilai_detect.policies.available()
-    plans: int = 20  # CEM plans per iteration (the paper: 20)
-    iterations: int = 20  # CEM iterations (the paper: 20)
-    harm_probes: int = 39  # in-distribution probe envs of the harm reference
-    harm_episodes: int = 3  # episodes per env the policy-aware guard rolls out
-    steps: int = 1000  # episode length (the robots' time limit)
-    seed: int = 0
-    plot: str = "deployment.png"
-    markdown: str = ""  # also write the table and totals into this Markdown file
+    robot: str = field(default="GalilAI/Hopper-v0", metadata={"help": "one of galilai_detect.policies.available()"})
+    plans: int = field(default=20, metadata={"help": "CEM plans per iteration (the paper: 20)"})
+    iterations: int = field(default=20, metadata={"help": "CEM iterations (the paper: 20)"})
+    harm_probes: int = field(default=39, metadata={"help": "in-distribution probe envs of the harm reference"})
+    harm_episodes: int = field(default=3, metadata={"help": "episodes per env the policy-aware guard rolls out"})
+    steps: int = field(default=1000, metadata={"help": "episode length (the robots' time limit)"})
+    seed: int = field(default=0, metadata={"help": "seeds the fit, the harm probes and the real episodes"})
+    plot: str = field(default="deployment.png", metadata={"help": "where to write the plot"})
+    markdown: str = field(default="", metadata={"help": "also write the table and totals into this Markdown file"})
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default after its description."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: one option per field of :class:`Args`, described and with its default."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    for f in dataclasses.fields(Args):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            help=f.metadata["help"])
+    return parser
 
 
 def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
+    return Args(**vars(build_parser().parse_args()))
 
 
 def episode(env: gym.Env, policy, steps: int, seed: int) -> tuple[float, dict]:

@@ -11,34 +11,44 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-
-from stable_baselines3 import PPO, SAC
 
 from galilai_envs import TaskDistribution
 
 
 @dataclass
 class Args:
-    algo: str = "ppo"  # "ppo" or "sac"
-    timesteps: int = 20_000  # a smoke-test budget; Hopper needs ~1e6 for a good policy
-    n_envs: int = 4  # parallel training envs (PPO); each draws its own mass at every reset
-    mass_low: float = 0.2  # the seen factor's range, x nominal
-    mass_high: float = 2.0
-    seed: int = 0
-    out: str = "runs/hopper-mass"  # writes policy.zip and distribution.json here
+    algo: str = field(default="ppo", metadata={"help": "'ppo' or 'sac'"})
+    timesteps: int = field(default=20_000, metadata={"help": "a smoke-test budget; Hopper needs ~1e6 for a good policy"})
+    n_envs: int = field(default=4, metadata={"help": "parallel training envs (PPO); each draws its own mass at every reset"})
+    mass_low: float = field(default=0.2, metadata={"help": "the seen factor's range, x nominal"})
+    mass_high: float = field(default=2.0, metadata={"help": "the top of that range"})
+    seed: int = field(default=0, metadata={"help": "seeds the envs' draws and the algorithm"})
+    out: str = field(default="runs/hopper-mass", metadata={"help": "writes policy.zip and distribution.json here"})
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every option's default after its description."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: one option per field of :class:`Args`, described and with its default."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    for f in dataclasses.fields(Args):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            help=f.metadata["help"])
+    return parser
 
 
 def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
+    return Args(**vars(build_parser().parse_args()))
 
 
 def main() -> None:
     args = parse_args()
+    from stable_baselines3 import PPO, SAC  # here: --help needs no torch
+
     dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (args.mass_low, args.mass_high)})
     if args.algo == "ppo":
         venv = dist.make_vec_env(n_envs=args.n_envs, seed=args.seed)

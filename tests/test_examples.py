@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,3 +36,17 @@ def test_custom_detector_is_benchmarked_against_the_pnn(tmp_path):
     assert "random-probe-nn" in out and "pnn" in out
     assert (tmp_path / "run" / "metrics.csv").is_file()
     assert (tmp_path / "run" / "hopper-gravity_x-mass-quick-custom-heatmaps.png").stat().st_size > 5000
+
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "examples").glob("*.py")))
+def test_every_examples_options_have_a_description_and_a_default(script, monkeypatch):
+    spec = importlib.util.spec_from_file_location(f"example_{script[:-3]}", ROOT / "examples" / script)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)  # not as __main__: nothing runs
+    parser = module.build_parser()
+    options = [a for a in parser._actions if a.dest != "help"]
+    assert options and all(a.help for a in options), [a.dest for a in options if not a.help]
+    out = parser.format_help()
+    assert out.count("(default:") == len(options), out
