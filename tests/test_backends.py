@@ -127,3 +127,16 @@ def test_pybullet_envs_run_in_the_process_pool_like_the_step_loop():
         got = pool.rollout(acts)
     np.testing.assert_array_equal(got.obs, expected.obs)
     assert got.valid.all() and not np.array_equal(got.obs[:, 0], got.obs[:, 1])
+
+
+@pytest.mark.parametrize("backend", [MujocoBackend, StepLoopBackend])
+def test_a_signature_mismatch_names_the_fields_that_differ(backend):
+    from galilai_detect.backends.base import signature_mismatch
+
+    hopper, walker = (backend.signature(backend.copy_env(gym.make(f"GalilAI/{robot}-v0"))) for robot in ("Hopper", "Walker2d"))
+    message = signature_mismatch(walker, hopper)
+    assert message.startswith("the test env's spaces differ from those of the training envs: ")
+    assert "action low (-1.0, -1.0, -1.0, -1.0, -1.0, -1.0) vs (-1.0, -1.0, -1.0)" in message
+    assert ("nu (actuators) 6 vs 3" if backend is MujocoBackend else "action shape (6,) vs (3,)") in message
+    assert "backend" not in message and "control timing" not in message  # only what differs
+    assert str(hopper) not in message  # no unlabelled tuple

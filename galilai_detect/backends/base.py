@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch",
+           "signature_fields_differing",
            "control_timing", "TIMING_ATTRIBUTES", "npz_bytes"]
 
 #: The attributes that say how many simulator steps one env step takes, in the order they are
@@ -76,6 +77,14 @@ class ExperimentBackend(ABC):
 
     #: Short name used in saved detectors and messages.
     name: ClassVar[str]
+    #: What each entry of :meth:`signature` is, named in the messages that compare two signatures
+    #: (a backend without them has its entries numbered there).
+    signature_fields: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if isinstance(cls.__dict__.get("name"), str) and cls.signature_fields:
+            _SIGNATURE_FIELDS[cls.name] = cls.signature_fields
 
     def __init__(self, copies: Sequence[Any], n_workers: int | None = None) -> None:
         if len(copies) == 0:
@@ -172,6 +181,30 @@ class ExperimentBackend(ABC):
         return actions
 
 
+#: Backend name (a signature's first entry) -> the names of its signature's entries.
+_SIGNATURE_FIELDS: dict[str, tuple[str, ...]] = {}
+
+
+def _shown(value: Any) -> str:
+    """A signature entry for a message: a long sequence by its length."""
+    if isinstance(value, (list, tuple)) and len(value) > 8:
+        return f"{len(value)} values"
+    return repr(tuple(value)) if isinstance(value, list) else repr(value)
+
+
+def signature_fields_differing(a: Sequence[Any], b: Sequence[Any]) -> str:
+    """The entries in which signature ``a`` differs from ``b``, each named (``"nu (actuators) 6 vs
+    3"``) when the backend that made them names its :attr:`~ExperimentBackend.signature_fields`."""
+    if len(a) == 0 or len(b) == 0 or a[0] != b[0]:
+        return f"backend {_shown(a[0] if len(a) else None)} vs {_shown(b[0] if len(b) else None)}"
+    if len(a) != len(b):
+        return f"{len(a)} vs {len(b)} entries: {tuple(a)} vs {tuple(b)}"
+    names = _SIGNATURE_FIELDS.get(a[0], ())
+    if len(names) != len(a):
+        names = tuple(f"entry #{i}" for i in range(len(a)))
+    return ", ".join(f"{name} {_shown(x)} vs {_shown(y)}" for name, x, y in zip(names, a, b, strict=True) if x != y)
+
+
 def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple,
               what: str = "probe env") -> list[Any]:
     """Copies of ``envs`` for ``backend_cls``; ``ValueError`` naming the first that it cannot run or
@@ -184,8 +217,7 @@ def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], sig
         c = backend_cls.copy_env(env)
         if backend_cls.signature(c) != signature:
             raise ValueError(f"{what} #{i} differs from the training envs in its "
-                             f"{signature_difference(backend_cls.signature(c), signature)}: "
-                             f"{backend_cls.signature(c)} vs {signature}")
+                             f"{signature_difference(backend_cls.signature(c), signature)}")
         copies.append(c)
     return copies
 
@@ -201,7 +233,7 @@ def signature_difference(a: tuple, b: tuple) -> str:
         return f"robot structure (structure id {a[-1]} vs {b[-1]})"
     if a[:-2] == b[:-2]:
         return f"control timing ({_timing(a)} vs {_timing(b)}: one env step is another number of simulator steps)"
-    return f"spaces ({a} vs {b})"
+    return f"spaces ({signature_fields_differing(a, b)})"
 
 
 def signature_mismatch(test: tuple, train: tuple, what: str = "the test env", against: str = "the training envs") -> str:
@@ -214,7 +246,7 @@ def signature_mismatch(test: tuple, train: tuple, what: str = "the test env", ag
     if test[:-2] == train[:-2]:
         return (f"{what} is stepped otherwise than {against}: {_timing(test)} vs {_timing(train)} (one env step "
                 "is another number of simulator steps, so the same actions make another experiment)")
-    return f"{what}'s spaces differ from those of {against}: {test} vs {train}"
+    return f"{what}'s spaces differ from those of {against}: {signature_fields_differing(test, train)}"
 
 
 def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any], what: str = "environments") -> None:
@@ -223,5 +255,4 @@ def check_compatible(backend_cls: type[ExperimentBackend], copies: Sequence[Any]
     signatures = [backend_cls.signature(c) for c in copies]
     for i, s in enumerate(signatures[1:], start=1):
         if s != signatures[0]:
-            raise ValueError(f"{what} differ in their {signature_difference(signatures[0], s)}: "
-                             f"#0 has {signatures[0]}, #{i} has {s}")
+            raise ValueError(f"{what} differ in their {signature_difference(signatures[0], s)} (#0 vs #{i})")

@@ -81,6 +81,8 @@ class MujocoBackend(ExperimentBackend):
     """
 
     name = "mujoco"
+    signature_fields = ("backend", "nq (position coordinates)", "nv (velocity coordinates)", "nu (actuators)",
+                        "na (actuator activations)", "action low", "action high", "control timing", "structure id")
 
     def __init__(self, copies: Sequence[MujocoCopy], n_workers: int | None = None) -> None:
         super().__init__(copies, n_workers)

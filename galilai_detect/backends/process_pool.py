@@ -73,6 +73,8 @@ class ProcessPoolBackend(ExperimentBackend):
     """
 
     name = "process"
+    signature_fields = ("backend", "action low", "action high", "observation size", "control timing",
+                        "structure id")
 
     def __init__(self, copies: Sequence[PickledCopy], n_workers: int | None = None) -> None:
         super().__init__(copies, n_workers)

@@ -89,6 +89,8 @@ class StepLoopBackend(ExperimentBackend):
     """
 
     name = "step_loop"
+    signature_fields = ("backend", "action shape", "action low", "action high", "observation size",
+                        "control timing", "structure id")
 
     def __init__(self, copies: Sequence[gym.Env], n_workers: int | None = None) -> None:
         super().__init__(copies, n_workers)
