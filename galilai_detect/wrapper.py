@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from galilai_detect.detection import Detection, Detector
+from galilai_envs.wrappers import ForwardsInterventions
 from galilai_detect.harm import HarmCheck, HarmReference, assess_harm
 
 __all__ = ["OOTDProbeWrapper", "ResponseMixin", "SafeStop", "StaleVerdictWarning", "PROBE_WHEN", "ON_CHANGE",
@@ -108,7 +109,7 @@ class ResponseMixin:
         return action, out
 
 
-class OOTDProbeWrapper(ResponseMixin, gym.Wrapper, gym.utils.RecordConstructorArgs):
+class OOTDProbeWrapper(ResponseMixin, ForwardsInterventions, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Runs a fitted detector on the wrapped env and reports whether it is out of the task distribution.
 
     The detector experiments in a copy of the wrapped simulator, so the user's episode is not
@@ -150,7 +151,9 @@ class OOTDProbeWrapper(ResponseMixin, gym.Wrapper, gym.utils.RecordConstructorAr
     what they were at the probe; it only decides *when* to probe, never the verdict, which the
     detector reaches from observations alone. A new draw of a ``randomize=`` factor from an
     unchanged range is not a change (``when="every_reset"`` probes every draw), and an
-    intervention mid-episode (``intervene``) ends at the next reset. On an env that reports no causal
+    intervention mid-episode (``wrapper.intervene(...)``, forwarded to the env) leaves the verdict
+    as it was: it ends at the next reset (a monitor, :class:`~galilai_detect.passive.OODMonitorWrapper`,
+    watches for shifts within an episode). On an env that reports no causal
     factors, a reset with non-empty ``options`` counts as a change.
 
     **Policy-aware guard.** Given the user's ``policy`` and a :class:`~galilai_detect.harm.HarmReference`

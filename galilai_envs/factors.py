@@ -256,7 +256,9 @@ class CausalFactorsMixin:
         do = self._check_do(options.get("do"))
         clash = sorted(set(do) & set(self._randomize))
         if clash:
-            raise ValueError(f"factor(s) {clash} are randomized at every reset and cannot be set with 'do'")
+            raise ValueError(f"factor(s) {clash} are randomized at every reset and cannot be set with 'do' (build "
+                             "the env without randomizing them; to set them for the rest of one episode, "
+                             "intervene(..., override_randomized=True))")
         return undo, do
 
     # -- state ---------------------------------------------------------------------------------
@@ -338,12 +340,22 @@ class CausalFactorsMixin:
         so that a refused reset is refused before Gymnasium's wrappers count it as a reset."""
         self._check_options(options)
 
-    def check_intervention(self, do: object) -> dict[str, float]:
-        """``do`` validated as :meth:`intervene` (and ``reset(options={"do": ...})``) validate it:
-        the values as floats, or the same ``ValueError``. Changes nothing."""
-        return self._check_options({"do": do})[1]
+    def check_intervention(self, do: object, *, override_randomized: bool = False) -> dict[str, float]:
+        """``do`` validated as :meth:`intervene` validates it: the values as floats, or the same
+        ``ValueError``. Changes nothing."""
+        if not isinstance(override_randomized, bool):
+            raise ValueError(f"'override_randomized' must be True or False, got {override_randomized!r}")
+        checked = self._check_do(do)
+        clash = sorted(set(checked) & set(self._randomize))
+        if clash and not override_randomized:
+            raise ValueError(f"factor(s) {clash} are randomized at every reset (randomize={self._randomize}): "
+                             "intervene(..., override_randomized=True) sets them for the rest of this episode, "
+                             "within their bounds and beyond the randomized range if need be (the next reset "
+                             "draws them again)")
+        return checked
 
-    def intervene(self, do: Mapping[str, float] | None = None, *, undo: bool = False) -> dict[str, float]:
+    def intervene(self, do: Mapping[str, float] | None = None, *, undo: bool = False,
+                  override_randomized: bool = False) -> dict[str, float]:
         """Change causal factors now, in the middle of an episode; return the values in force.
 
         The episode goes on from its current state under the new values: the next ``step`` is
@@ -352,17 +364,26 @@ class CausalFactorsMixin:
         values the episode started with (before a ``do`` given in the same call). Every ``step``
         reports them in ``info["intervention"]`` while any are in force.
 
+        A factor the env draws at every reset (``randomize=``, the seen factor of a training
+        distribution) is refused unless ``override_randomized=True``: then it takes the given
+        value for the rest of the episode, beyond the randomized range if need be (its bounds
+        still hold), and the next reset draws it again. That is how to push the seen factor
+        beyond the range a policy was trained on in the middle of an episode.
+
         Args:
-            do: factor name -> value, checked exactly as ``reset(options={"do": ...})`` checks it.
+            do: factor name -> value, checked exactly as ``reset(options={"do": ...})`` checks it
+                (except for randomized factors, see above).
             undo: first restore the values the episode started with.
+            override_randomized: allow factors that are randomized at every reset.
 
         Raises:
-            ValueError: ``do`` or ``undo`` is malformed, a value is out of bounds, or a factor is
-                randomized at every reset; nothing has changed then.
+            ValueError: ``do``, ``undo`` or ``override_randomized`` is malformed, a value is out of
+                bounds, or a factor is randomized at every reset and ``override_randomized`` is
+                false; nothing has changed then.
         """
         if not isinstance(undo, bool):
             raise ValueError(f"'undo' must be True or False, got {undo!r}")
-        checked = self.check_intervention(do)  # raises before any change
+        checked = self.check_intervention(do, override_randomized=override_randomized)  # raises before any change
         intervention = {} if undo else dict(self._intervention)
         intervention.update(checked)
         values = {**self._episode_factors, **intervention}

@@ -9,7 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["CheckedReset", "ScheduledIntervention"]
+__all__ = ["CheckedReset", "ScheduledIntervention", "ForwardsInterventions"]
 
 
 #: The largest step ``at_step`` may name: a range's step is drawn as a 64-bit integer.
@@ -30,7 +30,38 @@ def _check_step(at_step: object) -> tuple[int, int]:
                      f"them, low <= high; got {at_step!r}")
 
 
-class CheckedReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class ForwardsInterventions:
+    """Gives a wrapper the intervention methods of the env inside it.
+
+    Gymnasium's wrappers forward no attributes (``env.intervene`` on a ``gym.make`` env would be an
+    ``AttributeError``), so the GalilAI wrappers forward these two to ``env.unwrapped``:
+    :meth:`~galilai_envs.CausalFactorsMixin.intervene` and
+    :meth:`~galilai_envs.CausalFactorsMixin.check_intervention`. Inside wrappers of other
+    libraries, ``env.unwrapped.intervene`` reaches it all the same.
+    """
+
+    env: gym.Env
+
+    def _causal_method(self, name: str) -> Any:
+        method = getattr(self.env.unwrapped, name, None)
+        if not callable(method):
+            raise ValueError(f"{type(self.env.unwrapped).__name__} has no causal factors to intervene on")
+        return method
+
+    def intervene(self, do: Mapping[str, float] | None = None, *, undo: bool = False,
+                  override_randomized: bool = False) -> dict[str, float]:
+        """``env.unwrapped.intervene(...)``: change causal factors now, mid-episode; the values in force."""
+        result: dict[str, float] = self._causal_method("intervene")(do, undo=undo,
+                                                                    override_randomized=override_randomized)
+        return result
+
+    def check_intervention(self, do: object, *, override_randomized: bool = False) -> dict[str, float]:
+        """``env.unwrapped.check_intervention(...)``: ``do`` validated as :meth:`intervene` would; changes nothing."""
+        result: dict[str, float] = self._causal_method("check_intervention")(do, override_randomized=override_randomized)
+        return result
+
+
+class CheckedReset(ForwardsInterventions, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Checks ``reset``'s options before any inner wrapper sees the reset.
 
     ``gym.make`` puts ``TimeLimit``, ``OrderEnforcing`` and the passive env checker around an env,
@@ -53,7 +84,7 @@ class CheckedReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self.env.reset(seed=seed, options=options)
 
 
-class ScheduledIntervention(gym.Wrapper):
+class ScheduledIntervention(ForwardsInterventions, gym.Wrapper):
     """Intervene on causal factors at one step of every episode: a shift that starts mid-episode.
 
     Before the action of step ``k`` (counted from 0 after each reset) the wrapper calls
@@ -73,18 +104,23 @@ class ScheduledIntervention(gym.Wrapper):
         do: factor name -> value, checked now as ``reset(options={"do": ...})`` checks it.
         at_step: the step of the intervention, or a ``(low, high)`` range to draw it from (steps
             from 0 to :data:`MAX_STEP`).
+        override_randomized: allow factors the env draws at every reset (``randomize=``): the
+            shift then sets them beyond their randomized range if need be, as
+            ``intervene(..., override_randomized=True)`` does.
 
     Raises:
         ValueError: ``do`` or ``at_step`` is malformed (a step beyond :data:`MAX_STEP` too, which
             no reset could draw); no env is changed.
     """
 
-    def __init__(self, env: gym.Env, do: Mapping[str, float], at_step: int | tuple[int, int]) -> None:
-        super().__init__(env)
+    def __init__(self, env: gym.Env, do: Mapping[str, float], at_step: int | tuple[int, int],
+                 override_randomized: bool = False) -> None:
         check = getattr(env.unwrapped, "check_intervention", None)
         if check is None:
             raise ValueError(f"{type(env.unwrapped).__name__} has no causal factors to intervene on")
-        self.do = check(do)
+        self.do = check(do, override_randomized=override_randomized)
+        self.override_randomized = override_randomized
+        super().__init__(env)
         self.at_step = _check_step(at_step)
         self._rng = np.random.default_rng()
         self._t = 0
@@ -102,7 +138,7 @@ class ScheduledIntervention(gym.Wrapper):
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         if self._t == self._k:
-            self.env.unwrapped.intervene(self.do)  # type: ignore[attr-defined]
+            self.env.unwrapped.intervene(self.do, override_randomized=self.override_randomized)  # type: ignore[attr-defined]
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["intervention_step"] = self._k
         info["shifted"] = self._t >= self._k

@@ -156,3 +156,46 @@ def test_scheduled_intervention_checks_its_do_at_construction(bad, match):
 def test_scheduled_intervention_checks_its_step(at_step):
     with pytest.raises(ValueError, match="at_step"):
         ScheduledIntervention(gym.make("GalilAI/Hopper-v0"), SHIFTED, at_step=at_step)
+
+
+def test_gym_make_envs_and_the_scheduled_shift_forward_intervene():
+    env = gym.make("GalilAI/Hopper-v0")  # CheckedReset outermost, then Gymnasium's own wrappers
+    env.reset(seed=0)
+    assert env.intervene(SHIFTED)["gravity"] == SHIFTED["gravity"] == env.unwrapped.causal_factors["gravity"]
+    assert env.check_intervention({"mass": 2}) == {"mass": 2.0}
+    assert env.intervene(undo=True)["gravity"] == pytest.approx(-9.81)
+    scheduled = ScheduledIntervention(gym.make("GalilAI/Hopper-v0"), SHIFTED, at_step=3)
+    scheduled.reset(seed=0)
+    assert scheduled.intervene({"mass": 1.5})["mass"] == 1.5
+
+
+def test_a_randomized_factor_is_refused_mid_episode_unless_overridden():
+    env = gym.make("GalilAI/Hopper-v0", randomize={"mass": (0.2, 2.0)})
+    env.reset(seed=0)
+    drawn = env.unwrapped.causal_factors
+    with pytest.raises(ValueError, match=r"randomized at every reset.*override_randomized=True") as refused:
+        env.intervene({"mass": 3.0})
+    assert "'do'" not in str(refused.value)  # the user called intervene, not reset(options={"do": ...})
+    assert env.unwrapped.causal_factors == drawn
+    # pushing the seen factor beyond its range, for the rest of the episode
+    assert env.intervene({"mass": 3.0}, override_randomized=True)["mass"] == 3.0
+    assert env.step(np.zeros(3))[4]["intervention"] == {"mass": 3.0}
+    with pytest.raises(ValueError, match="outside its bounds"):  # the factor's bounds still hold
+        env.intervene({"mass": 50.0}, override_randomized=True)
+    with pytest.raises(ValueError, match="override_randomized"):
+        env.intervene({"mass": 3.0}, override_randomized="yes")
+    _, info = env.reset(seed=1)
+    assert 0.2 <= info["causal_factors"]["mass"] <= 2.0  # the next reset draws it again
+    with pytest.raises(ValueError, match=r"cannot be set with 'do'.*override_randomized=True"):
+        env.reset(options={"do": {"mass": 3.0}})  # a reset's do still cannot fix it for good
+
+
+def test_a_scheduled_shift_of_a_randomized_factor():
+    base = gym.make("GalilAI/Hopper-v0", randomize={"mass": (0.2, 2.0)})
+    with pytest.raises(ValueError, match="override_randomized"):
+        ScheduledIntervention(base, {"mass": 3.0}, at_step=2)
+    env = ScheduledIntervention(base, {"mass": 3.0}, at_step=2, override_randomized=True)
+    env.reset(seed=0)
+    infos = [env.step(np.zeros(3))[4] for _ in range(4)]
+    assert [i["shifted"] for i in infos] == [False, False, True, True]
+    assert infos[-1]["intervention"] == {"mass": 3.0}

@@ -362,3 +362,9 @@ def test_monitor_refuses_bad_response_choices_before_touching_the_env():
         OODMonitorWrapper(hopper(), det, 1.0, response="panic")
     with pytest.raises(ValueError, match="fallback"):
         OODMonitorWrapper(hopper(), det, 1.0, response="fallback", fallback=3)
+
+
+def test_monitor_forwards_intervene():
+    env = OODMonitorWrapper(hopper(), CountingStepDetector(), 1.0)
+    env.reset(seed=0)
+    assert env.intervene({"gravity": -15.0})["gravity"] == -15.0

@@ -186,3 +186,12 @@ def test_an_env_without_causal_factors_counts_a_reset_with_options_as_a_change()
     assert det.calls == 1
     wrapped.reset(options={"x_init": 0.5, "y_init": 0.5})  # the user changed how the env starts
     assert det.calls == 2
+
+
+def test_the_wrapper_forwards_intervene_to_the_env():
+    wrapped = OOTDProbeWrapper(gym.make("GalilAI/Hopper-v0"), CountingDetector())
+    wrapped.reset(seed=0)
+    assert wrapped.intervene({"gravity": -15.0})["gravity"] == -15.0
+    assert wrapped.step(wrapped.action_space.sample())[4]["intervention"] == {"gravity": -15.0}
+    with pytest.raises(ValueError, match="no causal factors"):
+        OOTDProbeWrapper(gym.make("Pendulum-v1"), CountingDetector()).intervene({"gravity": 1.0})

@@ -16,6 +16,7 @@ from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.calibration import AlarmThreshold
 from galilai_detect.passive.transitions import Transitions
 from galilai_detect.wrapper import ResponseMixin
+from galilai_envs.wrappers import ForwardsInterventions
 
 __all__ = ["OODMonitorWrapper"]
 
@@ -40,7 +41,7 @@ def _width(env: gym.Env, space: gym.Space, what: str) -> int:
     return 1 if isinstance(space, spaces.Discrete) else int(np.prod(space.shape, dtype=np.int64))
 
 
-class OODMonitorWrapper(ResponseMixin, gym.Wrapper):
+class OODMonitorWrapper(ResponseMixin, ForwardsInterventions, gym.Wrapper):
     """Watch an env's transitions with a fitted passive detector; raise a sticky alarm; respond to it.
 
     Every ``step`` scores the transition it just made, ``(previous obs, action, new obs)``, feeds the
