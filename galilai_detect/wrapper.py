@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 
 from galilai_detect.detection import Detection, Detector
-from galilai_envs.wrappers import ForwardsInterventions
 from galilai_detect.harm import HarmCheck, HarmReference, assess_harm
+from galilai_envs.wrappers import ForwardsInterventions
 
 __all__ = ["OOTDProbeWrapper", "ResponseMixin", "SafeStop", "StaleVerdictWarning", "PROBE_WHEN", "ON_CHANGE",
            "RESPONSES", "VERDICTS"]
@@ -144,8 +144,8 @@ class OOTDProbeWrapper(ResponseMixin, ForwardsInterventions, gym.Wrapper, gym.ut
     the interventions in force (``reset(options={"do": ...})`` or ``{"undo": True}``), ``on_change``
     says what happens to it: ``"reprobe"`` probes again after that reset (the default; under
     ``when="manual"`` the default is ``"warn"``, since the wrapper then never probes by itself),
-    ``"warn"`` keeps the verdict and warns (:class:`StaleVerdictWarning`; :attr:`stale` is true
-    until the next probe), ``"ignore"`` keeps it silently. A change is read from what the env
+    ``"warn"`` keeps the verdict and warns once per change (:class:`StaleVerdictWarning`;
+    :attr:`stale` is true until the next probe), ``"ignore"`` keeps it silently. A change is read from what the env
     reports of itself, ``env.unwrapped.causal_factors`` (the values of the factors it does not
     draw at every reset) and ``randomized_factors`` (the ranges of those it does), compared with
     what they were at the probe; it only decides *when* to probe, never the verdict, which the
@@ -291,13 +291,13 @@ class OOTDProbeWrapper(ResponseMixin, ForwardsInterventions, gym.Wrapper, gym.ut
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_obs = obs
         self._resets_with_options += bool(options)  # the key of an env that reports no causal factors
-        key = self._interventions()
+        key, previous = self._interventions(), self._seen_key
         changed, self._seen_key = self._probed_once and key != self._probed_key, key
         if self.when == "every_reset" or (self.when == "first_reset" and not self._probed_once):
             self.probe()  # after the reset: the interventions of this episode are in force
         elif changed and self.on_change == "reprobe":
             self.probe()
-        elif changed and self.on_change == "warn":
+        elif changed and self.on_change == "warn" and key != previous:  # once per change, not every reset
             warnings.warn(StaleVerdictWarning(
                 "this reset changed the interventions in force since the env was probed: the verdict "
                 f"(ootd={self.flagged}) is of the env as it was; call probe(), or wrap with on_change='reprobe'"),

@@ -153,7 +153,10 @@ def test_on_change_warn_keeps_the_verdict_and_says_it_is_stale():
     with pytest.warns(StaleVerdictWarning, match="probe"):
         _, info = wrapped.reset(options={"do": {"gravity_x": 10.0}})
     assert info["ootd"] is False and wrapped.stale and det.calls == 1
-    assert wrapped.probe().is_ootd and not wrapped.stale
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        wrapped.reset()  # still stale, but no new change: no second warning
+    assert wrapped.stale and wrapped.probe().is_ootd and not wrapped.stale
 
 
 def test_on_change_ignore_and_manual_probing():
