@@ -66,6 +66,7 @@ class Args:
     seed: int = 0
     plot: str = "deployment.png"
     markdown: str = ""  # also write the table and totals into this Markdown file
+    torch_threads: int = 1  # torch.set_num_threads for the policy's network: one is fastest for a small MLP
 
 
 def parse_args() -> Args:
@@ -89,6 +90,11 @@ def episode(env: gym.Env, policy, steps: int, seed: int) -> tuple[float, dict]:
 
 def main() -> None:
     args = parse_args()
+    if args.torch_threads < 1:
+        raise SystemExit(f"--torch-threads must be at least 1, got {args.torch_threads}")
+    import torch  # the policy's network is torch's (SB3)
+
+    torch.set_num_threads(args.torch_threads)
     policy = policies.load(args.robot)
     dist = policy.distribution
     print(f"{args.robot}: reference policy trained on {dict(dist.seen)}; fitting the detector on the same")

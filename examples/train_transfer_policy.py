@@ -5,6 +5,10 @@ the deployment script fits its detector on exactly the distribution the policy s
 
     python examples/train_transfer_policy.py                   # short default budget
     python examples/train_transfer_policy.py --timesteps 1000000 --algo sac
+
+Torch runs on one thread unless ``--torch-threads`` says otherwise: SB3's policies are small
+MLPs, and on a shared two-core machine 8,000 PPO steps took 4 min 10 s with torch's default of
+one thread per core against 10 s with one.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from stable_baselines3 import PPO, SAC
 
 from galilai_envs import TaskDistribution
@@ -28,6 +33,7 @@ class Args:
     mass_high: float = 2.0
     seed: int = 0
     out: str = "runs/hopper-mass"  # writes policy.zip and distribution.json here
+    torch_threads: int = 1  # torch.set_num_threads: one is fastest for these small networks
 
 
 def parse_args() -> Args:
@@ -39,6 +45,9 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    if args.torch_threads < 1:
+        raise SystemExit(f"--torch-threads must be at least 1, got {args.torch_threads}")
+    torch.set_num_threads(args.torch_threads)
     dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (args.mass_low, args.mass_high)})
     if args.algo == "ppo":
         venv = dist.make_vec_env(n_envs=args.n_envs, seed=args.seed)

@@ -22,7 +22,7 @@ the same package versions). Every seed descends from the run seed by ``SeedSeque
   seeded with it, and ``detect(test_env, seed=cell_seed)`` gets it.
 
 Execution settings that do not change results (:data:`EXECUTION_DEFAULTS`: one thread per
-worker, since the workers are the parallelism, and no progress bars) go to the detectors whose
+worker and one torch thread, since the workers are the parallelism, and no progress bars) go to the detectors whose
 constructors take them, unless the sweep sets them (:func:`galilai_detect.registry.make_detector`).
 They are not part of the detector's identity.
 """
@@ -62,7 +62,7 @@ __all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cel
            "EXECUTION_DEFAULTS"]
 
 #: Constructor arguments filled in when a sweep does not set them (results do not depend on them).
-EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "progress": False}
+EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "torch_threads": 1, "progress": False}
 
 Cell = tuple[float, float]
 

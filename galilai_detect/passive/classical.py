@@ -9,6 +9,7 @@ import numpy as np
 
 from galilai_detect.passive.base import PassiveDetector, standardiser
 from galilai_detect.passive.transitions import Transitions
+from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 
 __all__ = ["GaussianDetector", "KNNDetector", "LinearGaussianDetector", "ledoit_wolf"]
 
@@ -107,10 +108,12 @@ class KNNDetector(PassiveDetector):
         max_train: Most training rows kept (>= k).
         chunk_size: Query rows per distance matrix.
         seed: Seed of the subset drawn when there are more than ``max_train`` rows.
+        torch_threads: Torch threads of batched scores (default 1; ``None``: torch's own
+            setting). See :mod:`galilai_detect.torch_threads`.
     """
 
     def __init__(self, *, k: int = 5, max_train: int = 20_000, chunk_size: int = 1024,
-                 seed: int | None = 0) -> None:
+                 seed: int | None = 0, torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
         super().__init__(seed=seed)
         for name, value in (("k", k), ("max_train", max_train), ("chunk_size", chunk_size)):
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
@@ -118,6 +121,7 @@ class KNNDetector(PassiveDetector):
         if max_train < k:
             raise ValueError(f"max_train ({max_train}) must be at least k ({k})")
         self.k, self.max_train, self.chunk_size = int(k), int(max_train), int(chunk_size)
+        self.torch_threads = check_torch_threads(torch_threads)
 
     @property
     def min_transitions(self) -> int:  # type: ignore[override]
@@ -141,7 +145,7 @@ class KNNDetector(PassiveDetector):
 
         q = torch.from_numpy((transitions.features() - self.mean_) / self.std_)
         out = np.empty(len(q))
-        with torch.inference_mode():
+        with torch_threads(self.torch_threads), torch.inference_mode():
             for start in range(0, len(q), self.chunk_size):
                 c = q[start:start + self.chunk_size]
                 d2 = torch.addmm(c.square().sum(dim=1, keepdim=True) + self.train_sq_, c, self.train_.T, alpha=-2.0)
@@ -161,7 +165,8 @@ class KNNDetector(PassiveDetector):
             return float(near.clamp_min(0.0).sqrt().mean())
 
     def get_params(self) -> dict[str, Any]:
-        return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size}
+        return {**super().get_params(), "k": self.k, "max_train": self.max_train, "chunk_size": self.chunk_size,
+                "torch_threads": self.torch_threads}
 
 
 class LinearGaussianDetector(PassiveDetector):

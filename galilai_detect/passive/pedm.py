@@ -14,6 +14,7 @@ from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.transitions import Transitions
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
 from galilai_detect.pnn.training import check_fit_arguments
+from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 
 __all__ = ["PEDMDetector", "SCORES"]
 
@@ -61,11 +62,14 @@ class PEDMDetector(PassiveDetector):
         chunk_size: Rows per forward when scoring.
         score: ``"nll"`` or ``"error"`` (above).
         seed: Seed of the ensemble's weights, bootstrap resamples and minibatch orders.
+        torch_threads: Torch threads of the fit and of batched scores (default 1, fastest for
+            networks this small; ``None``: torch's own setting). See
+            :mod:`galilai_detect.torch_threads`.
     """
 
     def __init__(self, *, ensemble_size: int = 5, hidden_sizes: Sequence[int] = (200, 200), epochs: int = 40,
                  batch_size: int = 256, lr: float = 1e-3, chunk_size: int = 8192, score: str = "nll",
-                 seed: int | None = 0) -> None:
+                 seed: int | None = 0, torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
         super().__init__(seed=seed)
         if score not in SCORES:
             raise ValueError(f"score must be one of {SCORES}, got {score!r}")
@@ -77,19 +81,25 @@ class PEDMDetector(PassiveDetector):
         self.ensemble_size, self.hidden_sizes = int(ensemble_size), tuple(int(h) for h in hidden_sizes)
         self.epochs, self.batch_size, self.lr, self.chunk_size = epochs, batch_size, lr, chunk_size
         self.score_kind = score
+        self.torch_threads = check_torch_threads(torch_threads)
         self.model: ProbabilisticEnsemble | None = None
 
     def _fit(self, transitions: Transitions) -> None:
         model = ProbabilisticEnsemble(transitions.obs_dim, transitions.action_dim, ensemble_size=self.ensemble_size,
                                       hidden_sizes=self.hidden_sizes)
-        model.fit(transitions.obs.astype(np.float32), transitions.actions.astype(np.float32),
-                  transitions.next_obs.astype(np.float32), epochs=self.epochs, batch_size=self.batch_size,
-                  lr=self.lr, seed=self.seed)
+        with torch_threads(self.torch_threads):
+            model.fit(transitions.obs.astype(np.float32), transitions.actions.astype(np.float32),
+                      transitions.next_obs.astype(np.float32), epochs=self.epochs, batch_size=self.batch_size,
+                      lr=self.lr, seed=self.seed)
         model.eval()
         self._rows = _NumpyEnsemble(model)
         self.model = model  # only once it trained: a failed fit keeps the previous model
 
     def _score(self, transitions: Transitions) -> np.ndarray:
+        with torch_threads(self.torch_threads):
+            return self._score_batch(transitions)
+
+    def _score_batch(self, transitions: Transitions) -> np.ndarray:
         assert self.model is not None
         x = np.concatenate([transitions.obs, transitions.actions], axis=1)
         with np.errstate(over="ignore"):  # beyond float32: inf, and such rows are scored again below
@@ -137,7 +147,7 @@ class PEDMDetector(PassiveDetector):
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),
                 "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size,
-                "score": self.score_kind}
+                "score": self.score_kind, "torch_threads": self.torch_threads}
 
 
 class _NumpyEnsemble:

@@ -39,6 +39,7 @@ from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
 from galilai_detect.pnn.kl import kl_score
 from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
 from galilai_detect.seeding import Stream, derive_seed
+from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["PNNDetector"]
@@ -75,6 +76,9 @@ class PNNDetector(ActiveDetector):
         guarantee: ``"marginal"`` (default: each probe costs a model) or ``"conditional"``, as for
             :class:`~galilai_detect.GalilAIDetector` (45 probes for 0.05 with ``delta=0.1``).
         delta: the conditional guarantee's ``delta``.
+        torch_threads: torch threads of every model's training and KL score (default 1, fastest
+            for networks this small; ``None``: torch's own setting). ``n_threads`` is the experiment
+            backend's workers, a separate setting. See :mod:`galilai_detect.torch_threads`.
 
     With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
     ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
@@ -87,7 +91,8 @@ class PNNDetector(ActiveDetector):
                  lr: float = 1e-3, calibration_seeds: int = 5, calibration_envs: int = 3,
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
-                 n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1) -> None:
+                 n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1,
+                 torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
                          progress=progress, guarantee=guarantee, delta=delta)
@@ -105,6 +110,7 @@ class PNNDetector(ActiveDetector):
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
         self.calibration_seeds = int(calibration_seeds)
         self.calibration_envs = int(calibration_envs)
+        self.torch_threads = check_torch_threads(torch_threads)
         self.threshold = None if threshold is None else float(threshold)
         self.plans: np.ndarray | None = None  # (n, n_actions, action_dim): the experiments
         self.hold: int | None = None
@@ -149,13 +155,15 @@ class PNNDetector(ActiveDetector):
     def _fit_model(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> ProbabilisticEnsemble:
         s, a, s_next = data
         model = ProbabilisticEnsemble(s.shape[1], a.shape[1], **self.model_params)
-        model.fit(s, a, s_next, seed=seed, **self.train_params)
+        with torch_threads(self.torch_threads):
+            model.fit(s, a, s_next, seed=seed, **self.train_params)
         return model
 
     def _score(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> float:
         assert self.model is not None
         test_model = self._fit_model(data, seed)
-        return kl_score(test_model, self.model, data[0], data[1])
+        with torch_threads(self.torch_threads):
+            return kl_score(test_model, self.model, data[0], data[1])
 
     # -- public API ------------------------------------------------------------------------------
     def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
@@ -290,7 +298,7 @@ class PNNDetector(ActiveDetector):
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
                 "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes,
-                "guarantee": self.guarantee, "delta": self.delta}
+                "guarantee": self.guarantee, "delta": self.delta, "torch_threads": self.torch_threads}
 
     def get_state(self) -> DetectorState:
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""

@@ -232,6 +232,11 @@ class ProbabilisticEnsemble(torch.nn.Module):
         the last bits of matrix products). ``seed=None`` draws a seed from OS entropy; it is
         recorded in ``fit_info["seed"]``.
 
+        Threads: torch's current setting (``torch.get_num_threads()``, one per core unless set).
+        For networks this small one thread is faster, much faster on a busy machine: the
+        detectors train inside :func:`galilai_detect.torch_threads.torch_threads` (one thread by
+        default); a direct caller can do the same, ``with torch_threads(1): model.fit(...)``.
+
         Args:
             states: Array of shape (N, state_dim), finite, N >= 2.
             actions: Array of shape (N, action_dim), finite.
