@@ -8,6 +8,21 @@ of their own, :data:`PASSIVE_DETECTORS` and :func:`make_passive_detector`: ``"pe
 ``"gaussian"``, ``"knn"``, ``"linear"`` or ``"package.module:ClassName"`` (a class with ``fit(transitions)`` and
 ``score(transitions)``).
 
+Installed packages add detectors by short name through entry points: a package whose
+``pyproject.toml`` declares::
+
+    [project.entry-points."galilai_detect.detectors"]
+    fixed-probe = "my_package.detectors:FixedProbeDetector"
+
+    [project.entry-points."galilai_detect.passive_detectors"]
+    my-passive = "my_package.passive:MyPassiveDetector"
+
+makes ``make_detector("fixed-probe")`` (and ``name = "fixed-probe"`` in a sweep) import
+``my_package.detectors`` and use its class, in any process whose import path holds the package
+(the harness's worker processes included), whatever the current directory. The built-in names
+come first: an entry point of the same name is ignored. :func:`registered_detectors` lists the
+names the installed packages register.
+
 Execution settings are constructor arguments that change how a detector runs but not what it
 computes (``n_threads``, ``progress``): :func:`make_detector` passes those a constructor accepts
 and leaves the others out, so a caller such as the benchmark harness can ask every detector for
@@ -17,6 +32,7 @@ one thread and no progress bars without knowing its constructor.
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import inspect
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -24,8 +40,9 @@ from typing import Any
 from galilai_detect.detection import Detector
 
 __all__ = ["DETECTORS", "make_detector", "resolve_detector_class", "import_named", "DetectorImportError",
-           "accepted_settings", "detector_params",
-           "PASSIVE_DETECTORS", "make_passive_detector", "resolve_passive_detector_class"]
+           "accepted_settings", "detector_params", "registered_detectors", "ENTRY_POINT_GROUP",
+           "PASSIVE_ENTRY_POINT_GROUP", "PASSIVE_DETECTORS", "make_passive_detector", "resolve_passive_detector_class",
+           "registry_name"]
 
 #: Built-in detectors: name -> "module:Class" (imported lazily: the PNN needs torch).
 DETECTORS: dict[str, str] = {
@@ -40,6 +57,32 @@ PASSIVE_DETECTORS: dict[str, str] = {
     "knn": "galilai_detect.passive.classical:KNNDetector",
     "linear": "galilai_detect.passive.classical:LinearGaussianDetector",
 }
+
+
+#: Entry-point group under which installed packages register detectors by short name.
+ENTRY_POINT_GROUP = "galilai_detect.detectors"
+#: Entry-point group of passive detectors (:data:`PASSIVE_DETECTORS`'s counterpart).
+PASSIVE_ENTRY_POINT_GROUP = "galilai_detect.passive_detectors"
+
+
+def registered_detectors(group: str = ENTRY_POINT_GROUP) -> dict[str, str]:
+    """The detectors installed packages register in ``group``: short name -> ``"module:attr"``.
+
+    Read from the packages' metadata on ``sys.path`` at every call (no import happens here).
+
+    Raises:
+        ValueError: Two packages register one name for different classes.
+    """
+    found: dict[str, tuple[str, str]] = {}
+    for ep in importlib.metadata.entry_points(group=group):
+        target = f"{ep.module}:{ep.attr}" if ep.attr else ep.module
+        dist = getattr(ep.dist, "name", None) or "?"
+        if ep.name in found and found[ep.name][0] != target:
+            raise ValueError(f"the detector name {ep.name!r} ({group}) is registered twice: {found[ep.name][0]} "
+                             f"by {found[ep.name][1]} and {target} by {dist}; uninstall one or use "
+                             "'package.module:ClassName'")
+        found.setdefault(ep.name, (target, dist))
+    return {name: target for name, (target, _) in sorted(found.items())}
 
 
 class DetectorImportError(ValueError):
@@ -63,14 +106,35 @@ def import_named(target: str, what: str) -> Any:
     return found
 
 
-def _resolve(name: object, registry: Mapping[str, str], kind: str) -> tuple[str, Any]:
-    """``(target, object)`` for a built-in name of ``registry`` or a ``"package.module:ClassName"``."""
+def _resolve(name: object, registry: Mapping[str, str], kind: str, group: str) -> tuple[str, Any]:
+    """``(target, object)`` for a built-in name of ``registry``, a name an installed package
+    registers in the entry-point ``group``, or a ``"package.module:ClassName"``."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"a {kind} name must be a non-empty string, got {name!r}")
     target = registry.get(name, name)
     if ":" not in target:
-        raise ValueError(f"unknown {kind} {name!r}; use one of {sorted(registry)} or 'package.module:ClassName'")
+        installed = registered_detectors(group)
+        if name not in installed:
+            others = sorted(set(installed) - set(registry))
+            names = sorted(registry) + others
+            raise ValueError(f"unknown {kind} {name!r}; use one of {names} or 'package.module:ClassName'")
+        target = installed[name]
     return target, import_named(target, f"{kind} {name!r}")
+
+
+def registry_name(cls: type, passive: bool = False) -> str:
+    """The name a detector class is built by: its built-in or registered short name, else
+    ``"module:ClassName"`` (what a save records, so that it loads wherever the class imports)."""
+    target = f"{cls.__module__}:{cls.__qualname__}"
+    registry, group = (PASSIVE_DETECTORS, PASSIVE_ENTRY_POINT_GROUP) if passive else (DETECTORS, ENTRY_POINT_GROUP)
+    for name, value in registry.items():
+        if value == target:
+            return name
+    try:
+        installed = registered_detectors(group)
+    except ValueError:  # an ambiguous registration elsewhere: the full name still works
+        installed = {}
+    return next((name for name, value in installed.items() if value == target and name not in registry), target)
 
 
 def _accepts(function: Callable[..., Any], name: str) -> bool:
@@ -86,13 +150,14 @@ def resolve_detector_class(name: str) -> type:
     """The detector class called ``name``.
 
     Args:
-        name: A built-in name (:data:`DETECTORS`) or ``"package.module:ClassName"``.
+        name: A built-in name (:data:`DETECTORS`), a name an installed package registers
+            (:func:`registered_detectors`) or ``"package.module:ClassName"``.
 
     Raises:
         ValueError: The name is malformed or unknown, its module does not import, or the class
             lacks ``fit`` or a ``detect`` that takes ``seed``.
     """
-    target, cls = _resolve(name, DETECTORS, "detector")
+    target, cls = _resolve(name, DETECTORS, "detector", ENTRY_POINT_GROUP)
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "detect", None))):
         raise ValueError(f"{target} is not a detector: it needs fit(train_envs, seed=None) and "
                          "detect(test_env, seed=None)")
@@ -153,13 +218,14 @@ def resolve_passive_detector_class(name: str) -> type:
     """The passive detector class called ``name``.
 
     Args:
-        name: A built-in name (:data:`PASSIVE_DETECTORS`) or ``"package.module:ClassName"``.
+        name: A built-in name (:data:`PASSIVE_DETECTORS`), a name an installed package registers
+            (``registered_detectors(PASSIVE_ENTRY_POINT_GROUP)``) or ``"package.module:ClassName"``.
 
     Raises:
         ValueError: The name is malformed or unknown, its module does not import, or the class
             lacks ``fit`` or ``score``.
     """
-    target, cls = _resolve(name, PASSIVE_DETECTORS, "passive detector")
+    target, cls = _resolve(name, PASSIVE_DETECTORS, "passive detector", PASSIVE_ENTRY_POINT_GROUP)
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "score", None))):
         raise ValueError(f"{target} is not a passive detector: it needs fit(transitions) and score(transitions)")
     return cls

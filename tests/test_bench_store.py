@@ -68,8 +68,11 @@ def test_fit_failure_marks_the_units_cells(tmp_path):
 
 def test_unavailable_detector_skipped_or_refused(tmp_path):
     sweep = tiny_sweep(detectors=[DetectorSpec(FAKE), DetectorSpec("no_such_module_xyz:Det", label="ghost")], seeds=1)
+    with pytest.raises(ValueError, match="cannot be imported here.*'ghost'.*skip_unavailable=True"):
+        run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    assert not (tmp_path / DB_NAME).exists()
     with pytest.warns(UserWarning, match="skipping detector 'ghost'"):
-        summary = run_sweep(sweep, tmp_path, executor="inline", progress=False)
+        summary = run_sweep(sweep, tmp_path, executor="inline", progress=False, skip_unavailable=True)
     assert summary.ok == 4 and "ghost" in summary.skipped_detectors
     with pytest.raises(ValueError, match="not available"):
         run_sweep(sweep, tmp_path, detectors=["ghost"], executor="inline", progress=False)

@@ -1,8 +1,9 @@
-"""``galilai bench``: list the shipped sweeps, run a sweep, report a run directory.
+"""``galilai bench``: list the shipped sweeps, run a sweep, report a run directory, show its errors.
 
 Exit codes of ``run``: 0 when every row computed is ``ok``, 1 when some cells are recorded as
-errors (rerun the same command to retry them), 2 for bad arguments, 130 when interrupted
-(finished rows are kept; rerun to continue).
+errors (rerun the same command to retry them; ``galilai bench errors DIR`` shows their
+tracebacks), 2 for bad arguments (a detector that cannot be imported here among them, unless
+``--skip-unavailable``), 130 when interrupted (finished rows are kept; rerun to continue).
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ def _run(args: argparse.Namespace) -> int:
                                 workers=args.workers, address=args.address, keep_errors=args.keep_errors,
                                 cells_per_unit=args.cells_per_unit, progress=not args.no_progress,
                                 lease_seconds=args.lease_seconds, wait_for_others=not args.no_wait,
-                                journal_mode=args.journal_mode)
+                                journal_mode=args.journal_mode, skip_unavailable=args.skip_unavailable)
     except ValueError as e:
         print(f"galilai bench run: {e}", file=sys.stderr)
         return 2
@@ -87,8 +88,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{summary.in_progress_elsewhere} rows are still being computed by other drivers on this store",
               file=sys.stderr)
     if summary.errors:
-        print(f"{summary.errors} cells are recorded as errors (tracebacks in the store); "
-              "run the same command again to retry them", file=sys.stderr)
+        print(f"{summary.errors} cells are recorded as errors (`galilai bench errors {args.out}` shows their "
+              "tracebacks); run the same command again to retry them", file=sys.stderr)
         return 1
     return 0
 
@@ -127,6 +128,18 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _errors(args: argparse.Namespace) -> int:
+    from galilai_detect.bench.errors import error_rows, format_error_rows
+
+    try:
+        rows = error_rows(args.dir, detectors=args.detector, sweep=args.sweep)
+    except ValueError as e:
+        print(f"galilai bench errors: {e}", file=sys.stderr)
+        return 2
+    print(format_error_rows(rows, tracebacks=not args.no_traceback))
+    return 0
+
+
 def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``bench`` and its subcommands to the ``galilai`` parser's subcommands."""
     bench = sub.add_parser("bench", help="run the paper's heatmap sweeps and report them",
@@ -153,6 +166,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, metavar="N", help="worker processes / Ray tasks in flight (default: CPUs)")
     p.add_argument("--address", help="Ray cluster address (default: start a local cluster)")
     p.add_argument("--keep-errors", action="store_true", help="do not retry cells recorded as errors")
+    p.add_argument("--skip-unavailable", action="store_true",
+                   help="run the other detectors when some cannot be imported here (default: that is an error, "
+                        "exit code 2)")
     p.add_argument("--cells-per-unit", type=int, metavar="N",
                    help="cells per work unit (default: a whole seed, split only to keep workers busy)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -178,6 +194,15 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--from", dest="stored", metavar="DIR",
                    help="take the seconds from the rows of an earlier run in DIR instead of measuring")
     p.set_defaults(run=_plan)
+
+    p = bsub.add_parser("errors", help="the error rows of a run directory, with their tracebacks",
+                        description="Print every error row of DIR/results.db (a fit, calibration or detection "
+                                    "that raised, or a worker that died): where, what, and the traceback.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--detector", action="append", metavar="NAME", help="only this detector (label or name; repeatable)")
+    p.add_argument("--sweep", metavar="NAME", help="only the rows of this sweep")
+    p.add_argument("--no-traceback", action="store_true", help="one line per error, without the tracebacks")
+    p.set_defaults(run=_errors)
 
     p = bsub.add_parser("report", help="metrics table, CSVs and PNG heatmaps of a run directory")
     p.add_argument("dir", metavar="DIR")

@@ -115,26 +115,33 @@ def check_detector_params(sweep: AnySweep, spec: DetectorSpec) -> None:
         pass
 
 
-def _available(sweep: AnySweep, chosen: Sequence[str] | None) -> tuple[list[DetectorSpec], dict[str, str]]:
-    """The detectors to run and those skipped (label -> why): a detector whose module does not
-    import here is skipped, unless ``chosen`` names it; an unknown name, or params its constructor
+def _available(sweep: AnySweep, chosen: Sequence[str] | None,
+               skip_unavailable: bool = False) -> tuple[list[DetectorSpec], dict[str, str]]:
+    """The detectors to run and those skipped (label -> why). A detector whose module does not
+    import here is a ``ValueError`` naming every such detector, unless ``skip_unavailable`` (and
+    ``chosen`` does not name it): then it is skipped. An unknown name, or params its constructor
     refuses, is a ``ValueError`` (checked for every detector, before any cell runs)."""
     specs = list(sweep.select(chosen).detectors) if chosen else list(sweep.detectors)
     protocol = protocol_of(sweep)
-    usable, skipped = [], {}
+    usable, unavailable = [], {}
     for spec in specs:
         try:
             protocol.resolve_detector(spec.name)
         except DetectorImportError as e:
             if chosen:
                 raise ValueError(f"detector {spec.key!r} is not available: {e}") from None
-            skipped[spec.key] = str(e)
+            unavailable[spec.key] = str(e)
             continue
         except ValueError as e:
             raise ValueError(f"sweep {sweep.name!r}: detector {spec.key!r}: {e}") from None
         check_detector_params(sweep, spec)
         usable.append(spec)
-    return usable, skipped
+    if unavailable and not skip_unavailable:
+        listed = "; ".join(f"{label!r}: {why}" for label, why in unavailable.items())
+        raise ValueError(f"sweep {sweep.name!r}: {len(unavailable)} of its detectors cannot be imported here ({listed}). "
+                         "Install what they need, choose the others with --detector, or pass --skip-unavailable "
+                         "(skip_unavailable=True) to run the others without them")
+    return usable, unavailable
 
 
 def check_workers(workers: int | None) -> int | None:
@@ -209,7 +216,7 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
               executor: str | Executor = "local", workers: int | None = None, address: str | None = None,
               keep_errors: bool = False, cells_per_unit: int | None = None, progress: bool = True,
               lease_seconds: float = DEFAULT_LEASE_SECONDS, wait_for_others: bool = True,
-              journal_mode: str | None = None) -> RunSummary:
+              journal_mode: str | None = None, skip_unavailable: bool = False) -> RunSummary:
     """Run what ``sweep`` still lacks in ``out``/results.db and return a summary.
 
     Several drivers may run on one output directory at once (on one machine, or on several that
@@ -221,8 +228,7 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
             :class:`~galilai_detect.bench.passive_sweep.PassiveSweep` (rows in the store's
             ``passive_results`` table).
         out: Output directory (created); the database is ``out/results.db``.
-        detectors: Labels or names of the detectors to run (default: all the sweep's detectors
-            that can be imported; the others are skipped with a warning).
+        detectors: Labels or names of the detectors to run (default: all the sweep's detectors).
         executor: ``"local"``, ``"ray"``, ``"inline"`` or an :class:`Executor`.
         workers: Processes of the local pool / Ray tasks in flight.
         address: Ray cluster address (``executor="ray"``).
@@ -238,6 +244,9 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
         journal_mode: The SQLite journal mode of a new store (:data:`~galilai_detect.bench.store.JOURNAL_MODES`):
             ``"wal"`` (default), or ``"delete"`` for a directory that several machines share; an
             existing store keeps its own (None: whichever it has; another: ``ValueError``).
+        skip_unavailable: Run the sweep's other detectors when some cannot be imported here (an
+            optional dependency not installed), with a warning and their labels in
+            :attr:`RunSummary.skipped_detectors`; by default that is a ``ValueError``.
 
     Raises:
         ValueError: Before any cell runs: a bad setting (``workers`` or ``cells_per_unit``
@@ -245,7 +254,8 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
             writable; a file at ``out``/results.db that is not a sound results store (empty,
             corrupt, another database: it is left as it is, see :class:`ResultStore`); a factor
             or value the env refuses; a detector name no detector has, or params its
-            constructor refuses (:func:`check_detector_params`).
+            constructor refuses (:func:`check_detector_params`); a detector that cannot be
+            imported here, unless ``skip_unavailable``.
     """
     t0 = time.perf_counter()
     lease_seconds = check_lease_seconds(lease_seconds)
@@ -262,7 +272,7 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
     except (ImportError, gym.error.Error) as e:
         if executor != "ray":  # on Ray the env may exist only on the cluster's nodes: the workers will say
             raise ValueError(f"cannot load env {sweep.env_id!r}: {type(e).__name__}: {e}") from None
-    specs, skipped = _available(sweep, detectors)
+    specs, skipped = _available(sweep, detectors, skip_unavailable)
     for label, why in skipped.items():
         warnings.warn(f"skipping detector {label!r}: {why}", stacklevel=2)
     if not specs:
