@@ -6,7 +6,9 @@
   imported on first use, since it needs torch);
 * :class:`OOTDProbeWrapper`: a ``gymnasium.Wrapper`` that probes the env it wraps;
 * :class:`Detection`, :class:`Detector`: the result and the interface every detector shares;
-  :func:`make_detector`: detectors by name.
+  :func:`make_detector`: detectors by name;
+* :func:`fit_envs`: a :class:`~galilai_envs.TaskDistribution`'s training and probe envs, for a
+  ``fit`` of your own.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from galilai_detect.detection import CalibratedDetector, Detection, Detector
+from galilai_detect.fit_envs import FitEnvs, fit_envs
 from galilai_detect.galilai import CEMConfig, Experiment, GalilAIDetector
 from galilai_detect.registry import make_detector
 from galilai_detect.wrapper import OOTDProbeWrapper
@@ -22,7 +25,7 @@ if TYPE_CHECKING:
     from galilai_detect.pnn.detector import PNNDetector
 
 __all__ = ["Detection", "Detector", "CalibratedDetector", "GalilAIDetector", "PNNDetector", "Experiment",
-           "CEMConfig", "OOTDProbeWrapper", "make_detector"]
+           "CEMConfig", "OOTDProbeWrapper", "make_detector", "fit_envs", "FitEnvs"]
 __version__ = "0.1.0"
 
 

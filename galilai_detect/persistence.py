@@ -1,11 +1,11 @@
-"""Saving and loading fitted detectors, every kind the same way, without pickle.
+"""Saving and loading fitted detectors, every kind the same way (active and passive), without pickle.
 
 A detector gives its fitted state as a :class:`DetectorState` (``get_state()``) and is rebuilt
 from one (``from_state(state)``); this module writes that state to a directory and reads it back:
 
 | file | content |
 |---|---|
-| `detector.json` | format version, registry name, constructor parameters, fitted scalars and lists, backend name, signature, manifest |
+| `detector.json` | format version, kind (``"active"`` or ``"passive"``), registry name, constructor parameters, fitted scalars and lists, backend name, signature, manifest |
 | `arrays.npz` | the fitted arrays (read with `allow_pickle=False`) |
 | the backend's files | the training envs' copies, where kept and storable (MuJoCo: `train_<i>.mjb`, `train_<i>.npz`) |
 
@@ -44,6 +44,9 @@ Loading trusts nothing it reads:
 Whatever is wrong, loading raises one :class:`CorruptDetectorError` (a ``ValueError``),
 ``"corrupt or incompatible detector at PATH: <what>"``, with any lower-level error as its cause.
 
+A save records its detector's kind; one without (written before passive detectors could be
+saved) is an active detector's. A passive detector's state has no backend and no copies.
+
 A detector whose backend cannot store its copies (the step loop, the process pool) needs the
 training envs again at load time, in the same order. Format version 3 added the manifest and the
 checks, version 4 the signature and the hash of ``detector.json``; directories of earlier versions
@@ -70,7 +73,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DetectorState", "StatefulDetector", "Persistent", "CorruptDetectorError", "save_detector",
+__all__ = ["DetectorState", "KINDS", "StatefulDetector", "Persistent", "CorruptDetectorError", "save_detector",
            "load_detector", "array_digest", "file_digest", "meta_digest", "write_checked", "state_value",
            "state_array", "check_number", "FORMAT", "FORMAT_VERSION"]
 
@@ -102,6 +105,9 @@ class DetectorState:
         arrays: what fitting learned, as numeric arrays.
         backend: the name of the experiment backend the training envs ran on.
         copies: the backend's copies of the training envs, where the detector keeps them.
+        kind: ``"active"`` (a ``fit(train_envs)`` / ``detect(test_env)`` detector, the registry of
+            :func:`~galilai_detect.registry.resolve_detector_class`) or ``"passive"`` (a
+            ``fit(transitions)`` / ``score(transitions)`` one, named in the passive registry).
     """
 
     detector: str
@@ -110,6 +116,11 @@ class DetectorState:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     backend: str = ""
     copies: Sequence[Any] = ()
+    kind: str = "active"
+
+
+#: The kinds of detector a save may hold (:attr:`DetectorState.kind`).
+KINDS = ("active", "passive")
 
 
 class StatefulDetector(Protocol):
@@ -360,6 +371,10 @@ def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
     at ``path`` is replaced whole or not at all (see the module's docstring).
 
     Raises:
+        TypeError: the detector has no ``get_state`` and ``from_state`` (the message says what to
+            implement), or ``get_state`` gives something other than a :class:`DetectorState`.
+        ValueError: the state names a detector that does not resolve to a class here, or a kind
+            other than :data:`KINDS`: it could not be loaded.
         FileExistsError: ``path`` is a file, or a directory holding files that are not a save's.
         OSError: a file could not be written (the disk is full, say), or does not read back as
             written; the previous save, if any, is unchanged.
@@ -367,7 +382,7 @@ def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
     from galilai_detect.backends import BACKENDS
     from galilai_detect.backends.base import npz_bytes
 
-    state = detector.get_state()
+    state = _state_of(detector)
     path = Path(path)
     if path.is_symlink():
         path = path.resolve()
@@ -382,7 +397,8 @@ def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
     manifest = {"files": {name: hashlib.sha256(data).hexdigest() for name, data in files.items()},
                 "arrays": {k: array_digest(a) for k, a in arrays.items()}}
     signature = jsonable_signature(backend_cls.signature(state.copies[0])) if backend_cls is not None else None
-    meta = {"format": FORMAT, "version": FORMAT_VERSION, "detector": state.detector, "params": state.params,
+    meta = {"format": FORMAT, "version": FORMAT_VERSION, "kind": state.kind, "detector": state.detector,
+            "params": state.params,
             "meta": state.meta, "backend": state.backend, "n_copies": len(state.copies), "copies_stored": stored,
             "signature": signature, "manifest": manifest}
     meta = json.loads(json.dumps(meta))  # as loading will read it (tuples as lists, keys as strings)
@@ -390,6 +406,44 @@ def save_detector(detector: StatefulDetector, path: str | Path) -> Path:
     files[META_FILE] = json.dumps(meta, indent=2).encode()
     _replace_directory(path, files)
     return path
+
+
+_HOW_TO_SAVE = ("implement get_state() -> galilai_detect.persistence.DetectorState (the constructor's parameters "
+                "and what fit learned, as JSON-ready data and numeric arrays) and a classmethod from_state(state) "
+                "that rebuilds the fitted detector from it; see 'Saving your detector' on the custom detectors page")
+
+
+def _state_of(detector: Any) -> DetectorState:
+    """``detector.get_state()``, checked to be a state :func:`load_detector` can load, before any file is written."""
+    missing = [m for m, owner in (("get_state()", detector), ("from_state(state)", type(detector)))
+               if not callable(getattr(owner, m.split("(")[0], None))]
+    if missing:
+        raise TypeError(f"cannot save a {type(detector).__name__}: it has no {' and no '.join(missing)}. To make it "
+                        f"savable, {_HOW_TO_SAVE}")
+    state = detector.get_state()
+    if not isinstance(state, DetectorState):
+        raise TypeError(f"{type(detector).__name__}.get_state() must return a DetectorState, got "
+                        f"{type(state).__name__}; {_HOW_TO_SAVE}")
+    _resolve_state_class(state.detector, state.kind, what=f"{type(detector).__name__}.get_state()")
+    return state
+
+
+def _resolve_state_class(name: str, kind: str, what: str) -> type:
+    """The class a state's ``detector`` name and ``kind`` name (``ValueError`` saying why not)."""
+    from galilai_detect.registry import resolve_detector_class, resolve_passive_detector_class
+
+    if kind not in KINDS:
+        raise ValueError(f"{what} gives a state of kind {kind!r}; use one of {KINDS}")
+    resolve = resolve_passive_detector_class if kind == "passive" else resolve_detector_class
+    try:
+        cls = resolve(name)
+    except ValueError as exc:
+        raise ValueError(f"{what} names the detector {name!r}, which does not resolve here, so the save could not be "
+                         f"loaded: {exc}") from exc
+    if not callable(getattr(cls, "from_state", None)):
+        raise ValueError(f"{what} names the detector {name!r}, whose class {cls.__name__} has no from_state(state) "
+                         f"to load it with; {_HOW_TO_SAVE}")
+    return cls
 
 
 # -- loading ---------------------------------------------------------------------------------------
@@ -471,7 +525,6 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
             names the first such env).
     """
     from galilai_detect.backends import BACKENDS
-    from galilai_detect.registry import resolve_detector_class
 
     path = Path(path)
     meta_file = path / META_FILE
@@ -507,9 +560,10 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
             copies = backend_cls.load_copies(path, n) if stored else [backend_cls.copy_env(e) for e in train_envs or ()]
             _check_signatures(backend_cls, copies, state_value(meta, "signature", list, META_FILE), stored)
         arrays = _read_arrays(path, entries)
+        kind = state_value(meta, "kind", str, META_FILE) if "kind" in meta else "active"  # saves before passive ones
         state = DetectorState(state_value(meta, "detector", str, META_FILE), state_value(meta, "params", dict, META_FILE),
-                              state_value(meta, "meta", dict, META_FILE), arrays, backend, copies)
-        detector = resolve_detector_class(state.detector).from_state(state)
+                              state_value(meta, "meta", dict, META_FILE), arrays, backend, copies, kind)
+        detector = _resolve_state_class(state.detector, kind, what=META_FILE).from_state(state)
     check = getattr(detector, "check_copies", None)
     if verify and callable(check):
         with _reading(path):

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import numpy as np
 
 from galilai_detect.passive.transitions import Transitions
+from galilai_detect.persistence import DetectorState, Persistent, state_value
 
-__all__ = ["PassiveDetector", "standardiser"]
+P = TypeVar("P", bound="PassiveDetector")
+
+__all__ = ["PassiveDetector", "standardiser", "restore_arrays"]
 
 
-class PassiveDetector(ABC):
+class PassiveDetector(Persistent, ABC):
     """A detector that watches a policy's own transitions: one score per transition.
 
     ``fit(transitions)`` learns the training distribution's transitions and returns the detector;
@@ -25,6 +29,13 @@ class PassiveDetector(ABC):
     Subclasses implement :meth:`_fit` and :meth:`_score`, and may override :meth:`_score_step`
     with a cheaper path for one row; the shared checks live here, so bad input raises a
     ``ValueError`` before anything changes.
+
+    Saving: ``save(path)`` / ``load(path)`` (or :func:`~galilai_detect.persistence.save_detector` /
+    :func:`~galilai_detect.persistence.load_detector`) write and read a fitted detector as the active
+    ones do, without pickle: :meth:`get_state` holds :meth:`get_params`, the fitted widths, and
+    what :meth:`_fitted_state` gives; :meth:`from_state` builds the detector from the parameters
+    and hands the rest to :meth:`_restore`. A subclass of your own implements those two to be
+    savable.
 
     Args:
         seed: Seed of every random choice the detector makes in ``fit`` (same seed, same scores).
@@ -114,6 +125,47 @@ class PassiveDetector(ABC):
         """The constructor arguments (what a results row records)."""
         return {"seed": self.seed}
 
+    # -- saving --------------------------------------------------------------------------------------
+    def get_state(self) -> DetectorState:
+        """The fitted detector as plain data (``ValueError`` before :meth:`fit`)."""
+        from galilai_detect.registry import registry_name
+
+        if not self.is_fitted:
+            raise ValueError(f"this {type(self).__name__} is not fitted yet: call fit(transitions) before saving it")
+        arrays, meta = self._fitted_state()
+        return DetectorState(registry_name(type(self), passive=True), self.get_params(),
+                             {"obs_dim": self.obs_dim, "action_dim": self.action_dim, **meta},
+                             {k: np.asarray(v) for k, v in arrays.items()}, kind="passive")
+
+    @classmethod
+    def from_state(cls: type[P], state: DetectorState) -> P:
+        """A fitted detector from :meth:`get_state`'s output; ``ValueError`` for a state it could
+        not have given (parameters the constructor refuses, arrays missing, extra, of other shapes
+        or not finite)."""
+        if state.kind != "passive":
+            raise ValueError(f"a {cls.__name__} is a passive detector, and the state is of kind {state.kind!r}")
+        try:
+            detector = cls(**state.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"invalid parameters: {exc}") from exc
+        obs_dim, action_dim = (state_value(state.meta, k, int) for k in ("obs_dim", "action_dim"))
+        if obs_dim < 1 or action_dim < 1:
+            raise ValueError(f"obs_dim and action_dim must be positive, got {obs_dim} and {action_dim}")
+        detector._restore(state.arrays, state.meta, obs_dim, action_dim)
+        detector.obs_dim, detector.action_dim = obs_dim, action_dim
+        return detector
+
+    def _fitted_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """What the fit learned: ``(arrays, JSON-ready meta)``; :meth:`_restore` reads them back."""
+        raise TypeError(f"cannot save a {type(self).__name__}: implement _fitted_state() -> (arrays, meta), what fit "
+                        "learned, and _restore(arrays, meta, obs_dim, action_dim), which sets it again")
+
+    def _restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], obs_dim: int,
+                 action_dim: int) -> None:
+        """Set the fitted state :meth:`_fitted_state` gave (``ValueError`` for arrays it could not have given)."""
+        raise TypeError(f"cannot load a {type(self).__name__}: it does not implement _restore(arrays, meta, obs_dim, "
+                        "action_dim)")
+
 
 def _check_finite(transitions: Transitions, call: str) -> None:
     """``ValueError`` unless every value of ``transitions`` is finite (they are checked when built and
@@ -127,3 +179,14 @@ def standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Column means and standard deviations of ``x``; constant columns get std 1 (no division by 0)."""
     mean, std = x.mean(axis=0), x.std(axis=0)
     return mean, np.where(std < 1e-8, 1.0, std)
+
+
+def restore_arrays(arrays: Mapping[str, np.ndarray], shapes: Mapping[str, tuple[int | None, ...]]) -> dict[str, np.ndarray]:
+    """``arrays``, checked to be exactly the named floating-point arrays of ``shapes`` (``None``:
+    any size there), finite; ``ValueError`` naming what is wrong."""
+    from galilai_detect.persistence import state_array
+
+    extra = sorted(set(arrays) - set(shapes))
+    if extra:
+        raise ValueError(f"unexpected arrays {extra}")
+    return {k: state_array(arrays, k, shape) for k, shape in shapes.items()}

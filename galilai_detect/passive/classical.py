@@ -3,12 +3,14 @@ the residual of a linear dynamics model."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from galilai_detect.passive.base import PassiveDetector, standardiser
+from galilai_detect.passive.base import PassiveDetector, restore_arrays, standardiser
 from galilai_detect.passive.transitions import Transitions
+from galilai_detect.persistence import state_value
 from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 
 __all__ = ["GaussianDetector", "KNNDetector", "LinearGaussianDetector", "ledoit_wolf"]
@@ -85,6 +87,19 @@ class GaussianDetector(PassiveDetector):
     def _score(self, transitions: Transitions) -> np.ndarray:
         return _mahalanobis(self.cholesky_, (transitions.features() - self.mean_) / self.std_)
 
+    def _fitted_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return ({"mean": self.mean_, "std": self.std_, "cholesky": self.cholesky_, "whiten": self.whiten_},
+                {"shrinkage_": self.shrinkage_})
+
+    def _restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], obs_dim: int,
+                 action_dim: int) -> None:
+        f = 2 * obs_dim + action_dim
+        a = restore_arrays(arrays, {"mean": (f,), "std": (f,), "cholesky": (f, f), "whiten": (f, f)})
+        _check_scale(a["std"], "std")
+        shrinkage = state_value(meta, "shrinkage_", float)
+        self.mean_, self.std_, self.cholesky_, self.whiten_ = a["mean"], a["std"], a["cholesky"], a["whiten"]
+        self.shrinkage_ = float(shrinkage)
+
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
         z = (np.concatenate([obs, action, next_obs - obs]) - self.mean_) / self.std_
         return float(np.sqrt(np.sum((self.whiten_ @ z) ** 2)))
@@ -137,6 +152,23 @@ class KNNDetector(PassiveDetector):
         mean, std = standardiser(f)
         x = torch.from_numpy((f - mean) / std)
         self.mean_, self.std_, self.train_, self.train_sq_ = mean, std, x, x.square().sum(dim=1)
+
+    def _fitted_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return {"mean": self.mean_, "std": self.std_, "train": self.train_.numpy()}, {}
+
+    def _restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], obs_dim: int,
+                 action_dim: int) -> None:
+        import torch
+
+        f = 2 * obs_dim + action_dim
+        a = restore_arrays(arrays, {"mean": (f,), "std": (f,), "train": (None, f)})
+        _check_scale(a["std"], "std")
+        n = len(a["train"])
+        if not max(self.k, 2) <= n <= self.max_train:
+            raise ValueError(f"train holds {n} rows; k={self.k} and max_train={self.max_train} allow "
+                             f"{max(self.k, 2)} to {self.max_train}")
+        x = torch.from_numpy(np.array(a["train"], dtype=np.float64))
+        self.mean_, self.std_, self.train_, self.train_sq_ = a["mean"], a["std"], x, x.square().sum(dim=1)
 
     def _score(self, transitions: Transitions) -> np.ndarray:
         # torch rather than numpy: one matrix product and a top-k per chunk, on torch's own threads
@@ -220,8 +252,29 @@ class LinearGaussianDetector(PassiveDetector):
     def _score(self, transitions: Transitions) -> np.ndarray:
         return _mahalanobis(self.cholesky_, self._residuals(transitions.obs, transitions.actions, transitions.next_obs))
 
+    _ARRAYS = ("input_mean", "input_std", "delta_mean", "delta_std", "weights", "cholesky", "whiten")
+
+    def _fitted_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return {k: getattr(self, k + "_") for k in self._ARRAYS}, {}
+
+    def _restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], obs_dim: int,
+                 action_dim: int) -> None:
+        u, d = obs_dim + action_dim, obs_dim
+        a = restore_arrays(arrays, {"input_mean": (u,), "input_std": (u,), "delta_mean": (d,), "delta_std": (d,),
+                                    "weights": (u + 1, d), "cholesky": (d, d), "whiten": (d, d)})
+        _check_scale(a["input_std"], "input_std")
+        _check_scale(a["delta_std"], "delta_std")
+        for k in self._ARRAYS:
+            setattr(self, k + "_", a[k])
+
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
         return float(np.sqrt(np.sum((self.whiten_ @ self._residuals(obs, action, next_obs)) ** 2)))
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ridge": self.ridge}
+
+
+def _check_scale(std: np.ndarray, name: str) -> None:
+    """``ValueError`` unless every standard deviation is positive (the fit never stores another)."""
+    if not (std > 0).all():
+        raise ValueError(f"{name} must be positive, got {std.min()}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -12,13 +12,15 @@ import torch
 
 from galilai_detect.passive.base import PassiveDetector
 from galilai_detect.passive.transitions import Transitions
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, moment_match
+from galilai_detect.persistence import state_value
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state, moment_match
 from galilai_detect.pnn.training import check_fit_arguments
 from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 
 __all__ = ["PEDMDetector", "SCORES"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+_MODEL = "model."  # prefix of the ensemble's tensors among a saved state's arrays
 
 #: The per-transition scores :class:`PEDMDetector` offers.
 SCORES = ("nll", "error")
@@ -143,6 +145,28 @@ class PEDMDetector(PassiveDetector):
             return score
         # float32 overflowed: the batch path, which scores such a row in float64
         return float(self._score(Transitions(obs[None], action[None], next_obs[None]))[0])
+
+    def _fitted_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        assert self.model is not None
+        arrays, meta = ensemble_state(self.model, _MODEL)
+        return arrays, {"model": meta}
+
+    def _restore(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], obs_dim: int,
+                 action_dim: int) -> None:
+        model_meta = state_value(meta, "model", dict)
+        hyper = state_value(model_meta, "hyperparameters", dict, "meta['model']")
+        mine = {"state_dim": obs_dim, "action_dim": action_dim, "ensemble_size": self.ensemble_size,
+                "hidden_sizes": list(self.hidden_sizes)}
+        theirs = {k: list(v) if k == "hidden_sizes" else v for k, v in hyper.items() if k in mine}
+        if theirs != mine:
+            raise ValueError(f"the model's hyperparameters {hyper} disagree with the detector's {mine}")
+        unexpected = sorted(k for k in arrays if not k.startswith(_MODEL))
+        if unexpected:
+            raise ValueError(f"unexpected arrays {unexpected}")
+        model = ensemble_from_state(model_meta, arrays, _MODEL)
+        model.eval()
+        self._rows = _NumpyEnsemble(model)
+        self.model = model
 
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),

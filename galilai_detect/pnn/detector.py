@@ -22,7 +22,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from galilai_detect.active import ActiveDetector
@@ -35,7 +34,7 @@ from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.galilai.search import learn_experiment, search_config, training_copies
 from galilai_detect.persistence import DetectorState, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state
 from galilai_detect.pnn.kl import kl_score
 from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
 from galilai_detect.seeding import Stream, derive_seed
@@ -304,11 +303,11 @@ class PNNDetector(ActiveDetector):
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
         self._require_fitted()
         assert self.model is not None and self.plans is not None and self._backend_cls is not None
-        model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
+        model, model_meta = ensemble_state(self.model, _MODEL)
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
                 "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "calibration_scores": self.calibration_scores, "calibration_size": len(self.calibration_scores),
-                "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
+                "model": model_meta}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
 
     @classmethod
@@ -328,28 +327,11 @@ class PNNDetector(ActiveDetector):
             raise ValueError(f"seed must be non-negative and hold positive, got {seed} and {hold}")
         model_meta = state_value(m, "model", dict)
         hyper = state_value(model_meta, "hyperparameters", dict, "meta['model']")
-        try:
-            model = ProbabilisticEnsemble(**hyper)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"invalid model hyperparameters: {exc}") from exc
         if hyper.get("ensemble_size") != det.model_params["ensemble_size"] or \
                 list(hyper.get("hidden_sizes", ())) != det.model_params["hidden_sizes"]:
             raise ValueError(f"the model's hyperparameters {hyper} disagree with the detector's {det.model_params}")
-        tensors = {k[len(_MODEL):]: v for k, v in state.arrays.items() if k.startswith(_MODEL)}
+        model = ensemble_from_state(model_meta, state.arrays, _MODEL)
         expected = model.state_dict()
-        if set(tensors) != set(expected):
-            raise ValueError(f"the model's tensors are {sorted(tensors)}, expected {sorted(expected)}")
-        for k, v in expected.items():
-            a = tensors[k]
-            if a.shape != tuple(v.shape) or a.dtype != v.numpy().dtype:
-                raise ValueError(f"model tensor {k!r} has shape {a.shape} and dtype {a.dtype}, expected "
-                                 f"{tuple(v.shape)} and {v.numpy().dtype}")
-            if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
-                raise ValueError(f"model tensor {k!r} is not finite")
-        model.load_state_dict({k: torch.from_numpy(np.array(a)) for k, a in tensors.items()})
-        if not model.is_fitted:
-            raise ValueError("the model is marked unfitted")
-        model.fit_info = dict(state_value(model_meta, "fit_info", dict, "meta['model']"))
         search = det.search
         plans = state_array(state.arrays, "plans", (search.n_plans * search.n_iterations, search.n_actions,
                                                     model.action_dim))

@@ -19,9 +19,10 @@ kept as buffers so they travel with the weights.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, BinaryIO
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -40,7 +41,7 @@ from galilai_detect.pnn.training import (
 )
 from galilai_detect.seeding import resolve_seed
 
-__all__ = ["ProbabilisticEnsemble", "fit_ensembles", "moment_match"]
+__all__ = ["ProbabilisticEnsemble", "fit_ensembles", "moment_match", "ensemble_state", "ensemble_from_state"]
 
 _FORMAT = "galilai_detect.pnn.ProbabilisticEnsemble"
 _FORMAT_VERSION = 1
@@ -465,3 +466,40 @@ def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Ten
             rows = slice(k * members, (k + 1) * members)
             for target, source in zip([*m.weights, *m.biases, m.max_logvar, m.min_logvar], params.all(), strict=False):
                 target.copy_(source[rows])
+
+
+def ensemble_state(model: ProbabilisticEnsemble, prefix: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """A fitted ensemble as a detector state's parts: its tensors as arrays named ``prefix + key``,
+    and ``{"hyperparameters", "fit_info"}`` as JSON-ready meta (read back by :func:`ensemble_from_state`)."""
+    arrays = {prefix + k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    return arrays, {"hyperparameters": model.hyperparameters(), "fit_info": to_jsonable(model.fit_info)}
+
+
+def ensemble_from_state(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray], prefix: str,
+                        what: str = "meta['model']") -> ProbabilisticEnsemble:
+    """The fitted ensemble :func:`ensemble_state` gave ``meta`` and ``arrays`` for; ``ValueError``
+    for hyperparameters it refuses, tensors missing, extra, of other shapes or dtypes or not
+    finite, or a model marked unfitted."""
+    from galilai_detect.persistence import state_value
+
+    hyper = state_value(meta, "hyperparameters", dict, what)
+    try:
+        model = ProbabilisticEnsemble(**hyper)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"invalid model hyperparameters: {exc}") from exc
+    tensors = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+    expected = model.state_dict()
+    if set(tensors) != set(expected):
+        raise ValueError(f"the model's tensors are {sorted(tensors)}, expected {sorted(expected)}")
+    for k, v in expected.items():
+        a = tensors[k]
+        if a.shape != tuple(v.shape) or a.dtype != v.numpy().dtype:
+            raise ValueError(f"model tensor {k!r} has shape {a.shape} and dtype {a.dtype}, expected "
+                             f"{tuple(v.shape)} and {v.numpy().dtype}")
+        if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+            raise ValueError(f"model tensor {k!r} is not finite")
+    model.load_state_dict({k: torch.from_numpy(np.array(a)) for k, a in tensors.items()})
+    if not model.is_fitted:
+        raise ValueError("the model is marked unfitted")
+    model.fit_info = dict(state_value(meta, "fit_info", dict, what))
+    return model
