@@ -28,11 +28,11 @@ __all__ = ["DEFAULT_TORCH_THREADS", "check_torch_threads", "torch_threads"]
 #: Torch threads of our fits and scores unless a detector is told otherwise (see the module's docstring).
 DEFAULT_TORCH_THREADS = 1
 
-# torch's thread count is one setting for the whole process: concurrent blocks (threads sharing
-# a detector) must not restore it while another still runs, so the first block in saves it and
-# the last one out restores it.
+# torch's thread count is one setting for the whole process. The blocks in force (nested, or in
+# several threads sharing a detector) are kept in order of entry: when one ends, the count of
+# the latest one still running is set again, and when the last ends, the count before the first.
 _lock = threading.Lock()
-_active = 0
+_blocks: list[tuple[object, int]] = []
 _saved: int | None = None
 
 
@@ -49,8 +49,9 @@ def check_torch_threads(value: Any) -> int | None:
 def torch_threads(n: int | None = DEFAULT_TORCH_THREADS) -> Iterator[None]:
     """Run the block with ``torch.set_num_threads(n)``, then restore the count in force before.
 
-    ``n=None`` changes nothing. Blocks may nest and may run in several threads at once: the count
-    in force before the first of them is restored when the last one ends.
+    ``n=None`` changes nothing. Blocks may nest and may run in several threads at once: when a
+    block ends, the latest block still running gets its count back, and when the last ends, the
+    count in force before the first is restored.
 
     Example::
 
@@ -63,19 +64,25 @@ def torch_threads(n: int | None = DEFAULT_TORCH_THREADS) -> Iterator[None]:
         return
     import torch  # here: the rest of the package does not need torch
 
-    global _active, _saved
+    global _saved
+    token = object()
     with _lock:
-        if _active == 0:
+        if not _blocks:
             _saved = torch.get_num_threads()
-        _active += 1
-        if torch.get_num_threads() != n:
-            torch.set_num_threads(n)
+        _blocks.append((token, n))
+        _set(torch, n)
     try:
         yield
     finally:
         with _lock:
-            _active -= 1
-            if _active == 0 and _saved is not None:
-                if torch.get_num_threads() != _saved:
-                    torch.set_num_threads(_saved)
+            _blocks[:] = [b for b in _blocks if b[0] is not token]
+            if _blocks:
+                _set(torch, _blocks[-1][1])
+            elif _saved is not None:
+                _set(torch, _saved)
                 _saved = None
+
+
+def _set(torch: Any, n: int) -> None:
+    if torch.get_num_threads() != n:  # setting it costs more than asking
+        torch.set_num_threads(n)

@@ -31,9 +31,9 @@ def _transitions(n=64, seed=0):
 def test_the_block_sets_and_restores_the_count(two_threads):
     with torch_threads(1):
         assert torch.get_num_threads() == 1
-        with torch_threads(3):  # nested: the inner count, then the outer block's again only at its end
+        with torch_threads(3):  # nested: the inner count, then the outer block's again
             assert torch.get_num_threads() == 3
-        assert torch.get_num_threads() == 3
+        assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == 2
     with pytest.raises(RuntimeError), torch_threads(1):
         raise RuntimeError("restored all the same")
@@ -47,21 +47,31 @@ def test_the_block_sets_and_restores_the_count(two_threads):
 
 
 def test_concurrent_blocks_restore_the_count_before_the_first(two_threads):
-    inside, leave = threading.Barrier(3), threading.Event()
+    """The first block to end leaves the other's count in force; the last restores torch's."""
+    inside, first_left, second_may_leave = threading.Barrier(3), threading.Event(), threading.Event()
+    during = []
 
-    def block():
+    def first():
         with torch_threads(1):
             inside.wait()
-            leave.wait()
+        first_left.set()
 
-    threads = [threading.Thread(target=block) for _ in range(2)]
+    def second():
+        with torch_threads(1):
+            inside.wait()
+            first_left.wait()
+            during.append(torch.get_num_threads())
+            second_may_leave.wait()
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
     for t in threads:
         t.start()
     inside.wait()
-    leave.set()
+    first_left.wait()
+    second_may_leave.set()
     for t in threads:
         t.join()
-    assert torch.get_num_threads() == 2
+    assert during == [1] and torch.get_num_threads() == 2
 
 
 def _record_fit_threads(monkeypatch):
