@@ -66,6 +66,7 @@ class Args:
     seed: int = field(default=0, metadata={"help": "seeds the fit, the harm probes and the real episodes"})
     plot: str = field(default="deployment.png", metadata={"help": "where to write the plot"})
     markdown: str = field(default="", metadata={"help": "also write the table and totals into this Markdown file"})
+    torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads for the policy's network: one is fastest for a small MLP"})
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -99,6 +100,11 @@ def episode(env: gym.Env, policy, steps: int, seed: int) -> tuple[float, dict]:
 
 def main() -> None:
     args = parse_args()
+    if args.torch_threads < 1:
+        raise SystemExit(f"--torch-threads must be at least 1, got {args.torch_threads}")
+    import torch  # the policy's network is torch's (SB3)
+
+    torch.set_num_threads(args.torch_threads)
     policy = policies.load(args.robot)
     dist = policy.distribution
     print(f"{args.robot}: reference policy trained on {dict(dist.seen)}; fitting the detector on the same")

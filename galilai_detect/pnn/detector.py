@@ -22,7 +22,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from galilai_detect.active import ActiveDetector
@@ -35,10 +34,11 @@ from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.galilai.search import learn_experiment, search_config, training_copies
 from galilai_detect.persistence import DetectorState, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state
 from galilai_detect.pnn.kl import kl_score
 from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
 from galilai_detect.seeding import Stream, derive_seed
+from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["PNNDetector"]
@@ -75,6 +75,9 @@ class PNNDetector(ActiveDetector):
         guarantee: ``"marginal"`` (default: each probe costs a model) or ``"conditional"``, as for
             :class:`~galilai_detect.GalilAIDetector` (45 probes for 0.05 with ``delta=0.1``).
         delta: the conditional guarantee's ``delta``.
+        torch_threads: torch threads of every model's training and KL score (default 1, fastest
+            for networks this small; ``None``: torch's own setting). ``n_threads`` is the experiment
+            backend's workers, a separate setting. See :mod:`galilai_detect.torch_threads`.
 
     With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
     ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
@@ -87,7 +90,8 @@ class PNNDetector(ActiveDetector):
                  lr: float = 1e-3, calibration_seeds: int = 5, calibration_envs: int = 3,
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
-                 n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1) -> None:
+                 n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1,
+                 torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
                          progress=progress, guarantee=guarantee, delta=delta)
@@ -105,6 +109,7 @@ class PNNDetector(ActiveDetector):
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
         self.calibration_seeds = int(calibration_seeds)
         self.calibration_envs = int(calibration_envs)
+        self.torch_threads = check_torch_threads(torch_threads)
         self.threshold = None if threshold is None else float(threshold)
         self.plans: np.ndarray | None = None  # (n, n_actions, action_dim): the experiments
         self.hold: int | None = None
@@ -149,13 +154,15 @@ class PNNDetector(ActiveDetector):
     def _fit_model(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> ProbabilisticEnsemble:
         s, a, s_next = data
         model = ProbabilisticEnsemble(s.shape[1], a.shape[1], **self.model_params)
-        model.fit(s, a, s_next, seed=seed, **self.train_params)
+        with torch_threads(self.torch_threads):
+            model.fit(s, a, s_next, seed=seed, **self.train_params)
         return model
 
     def _score(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> float:
         assert self.model is not None
         test_model = self._fit_model(data, seed)
-        return kl_score(test_model, self.model, data[0], data[1])
+        with torch_threads(self.torch_threads):
+            return kl_score(test_model, self.model, data[0], data[1])
 
     # -- public API ------------------------------------------------------------------------------
     def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
@@ -290,17 +297,17 @@ class PNNDetector(ActiveDetector):
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
                 "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes,
-                "guarantee": self.guarantee, "delta": self.delta}
+                "guarantee": self.guarantee, "delta": self.delta, "torch_threads": self.torch_threads}
 
     def get_state(self) -> DetectorState:
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
         self._require_fitted()
         assert self.model is not None and self.plans is not None and self._backend_cls is not None
-        model = {_MODEL + k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()}
+        model, model_meta = ensemble_state(self.model, _MODEL)
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
                 "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "calibration_scores": self.calibration_scores, "calibration_size": len(self.calibration_scores),
-                "model": {"hyperparameters": self.model.hyperparameters(), "fit_info": self.model.fit_info}}
+                "model": model_meta}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
 
     @classmethod
@@ -320,28 +327,11 @@ class PNNDetector(ActiveDetector):
             raise ValueError(f"seed must be non-negative and hold positive, got {seed} and {hold}")
         model_meta = state_value(m, "model", dict)
         hyper = state_value(model_meta, "hyperparameters", dict, "meta['model']")
-        try:
-            model = ProbabilisticEnsemble(**hyper)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"invalid model hyperparameters: {exc}") from exc
         if hyper.get("ensemble_size") != det.model_params["ensemble_size"] or \
                 list(hyper.get("hidden_sizes", ())) != det.model_params["hidden_sizes"]:
             raise ValueError(f"the model's hyperparameters {hyper} disagree with the detector's {det.model_params}")
-        tensors = {k[len(_MODEL):]: v for k, v in state.arrays.items() if k.startswith(_MODEL)}
+        model = ensemble_from_state(model_meta, state.arrays, _MODEL)
         expected = model.state_dict()
-        if set(tensors) != set(expected):
-            raise ValueError(f"the model's tensors are {sorted(tensors)}, expected {sorted(expected)}")
-        for k, v in expected.items():
-            a = tensors[k]
-            if a.shape != tuple(v.shape) or a.dtype != v.numpy().dtype:
-                raise ValueError(f"model tensor {k!r} has shape {a.shape} and dtype {a.dtype}, expected "
-                                 f"{tuple(v.shape)} and {v.numpy().dtype}")
-            if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
-                raise ValueError(f"model tensor {k!r} is not finite")
-        model.load_state_dict({k: torch.from_numpy(np.array(a)) for k, a in tensors.items()})
-        if not model.is_fitted:
-            raise ValueError("the model is marked unfitted")
-        model.fit_info = dict(state_value(model_meta, "fit_info", dict, "meta['model']"))
         search = det.search
         plans = state_array(state.arrays, "plans", (search.n_plans * search.n_iterations, search.n_actions,
                                                     model.action_dim))
