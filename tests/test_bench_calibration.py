@@ -146,3 +146,27 @@ def test_cli_probes_override_and_report(tmp_path, capsys):
     assert "calib. s" in lines[0]
     assert [line.split()[-1] == "-" for line in lines[2:5]] == [False, False, True]  # a, b, plain
     assert main(["bench", "run", str(path), "--out", str(out), "--probes", "-1"]) == 2
+
+
+def test_a_detector_fitted_on_the_distribution_places_its_own_envs_and_skips_the_shared_probes(tmp_path):
+    from galilai_detect.bench.active_protocol import ActiveProtocol
+    from galilai_detect.bench.work import fit_unit, unit_distribution
+
+    spec = DetectorSpec("galilai", {"grid_size": 3, "n_probes": 19, "n_check": 0, "guarantee": "marginal",
+                                    "search": {"n_plans": 4, "n_iterations": 1, "n_actions": 2}}, fit="distribution")
+    assert DetectorSpec.from_dict(spec.to_dict()) == spec and spec.to_dict()["fit"] == "distribution"
+    assert spec.config_id() != DetectorSpec(spec.name, spec.params).config_id()  # another detector's rows
+    assert "fit" not in DetectorSpec(spec.name, spec.params).to_dict()  # earlier stores keep their ids
+    with pytest.raises(ValueError, match="fit must be one of"):
+        DetectorSpec("galilai", fit="grid")
+    sweep = _sweep(detectors=[spec])
+    unit = ActiveProtocol().unit(sweep, spec, 0, sweep.cells[:1], sweep.identity(), 0)
+    dist = unit_distribution(unit)
+    assert dict(dist.seen) == {"mass": (min(TRAIN), max(TRAIN))}
+    fitted = fit_unit(unit)
+    assert fitted.error is None, fitted.traceback
+    assert fitted.calibration_time is None and fitted.train_envs == []  # its own probes, not the shared ones
+    det = fitted.detector
+    assert det.grid_axes is not None and len(det.grid_axes["mass"]) == 3
+    assert len(det.calibration.probe_statistics) == 19  # its own n_probes, not the sweep's 3
+    fitted.close()

@@ -139,7 +139,7 @@ def _with_overrides(spec: DetectorSpec, detector: Any, overrides: Overrides) -> 
             params[path[0]] = {**table, path[1]: value}
         else:
             params[path[0]] = value
-    return DetectorSpec(spec.name, params, spec.label)
+    return DetectorSpec(spec.name, params, spec.label, spec.fit)
 
 
 def _linear_points(full: int, low: int) -> tuple[int, int]:

@@ -34,6 +34,8 @@ MAX_SEED = 2**63 - 1
 #: The most seeds a sweep may hold: each is a fit per detector, so a count beyond it is a typo, and
 #: building its list would exhaust memory before any cell ran.
 MAX_SEEDS = 100_000
+#: What a detector of a sweep can be fitted on (:attr:`DetectorSpec.fit`).
+FIT_SOURCES = ("envs", "distribution")
 
 
 def canonical_json(value: Any) -> str:
@@ -56,11 +58,17 @@ class DetectorSpec:
             dataclass given here is stored as the table of its fields). The built-in detectors
             take their search settings as tables: ``{"search": {"n_plans": 8}}``.
         label: How results and plots name it (default: ``name``); unique within a sweep.
+        fit: What the detector is fitted on: ``"envs"`` (default), the sweep's training envs
+            and, with probes, calibrated on the sweep's shared probes; or ``"distribution"``,
+            the :class:`~galilai_envs.TaskDistribution` of the seen factor over the training
+            values' range, so the detector places its own training envs and draws its own
+            probes, as ``detector.fit(dist)`` does for a user (the shared probes go unused).
     """
 
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
     label: str | None = None
+    fit: str = "envs"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -73,6 +81,8 @@ class DetectorSpec:
             raise ValueError(f"detector {self.name!r}: params must be plain data: {e}") from None
         if self.label is not None and (not isinstance(self.label, str) or not self.label):
             raise ValueError(f"detector {self.name!r}: label must be a non-empty string")
+        if self.fit not in FIT_SOURCES:
+            raise ValueError(f"detector {self.name!r}: fit must be one of {list(FIT_SOURCES)}, got {self.fit!r}")
 
     @property
     def key(self) -> str:
@@ -81,24 +91,29 @@ class DetectorSpec:
 
     def config_id(self) -> str:
         """SHA-256 of the canonical name and params (not the label): what the detector computes."""
-        return hashlib.sha256(canonical_json({"name": self.name, "params": self.params}).encode()).hexdigest()
+        what: dict[str, Any] = {"name": self.name, "params": self.params}
+        if self.fit != "envs":  # (absent when default: the ids of earlier stores stay valid)
+            what["fit"] = self.fit
+        return hashlib.sha256(canonical_json(what).encode()).hexdigest()
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"name": self.name, "params": to_jsonable(self.params)}
         if self.label is not None:
             out["label"] = self.label
+        if self.fit != "envs":
+            out["fit"] = self.fit
         return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | str) -> "DetectorSpec":
         if isinstance(data, str):
             return cls(data)
-        unknown = set(data) - {"name", "params", "label"}
+        unknown = set(data) - {"name", "params", "label", "fit"}
         if unknown:
-            raise ValueError(f"detector entry: unknown keys {sorted(unknown)}; known: label, name, params")
+            raise ValueError(f"detector entry: unknown keys {sorted(unknown)}; known: fit, label, name, params")
         if "name" not in data:
             raise ValueError("detector entry: missing 'name'")
-        return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
+        return cls(data["name"], data.get("params", {}) or {}, data.get("label"), data.get("fit", "envs"))
 
 
 def check_name_and_env(name: object, env_id: object) -> None:

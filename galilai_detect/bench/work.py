@@ -56,6 +56,7 @@ from galilai_detect.bench.sweep_base import DetectorSpec
 from galilai_detect.detection import CalibratedDetector
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.registry import detector_params, make_detector, resolve_detector_class
+from galilai_envs import TaskDistribution
 
 __all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cell_seed", "train_env_seed",
            "globals_seed", "seed_globals", "probe_values", "probe_env_seed", "probe_envs", "package_versions",
@@ -226,6 +227,13 @@ def _calibrate(unit: WorkUnit, detector: CalibratedDetector) -> tuple[Any, float
         _close(probes)  # calibrate keeps what it needs of them (GalilAI: simulator copies)
 
 
+def unit_distribution(unit: WorkUnit) -> TaskDistribution:
+    """The training distribution of a unit's sweep: the seen factor over its training values' range
+    (where the shared probes are drawn too), the other factors as the sweep's envs have them."""
+    return TaskDistribution(unit.env_id, {unit.seen_factor: (min(unit.train_values), max(unit.train_values))},
+                            dict(unit.env_kwargs))
+
+
 def fit_unit(unit: WorkUnit) -> FittedUnit:
     """Build the unit's detector, fit it on the training envs and, if the sweep has probes and the
     detector ``calibrate``, calibrate it; a failure of either is recorded, not raised."""
@@ -240,18 +248,21 @@ def fit_unit(unit: WorkUnit) -> FittedUnit:
         seed_globals(globals_seed(unit.seed))
         detector = make_detector(cls, spec.params, execution=unit.execution)
         params = to_jsonable(detector_params(detector, spec.params), default=repr)
-        for i, value in enumerate(unit.train_values):
-            env = gym.make(unit.env_id, do={unit.seen_factor: value}, **unit.env_kwargs)
-            env.reset(seed=train_env_seed(unit.seed, i))
-            train_envs.append(env)
-        result = detector.fit(train_envs, seed=unit.seed)
+        if spec.fit == "distribution":  # the detector's own training envs and probes, as fit(dist) for a user
+            result = detector.fit(unit_distribution(unit), seed=unit.seed)
+        else:
+            for i, value in enumerate(unit.train_values):
+                env = gym.make(unit.env_id, do={unit.seen_factor: value}, **unit.env_kwargs)
+                env.reset(seed=train_env_seed(unit.seed, i))
+                train_envs.append(env)
+            result = detector.fit(train_envs, seed=unit.seed)
         detector = detector if result is None else result  # fit returns self; tolerate None
     except Exception as e:
         detector = None
         error, tb = f"fit failed: {type(e).__name__}: {e}", traceback.format_exc()
     fit_time = time.perf_counter() - t0
     calibration_time = None
-    if detector is not None and unit.probes and isinstance(detector, CalibratedDetector):
+    if detector is not None and unit.probes and isinstance(detector, CalibratedDetector) and spec.fit == "envs":
         detector, calibration_time, error, tb = _calibrate(unit, detector)
     return FittedUnit(unit, detector, params, fit_time, started, package_versions(), worker_id(), train_envs, error,
                       tb, calibration_time)
