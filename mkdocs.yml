@@ -71,6 +71,7 @@ nav:
       - Fetch push: environments/fetch-push.md
   - Detectors:
       - GalilAI: detectors/galilai.md
+      - "GalilAI: which experiments detect": detectors/galilai-ablation.md
       - PNN baseline: detectors/pnn.md
       - Passive detectors: detectors/passive.md
       - Active vs passive: active-vs-passive.md
