@@ -123,6 +123,32 @@ def markdown(summaries: list[dict], group: str) -> str:
     return "\n".join(lines)
 
 
+def fifths(run_dirs: list[Path]) -> str:
+    """Per pane and detector, false positives (in-distribution column) and detection (every other
+    column) per fifth of the seen test values, lowest first: the verdict over the whole seen range."""
+    lines = ["| pane | detector | seeds | | " + " | ".join(f"fifth {k + 1}" for k in range(5)) + " |",
+             "|---|---|---|---|" + "---|" * 5]
+    for run_dir in run_dirs:
+        with ResultStore(run_dir / "results.db") as store:
+            sweep = max(store.sweeps(), key=lambda s: (len(s.seeds), len(s.detectors)))
+            rows = store.rows(sweep)
+            seen = sorted(sweep.seen_test_values)
+            part = {v: min(4, 5 * i // len(seen)) for i, v in enumerate(seen)}
+            for det in sweep.detectors:
+                det_rows = [r for r in rows if r["detector"] == det.key]
+                seeds = _complete_seeds(det_rows, len(sweep.cells))
+                ok = [r for r in det_rows if r["seed"] in seeds and r["status"] == "ok"]
+                if not ok:
+                    continue
+                for label, in_dist in (("false pos.", True), ("detection", False)):
+                    cells = []
+                    for k in range(5):
+                        sel = [r["is_ootd"] for r in ok if part[r["seen_value"]] == k and r["in_distribution"] == in_dist]
+                        cells.append(f"{sum(sel)}/{len(sel)}" if sel else "-")
+                    lines.append(f"| {sweep.name} | {det.key} | {len(seeds)} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def images(summaries: list[dict], group: str) -> str:
     panes = dict.fromkeys(s["pane"] for s in summaries)
     return "\n\n".join(f"**{p}**\n\n![{p}]({group}/{p}/heatmaps.png)" for p in panes)
@@ -140,7 +166,9 @@ def main() -> None:
         if not root.is_dir():
             continue
         summaries = []
-        for run_dir in sorted(p for p in root.iterdir() if (p / "results.db").exists()):
+        run_dirs = sorted(p for p in root.iterdir() if (p / "results.db").exists())
+        (OUT / f"{group}-fifths.txt").write_text(fifths(run_dirs) + "\n")
+        for run_dir in run_dirs:
             found = collect_pane(run_dir, OUT / group / run_dir.name, args.bootstrap)
             summaries += found
             versions = versions or next((s["versions"] for s in found if s["versions"]), None)
