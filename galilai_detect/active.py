@@ -166,6 +166,14 @@ class ActiveDetector(Persistent, ABC):
         return self._calibration
 
     @property
+    def uses_calibration(self) -> bool:
+        """Whether the verdict reads what :meth:`calibrate` sets: the calibrated verdict does; the
+        paper's verdict by default not (a calibration then only adds p-values to ``info``), so a
+        caller with probes to spare, such as the benchmark, may skip :meth:`calibrate`. A
+        subclass whose paper verdict does read it says so."""
+        return self.verdict == "calibrated"
+
+    @property
     def calibration_delta(self) -> float | None:
         """The ``delta`` the calibrations hold to (``None``: the marginal guarantee, or the paper's
         verdict, whose calibration only reports p-values)."""

@@ -9,7 +9,7 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Detection", "Detector", "CalibratedDetector", "UNSTABLE_REASON", "unstable_detection", "describe_env",
+__all__ = ["Detection", "Detector", "CalibratedDetector", "uses_calibration", "UNSTABLE_REASON", "unstable_detection", "describe_env",
            "check_stable"]
 
 #: Why a detection flags a test env whose simulation diverged (``info["reason"]``).
@@ -58,12 +58,21 @@ class Detector(Protocol):
 class CalibratedDetector(Detector, Protocol):
     """A detector that can set its threshold from in-distribution probe envs the caller gives.
 
-    The benchmark gives probes to every detector of a sweep that has ``calibrate``.
+    The benchmark gives probes to every detector of a sweep that has ``calibrate``, except one
+    whose ``uses_calibration`` attribute is false (:func:`uses_calibration`): a verdict that
+    reads no calibration (GalilAI's ``verdict="paper"``) is not made to pay for one.
     """
 
     def calibrate(self, envs: Sequence[gym.Env]) -> "CalibratedDetector":
         """Calibrate the fitted detector on in-distribution ``envs``; return ``self``."""
         ...
+
+
+def uses_calibration(detector: Any) -> bool:
+    """Whether ``detector`` has ``calibrate`` and its verdict reads the calibration: its
+    ``uses_calibration`` attribute, true when it has none (a detector with ``calibrate`` is taken
+    to need it unless it says otherwise)."""
+    return isinstance(detector, CalibratedDetector) and bool(getattr(detector, "uses_calibration", True))
 
 
 def unstable_detection(statistic: str, p_value: float | None, **info: Any) -> Detection:

@@ -85,11 +85,14 @@ class CalibratedFakeDetector(FakeDetector):
     verdict does). It keeps each probe's causal factors and simulator state, reads them through
     ``env.unwrapped`` (only a test double may), returns them in ``info`` and subtracts the mean
     probe mass from its scores, so the probes reach the results. ``fail_calibrate``: raise there.
+    ``uses_calibration=False``: a verdict that reads no calibration (as GalilAI's paper verdict),
+    which detects uncalibrated.
     """
 
-    def __init__(self, *args, fail_calibrate: bool = False, **kwargs) -> None:
+    def __init__(self, *args, fail_calibrate: bool = False, uses_calibration: bool = True, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.fail_calibrate = fail_calibrate
+        self.uses_calibration = uses_calibration
         self.probes = None
 
     def calibrate(self, envs):
@@ -101,7 +104,9 @@ class CalibratedFakeDetector(FakeDetector):
 
     def detect(self, test_env, seed=None):
         if self.probes is None:
-            raise RuntimeError("not calibrated")
+            if self.uses_calibration:
+                raise RuntimeError("not calibrated")
+            return super().detect(test_env, seed)
         d = super().detect(test_env, seed)
         shift = float(np.mean([p["factors"]["mass"] for p in self.probes]))
         return Detection(d.is_ootd, d.score - shift, {**d.info, "probes": self.probes})

@@ -93,6 +93,24 @@ def test_failing_or_missing_calibration_is_an_error_row(tmp_path):
     assert run_sweep(bare, tmp_path / "bare", executor="inline", progress=False).errors == 4
 
 
+def test_a_verdict_that_reads_no_calibration_is_not_calibrated(tmp_path):
+    sweep = _sweep(detectors=[DetectorSpec(CALIBRATED, {"uses_calibration": False}, label="paper"),
+                              DetectorSpec(CALIBRATED, label="calibrated")], seeds=1)
+    run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    rows = ok_rows(tmp_path, sweep, 8)
+    paper = [r for r in rows if r["detector"] == "paper"]
+    assert all(r["calibration_time"] is None and "probes" not in r["info"] for r in paper)
+    assert all(r["calibration_time"] is not None for r in rows if r["detector"] == "calibrated")
+
+
+def test_the_active_detectors_say_whether_their_verdict_reads_a_calibration():
+    from galilai_detect import GalilAIDetector, PNNDetector
+
+    assert GalilAIDetector().uses_calibration and not GalilAIDetector(verdict="paper").uses_calibration
+    # the PNN's paper threshold is the mean score of the probes calibrate gets
+    assert PNNDetector().uses_calibration and PNNDetector(verdict="paper").uses_calibration
+
+
 def test_probe_values_follow_the_seeding_scheme():
     values = probe_values(TRAIN, 5, 7)
     assert values[:2] == probe_values(TRAIN, 2, 7) and probe_values(TRAIN, 0, 7) == ()

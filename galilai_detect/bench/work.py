@@ -11,7 +11,8 @@ the same package versions). Every seed descends from the run seed by ``SeedSeque
   seeded with :func:`~galilai_detect.bench.seeds.globals_seed` before the detector is built and fitted, training env ``i`` is
   reset with :func:`~galilai_detect.bench.seeds.train_env_seed`, and ``fit(train_envs, seed=seed)`` gets the run seed;
 * when the sweep has calibration probes (``[calibration] probes = N``) and the detector has
-  ``calibrate`` (:class:`~galilai_detect.detection.CalibratedDetector`), the fitted detector is
+  ``calibrate`` (:class:`~galilai_detect.detection.CalibratedDetector`) and its verdict reads the
+  calibration (:func:`~galilai_detect.detection.uses_calibration`), the fitted detector is
   calibrated on :func:`probe_envs` before any cell: ``N`` in-distribution envs whose seen values
   (:func:`probe_values`) and reset seeds (:func:`~galilai_detect.bench.seeds.probe_env_seed`) depend only on the run seed and
   the sweep, so every detector of a seed gets the same probes, whatever the grouping;
@@ -53,7 +54,7 @@ from galilai_detect.bench.seeds import (
     train_env_seed,
 )
 from galilai_detect.bench.sweep_base import DetectorSpec
-from galilai_detect.detection import CalibratedDetector
+from galilai_detect.detection import CalibratedDetector, uses_calibration
 from galilai_detect.jsonable import to_jsonable
 from galilai_detect.registry import detector_params, make_detector, resolve_detector_class
 
@@ -228,7 +229,8 @@ def _calibrate(unit: WorkUnit, detector: CalibratedDetector) -> tuple[Any, float
 
 def fit_unit(unit: WorkUnit) -> FittedUnit:
     """Build the unit's detector, fit it on the training envs and, if the sweep has probes and the
-    detector ``calibrate``, calibrate it; a failure of either is recorded, not raised."""
+    detector ``calibrate`` whose verdict reads it (:func:`~galilai_detect.detection.uses_calibration`:
+    not GalilAI's paper verdict), calibrate it; a failure of either is recorded, not raised."""
     spec = unit.detector
     started, t0 = utc_now(), time.perf_counter()
     detector: Any = None
@@ -251,7 +253,7 @@ def fit_unit(unit: WorkUnit) -> FittedUnit:
         error, tb = f"fit failed: {type(e).__name__}: {e}", traceback.format_exc()
     fit_time = time.perf_counter() - t0
     calibration_time = None
-    if detector is not None and unit.probes and isinstance(detector, CalibratedDetector):
+    if detector is not None and unit.probes and uses_calibration(detector):
         detector, calibration_time, error, tb = _calibrate(unit, detector)
     return FittedUnit(unit, detector, params, fit_time, started, package_versions(), worker_id(), train_envs, error,
                       tb, calibration_time)

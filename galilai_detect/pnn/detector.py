@@ -219,6 +219,11 @@ class PNNDetector(ActiveDetector):
             probes = np.unique(np.linspace(0, len(train_envs) - 1, self.calibration_envs).round().astype(int))
             self._paper_threshold([copies[i] for i in probes], [train_envs[i] for i in probes])
 
+    @property
+    def uses_calibration(self) -> bool:
+        """Always: the paper's verdict too reads what :meth:`calibrate` sets (its threshold)."""
+        return True
+
     def calibrate(self, envs: Sequence[gym.Env], seeds: int | None = None) -> "PNNDetector":
         """Calibrate the verdict on in-distribution probe ``envs``; return ``self``.
 
