@@ -70,8 +70,22 @@ def test_list_and_envs(capsys):
     assert main(["bench", "list"]) == 0
     out = capsys.readouterr().out
     assert "hopper-gravity_x-mass " in out and "hopper-gravity_x-mass-quick" in out and "trifinger-" in out
+    assert out.splitlines()[0].split()[:2] == ["sweep", "env"]  # a header
     assert main(["envs"]) == 0
     assert "GalilAI/Hopper-v0" in capsys.readouterr().out
+
+
+def test_list_verbose_names_every_detector_of_every_sweep(capsys):
+    from galilai_detect.bench.sweep import shipped_sweeps
+
+    assert main(["bench", "list", "-v"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for name, sweep in shipped_sweeps().items():
+        at = next(i for i, line in enumerate(lines) if line.split()[0] == name)
+        named = next(line for line in lines[at + 1:] if line.split()[0] in ("detectors:", "policy:"))
+        assert [d.summary() for d in sweep.detectors] == named.split(": ", 1)[1].split("; "), name
+    assert "detectors: pedm; pedm-error: pedm, score='error'; gaussian; knn; linear" in "\n".join(lines)
+    assert "galilai-paper: galilai, search={n_plans=8, n_iterations=3}, verdict='paper'" in "\n".join(lines)
 
 
 @pytest.mark.parametrize("command", [[], ["envs"], ["bench"], ["bench", "list"], ["bench", "run"], ["bench", "plan"],

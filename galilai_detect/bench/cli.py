@@ -31,11 +31,19 @@ def _list(args: argparse.Namespace) -> int:
 
     sweeps = shipped_sweeps()
     width = max(len(n) for n in sweeps)
+    print(f"{'sweep'.ljust(width)}  {'env':24s} {_LIST_COLUMNS}")
     for name, s in sweeps.items():
         print(f"{name.ljust(width)}  {protocol_of(s).describe(s)}")
-        if args.verbose and s.description:
-            print(f"{'':{width}}  {s.description}")
+        if args.verbose:
+            if s.description:
+                print(f"{'':{width}}  {s.description}")
+            # from the sweep itself, so it names every detector whatever the description says
+            print(f"{'':{width}}  {protocol_of(s).detectors_word}: {'; '.join(d.summary() for d in s.detectors)}")
     return 0
+
+
+#: The header of `bench list`'s third column (each protocol's ``describe``).
+_LIST_COLUMNS = "factors; cells, seeds, probes (passive: shifts, episodes); detectors (harm: the policy)"
 
 
 def _sweep_of(args: argparse.Namespace) -> Any:

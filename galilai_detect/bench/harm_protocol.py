@@ -38,6 +38,7 @@ class HarmProtocol(SweepProtocol):
     table_checks: ClassVar[tuple[str, ...]] = (
         f"CHECK (status = '{RowStatus.ERROR.value}' OR (mean_return IS NOT NULL AND harmful IS NOT NULL))",)
     claim_prefix: ClassVar[tuple[str, ...]] = ("harm",)
+    detectors_word: ClassVar[str] = "policy"
 
     @property
     def sweep_class(self) -> type[HarmSweep]:

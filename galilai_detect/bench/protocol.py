@@ -108,6 +108,8 @@ class SweepProtocol(abc.ABC):
     table_checks: ClassVar[tuple[str, ...]] = ()
     #: Entries put before a row key in the claims table (so the keys of two protocols never meet).
     claim_prefix: ClassVar[tuple[str, ...]] = ()
+    #: What ``galilai bench list -v`` calls the sweep's detectors.
+    detectors_word: ClassVar[str] = "detectors"
 
     # -- classes -------------------------------------------------------------------------------
     @property

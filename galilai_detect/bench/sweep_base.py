@@ -79,6 +79,13 @@ class DetectorSpec:
         """The label results are stored under."""
         return self.label or self.name
 
+    def summary(self) -> str:
+        """One phrase naming the detector: ``"knn"``, or ``"pedm-error: pedm, score='error'"``
+        (label, then name and params when they say more than the label)."""
+        params = ", ".join(f"{k}={_phrase(v)}" for k, v in self.params.items())
+        what = ", ".join(p for p in (self.name if self.name != self.key else "", params) if p)
+        return f"{self.key}: {what}" if what else self.key
+
     def config_id(self) -> str:
         """SHA-256 of the canonical name and params (not the label): what the detector computes."""
         return hashlib.sha256(canonical_json({"name": self.name, "params": self.params}).encode()).hexdigest()
@@ -99,6 +106,15 @@ class DetectorSpec:
         if "name" not in data:
             raise ValueError("detector entry: missing 'name'")
         return cls(data["name"], data.get("params", {}) or {}, data.get("label"))
+
+
+def _phrase(value: Any) -> str:
+    """A parameter's value as a sweep file would read: tables in braces, strings quoted."""
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k}={_phrase(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_phrase(v) for v in value) + "]"
+    return repr(value)
 
 
 def check_name_and_env(name: object, env_id: object) -> None:
