@@ -162,11 +162,35 @@ class BudgetFakeDetector(FakeDetector):
         return super().detect(test_env, seed)
 
 
+class CalibratedBudgetFakeDetector(BudgetFakeDetector):
+    """A BudgetFakeDetector with ``calibrate``, which spends ``per_probe`` seconds per probe env
+    and, as a conformal verdict, refuses fewer than ``min_probes(alpha)`` of them; ``verdict``:
+    ``"paper"`` reads no calibration (as GalilAI's)."""
+
+    def __init__(self, alpha: float = 0.05, guarantee: str = "marginal", per_probe: float = 0.05,
+                 verdict: str = "calibrated", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.alpha, self.guarantee, self.per_probe, self.verdict = alpha, guarantee, per_probe, verdict
+
+    @property
+    def uses_calibration(self) -> bool:
+        return self.verdict == "calibrated"
+
+    def calibrate(self, envs):
+        from galilai_detect.conformal import min_probes
+
+        if len(envs) < min_probes(self.alpha):
+            raise ValueError(f"alpha={self.alpha} needs {min_probes(self.alpha)} probes, got {len(envs)}")
+        self._spend(self.per_probe * len(envs))
+        return self
+
+
 # -- tiny sweeps -----------------------------------------------------------------------------------
 FAKE = "bench_fakes:FakeDetector"
 THREADS = "bench_fakes:ThreadsFakeDetector"
 CALIBRATED = "bench_fakes:CalibratedFakeDetector"
 BUDGET = "bench_fakes:BudgetFakeDetector"
+CALIBRATED_BUDGET = "bench_fakes:CalibratedBudgetFakeDetector"
 
 
 def tiny_sweep(name="tiny", detectors=None, seeds=2, unseen=(0.0, 5.0), seen=(0.4, 1.4), **kw):

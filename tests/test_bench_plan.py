@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import pytest
-from bench_fakes import BUDGET, FAKE, BudgetFakeDetector, VirtualClock, ok_rows, tiny_sweep
+from bench_fakes import BUDGET, CALIBRATED_BUDGET, FAKE, BudgetFakeDetector, VirtualClock, ok_rows, tiny_sweep
 
 from galilai_detect.bench import DetectorSpec, run_sweep
 from galilai_detect.bench import plan as plan_mod
 from galilai_detect.bench import work as work_mod
 from galilai_detect.bench.plan import plan_sweep
 from galilai_detect.cli import main
+
+
+@pytest.fixture(autouse=True)
+def idle_machine(monkeypatch):
+    """An idle machine of 2 CPUs, so the estimates do not depend on this one's load."""
+    monkeypatch.setattr(plan_mod.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(plan_mod.os, "cpu_count", lambda: 2)
 
 
 def test_counts_match_the_run_and_stored_rows_give_the_seconds(tmp_path):
@@ -41,19 +48,64 @@ def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
     inline = plan_mod.make_executor
     monkeypatch.setattr(plan_mod, "make_executor", lambda kind, **kw: inline("inline"))  # in this process, on the clock
     monkeypatch.setitem(plan_mod.DESIGNS, BUDGET, plan_mod.DESIGNS["pnn"])
-    monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 0.0)  # as for a sweep too dear to probe at full settings
     params = {"search": {"n_plans": 4, "n_iterations": 12}, "epochs": 12}
     sweep = tiny_sweep(name="budget", seeds=1, unseen=(0.0, 5.0), seen=(0.4,), detectors=[DetectorSpec(BUDGET, params)])
     (d,) = plan_sweep(sweep, workers=1).detectors
     full = BudgetFakeDetector(**params)
+    # a unit under FULL_PROBE_SECONDS, but the run's only one: measuring it at full settings would
+    # cost as much as running the sweep, so it is extrapolated
     assert d.seconds.source == "measured, extrapolated"
     # probes at (1, 1), (3, 1), (3, 3) take at most 0.27 s; the full fit takes 1.68 s
     assert d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=1e-6)
     assert d.seconds.cell == pytest.approx(full.detect_per_epoch * 144, rel=1e-6)
-    # a unit that cheap is measured at its full settings by default
-    monkeypatch.setattr(plan_mod, "FULL_PROBE_SECONDS", 30.0)
-    (d,) = plan_sweep(sweep, workers=1).detectors
+    assert clock.now < 0.2 * d.core_seconds  # the warm-up and the three probes: a fraction of the run
+    # among 20 units, measuring one at full settings costs less than PROBE_SHARE of the run: it is
+    spent = clock.now
+    (d,) = plan_sweep(sweep.select(n_seeds=20), workers=1).detectors
     assert d.seconds.source == "measured" and d.seconds.fit == pytest.approx(full.full_fit_seconds(), rel=1e-6)
+    assert clock.now - spent < plan_mod.PROBE_SHARE * d.core_seconds
+
+
+@pytest.fixture
+def virtual(monkeypatch):
+    """Probes in this process on a virtual clock (the fakes' seconds pass on it, not the machine's)."""
+    clock = VirtualClock()
+    monkeypatch.setattr(BudgetFakeDetector, "clock", clock)
+    monkeypatch.setattr(work_mod, "time", clock)
+    inline = plan_mod.make_executor
+    monkeypatch.setattr(plan_mod, "make_executor", lambda kind, **kw: inline("inline"))
+    return clock
+
+
+def test_the_probes_calibrate_on_two_envs_and_the_sweeps_count_is_extrapolated(virtual, monkeypatch):
+    monkeypatch.setitem(plan_mod.DESIGNS, CALIBRATED_BUDGET, plan_mod.DESIGNS["pnn"])
+    params = {"search": {"n_plans": 4, "n_iterations": 8}, "epochs": 8, "per_probe": 0.5}
+    specs = [DetectorSpec(CALIBRATED_BUDGET, params, label="calibrated"),
+             DetectorSpec(CALIBRATED_BUDGET, {**params, "verdict": "paper"}, label="paper")]
+    sweep = tiny_sweep(name="calib", seeds=2, seen=(0.4,), detectors=specs, probes=19)
+    calibrated, paper = plan_sweep(sweep, workers=1).detectors
+    assert calibrated.seconds.calibration == pytest.approx(19 * 0.5)  # measured on 2 probes, scaled to 19
+    assert calibrated.probe_detections == 2 * 19
+    # a verdict that reads no calibration is not calibrated in the run, nor in the plan
+    assert paper.seconds.calibration == 0 and paper.probe_detections == 0
+    # the probes calibrated on 2 envs each (the sweep's 19 would have cost 9.5 s per probe unit)
+    assert virtual.now < 0.5 * (calibrated.core_seconds + paper.core_seconds)
+
+
+def test_load_scales_the_wall_time(virtual, monkeypatch, capsys):
+    assert plan_mod.load_factor(0.0, 2, 2) == 1.0
+    assert plan_mod.load_factor(1.0, 2, 2) == pytest.approx(1.5)  # the probe had a core, each worker 2/3 of one
+    assert plan_mod.load_factor(4.0, 2, 2) == pytest.approx(6 / 5)
+    assert plan_mod.load_factor(0.0, 2, 4) == pytest.approx(2.0)  # more workers than cores
+    monkeypatch.setitem(plan_mod.DESIGNS, BUDGET, plan_mod.DESIGNS["pnn"])
+    sweep = tiny_sweep(name="load", seeds=2, seen=(0.4,), detectors=[DetectorSpec(BUDGET, {"epochs": 4})])
+    idle = plan_sweep(sweep, workers=2)
+    monkeypatch.setattr(plan_mod.os, "getloadavg", lambda: (1.0, 1.0, 1.0))
+    loaded = plan_sweep(sweep, workers=2)
+    assert loaded.load_factor == pytest.approx(1.5) and loaded.cpus == 2
+    assert loaded.wall_seconds == pytest.approx(1.5 * idle.wall_seconds)
+    assert loaded.idle_wall_seconds == pytest.approx(idle.wall_seconds)  # the probe had a core to itself
+    assert "load average 1.00 1.00 1.00 on 2 CPUs" in str(loaded) and "1.50x the probe's seconds" in str(loaded)
 
 
 def test_cli(tmp_path, capsys):
@@ -67,3 +119,10 @@ def test_cli(tmp_path, capsys):
     assert "core-hours" in out and "on 2 workers" in out
     assert main(["bench", "plan", str(path), "--from", str(tmp_path / "nothing")]) == 2
     assert "no results store" in capsys.readouterr().err
+    # a detector the stored rows do not cover is measured, and the plan says why
+    other = tiny_sweep(name="plan-cli", seeds=1, detectors=[DetectorSpec(FAKE, {"sleep": 0.01}, label="fake")])
+    assert main(["bench", "plan", str(other.save(tmp_path / "o.toml")), "--from", str(tmp_path / "run")]) == 0
+    out, err = capsys.readouterr()
+    assert "measuring fake (" in err and "4 ok rows of 'bench_fakes:FakeDetector' on this task, but with other " \
+        "params" in err
+    assert "measured (none stored)" in out

@@ -109,10 +109,8 @@ def _plan(args: argparse.Namespace) -> int:
         _check_counts(args)
         sweep = _sweep_of(args)
         check_plan(sweep, workers=args.workers, detectors=args.detector)
-        if args.stored is None:
-            print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
-                          cells_per_unit=args.cells_per_unit)
+                          cells_per_unit=args.cells_per_unit, log=lambda line: print(line, file=sys.stderr))
     except (ValueError, RuntimeError) as e:
         print(f"galilai bench plan: {e}", file=sys.stderr)
         return 2

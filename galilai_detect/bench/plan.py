@@ -12,13 +12,23 @@ Two sources:
   are then extrapolated along those budgets (two or three probe points per detector). A detector
   this module knows nothing about is probed once at its full settings (one fit, one calibration,
   two detections), and so is any detector whose probe unit the extrapolation puts under
-  :data:`FULL_PROBE_SECONDS` (measuring it costs little, extrapolating from sub-second probes
-  magnifies their timing noise).
+  :data:`FULL_PROBE_SECONDS` and under :data:`PROBE_SHARE` of the detector's estimated
+  worker-seconds (measuring it then costs little, and extrapolating from sub-second probes
+  magnifies their timing noise). A known detector's probes calibrate on
+  :data:`CALIBRATION_PROBES` probe envs (at a raised ``alpha`` that allows so few), not on the
+  sweep's: a calibration examines each probe as a detection examines its test env, so its seconds
+  are linear in the probes, and the sweep's count is extrapolated (the PNN's paper verdict costs
+  the same for any count from ``calibration_envs`` on). So the planning costs a fraction of
+  the run: a few reduced units per detector.
 * **stored rows** of an earlier run (``--from DIR``): the median fit and calibration seconds and
-  the mean seconds per cell of rows with the same task and detector configuration.
+  the mean seconds per cell of rows with the same task and detector configuration. A detector
+  without such rows is measured, and ``plan_sweep``'s ``log`` says why it had none.
 
 The wall-time estimate replays the driver's schedule: units in the order they are submitted, each
-to the first free worker.
+to the first free worker; then scales it for the machine's load (:func:`load_factor`): the probes
+ran on one worker beside the load the machine had when the plan began, the run's workers will
+share the cores with it too, each getting less of one when the workers and the load outnumber the
+cores.
 """
 
 from __future__ import annotations
@@ -41,9 +51,11 @@ from galilai_detect.bench.runner import check_detector_params, check_workers, pl
 from galilai_detect.bench.store import DB_NAME, ResultStore
 from galilai_detect.bench.sweep import DetectorSpec, Sweep
 from galilai_detect.bench.work import WorkUnit
+from galilai_detect.detection import uses_calibration
 from galilai_detect.registry import make_detector, resolve_detector_class
 
-__all__ = ["PhaseSeconds", "DetectorCost", "SweepCost", "check_plan", "plan_sweep", "measure_phases", "stored_phases"]
+__all__ = ["PhaseSeconds", "DetectorCost", "SweepCost", "check_plan", "plan_sweep", "measure_phases", "stored_phases",
+           "load_factor", "FULL_PROBE_SECONDS", "PROBE_SHARE", "CALIBRATION_PROBES"]
 
 
 @dataclass(frozen=True)
@@ -93,9 +105,13 @@ class SweepCost:
     wall_seconds: float
     probe_seconds: float
     load_average: tuple[float, float, float]
+    cpus: int = 1
+    load_factor: float = 1.0
+    idle_wall_seconds: float | None = None
 
     @property
     def core_seconds(self) -> float:
+        """Worker-seconds of every unit, at the speed the probes ran at."""
         return sum(d.core_seconds for d in self.detectors)
 
     def __str__(self) -> str:
@@ -108,9 +124,18 @@ class SweepCost:
             t = d.seconds
             lines.append(f"{d.label:16s} {d.units:5d} {d.fits:5d} {d.probe_detections:10d} {d.detections:10d} "
                          f"{t.startup:7.1f} {t.fit:8.1f} {t.calibration:8.1f} {t.cell:8.2f} {d.core_seconds / 3600:10.2f}  {t.source}")
+        load = self.load_average[0]
         lines.append(f"total {self.core_seconds / 3600:.2f} core-hours; about {_duration(self.wall_seconds)} "
-                     f"on {self.workers} workers (estimated in {self.probe_seconds:.0f} s; load average "
-                     f"{self.load_average[0]:.2f} {self.load_average[1]:.2f} {self.load_average[2]:.2f})")
+                     f"on {self.workers} workers at this load"
+                     + (f" ({_duration(self.idle_wall_seconds)} on an idle machine)"
+                        if self.idle_wall_seconds is not None and abs(self.idle_wall_seconds - self.wall_seconds) >= 1
+                        else ""))
+        lines.append(f"load average {load:.2f} {self.load_average[1]:.2f} {self.load_average[2]:.2f} on {self.cpus} "
+                     f"CPUs when the plan began: the probe's one worker shared the CPUs with it, the run's "
+                     f"{self.workers} will too, so a unit takes {self.load_factor:.2f}x the probe's seconds "
+                     "(in the wall time, not in the seconds per phase)")
+        share = f", {self.probe_seconds / self.wall_seconds:.0%} of the run" if self.wall_seconds > 0 else ""
+        lines.append(f"estimated in {self.probe_seconds:.0f} s{share}")
         return "\n".join(lines)
 
 
@@ -124,7 +149,7 @@ def _duration(seconds: float) -> str:
 
 # -- budgets ---------------------------------------------------------------------------------------
 #: A probe point: overrides of a detector's params, e.g. ``{("search", "n_iterations"): 2}``.
-Overrides = Mapping[tuple[str, ...], int]
+Overrides = Mapping[tuple[str, ...], Any]
 
 
 def _with_overrides(spec: DetectorSpec, detector: Any, overrides: Overrides) -> DetectorSpec:
@@ -165,9 +190,34 @@ class _Design:
     points: tuple[Overrides, ...]
     solve: Callable[[list[PhaseSeconds]], PhaseSeconds]
     warm_up: Overrides | None = None
+    calibration: "_ProbeCalibration | None" = None
 
 
-def _galilai_design(det: Any) -> _Design:
+@dataclass(frozen=True)
+class _ProbeCalibration:
+    """How the probe units calibrate: on ``probes`` envs with ``overrides`` applied (an ``alpha``
+    that allows that few), their calibration seconds times ``scale`` being the sweep's."""
+
+    probes: int
+    overrides: Overrides
+    scale: float
+
+
+#: Probe envs a known detector's probe units calibrate on (their seconds are scaled to the sweep's).
+CALIBRATION_PROBES = 2
+
+
+def _per_probe_calibration(det: Any, probes: int) -> _ProbeCalibration:
+    """A calibration whose seconds are linear in its probes (each examined as a test env is):
+    :data:`CALIBRATION_PROBES` of them, at an ``alpha`` whose p-values need no more and the
+    marginal guarantee; none when the sweep has no probes or the verdict reads no calibration."""
+    if not probes or not uses_calibration(det):
+        return _ProbeCalibration(0, {}, 0.0)
+    k = min(probes, CALIBRATION_PROBES)
+    return _ProbeCalibration(k, {("alpha",): 0.5, ("guarantee",): "marginal"}, probes / k)
+
+
+def _galilai_design(det: Any, probes: int) -> _Design:
     from galilai_detect.galilai.statistics import statistic_entry
     from galilai_detect.galilai.views import FIRST_PLANS
 
@@ -189,10 +239,11 @@ def _galilai_design(det: Any) -> _Design:
                             _extrapolate(det_k, (a.cell, b.cell), full_j), "measured, extrapolated")
 
     return _Design(points, solve, {("search", "n_iterations"): 1, ("search", "n_plans"): 2,
-                                   ("detect_search", "n_iterations"): 1, ("detect_search", "n_plans"): 2})
+                                   ("detect_search", "n_iterations"): 1, ("detect_search", "n_plans"): 2},
+                   _per_probe_calibration(det, probes))
 
 
-def _pnn_design(det: Any) -> _Design:
+def _pnn_design(det: Any, probes: int) -> _Design:
     # every phase costs a + b I + c I E: rollouts and KL grow with the search's iterations I (the
     # experiments), training with I times the epochs E. Probes at (1, 1), (I', 1), (I', E') with
     # I', E' a quarter of the full values solve for a, b, c; a search of up to 4 iterations is
@@ -222,14 +273,25 @@ def _pnn_design(det: Any) -> _Design:
         return PhaseSeconds(*(at_full(*(getattr(x, f) for x in m)) for f in ("fit", "calibration", "cell")),
                             source="measured, extrapolated" if len(m) > 1 else "measured")
 
-    return _Design(points, solve, {("search", "n_iterations"): 1, ("search", "n_plans"): 2, ("epochs",): 1})
+    calibration = _per_probe_calibration(det, probes)
+    if calibration.probes and getattr(det, "verdict", None) == "paper":
+        # the paper's threshold scores calibration_envs of the probes over its seeds, however many
+        # there are: probe with as many as it scores, the cost is the sweep's
+        k = min(probes, det.calibration_envs)
+        calibration = _ProbeCalibration(k, {}, 1.0)
+    return _Design(points, solve, {("search", "n_iterations"): 1, ("search", "n_plans"): 2, ("epochs",): 1},
+                   calibration)
 
 
-#: A probe unit estimated to take at most this many seconds at full settings is run at them.
+#: A probe unit estimated to take at most this many seconds at full settings is run at them...
 FULL_PROBE_SECONDS = 30.0
+#: ... when that costs at most this share of the detector's estimated worker-seconds (so the plan
+#: of a small sweep does not cost as much as the sweep).
+PROBE_SHARE = 0.1
 
-#: Detectors whose cost grows linearly with budgets the probe can shrink, by registry name.
-DESIGNS: dict[str, Callable[[Any], _Design]] = {"galilai": _galilai_design, "pnn": _pnn_design}
+#: Detectors whose cost grows linearly with budgets the probe can shrink, by registry name: a
+#: function of the built detector and the sweep's calibration probes per unit.
+DESIGNS: dict[str, Callable[[Any, int], _Design]] = {"galilai": _galilai_design, "pnn": _pnn_design}
 
 
 # -- measuring -------------------------------------------------------------------------------------
@@ -264,46 +326,95 @@ def _run_probe(pool: Any, template: WorkUnit, spec: DetectorSpec, cells: tuple[t
                         statistics.fmean(r.wall_time for r in rows))
 
 
-def measure_phases(sweep: Sweep, spec: DetectorSpec, template: WorkUnit, pool: Any) -> PhaseSeconds:
+def measure_phases(sweep: Sweep, spec: DetectorSpec, template: WorkUnit, pool: Any,
+                   unit_cells: Sequence[int] | None = None) -> PhaseSeconds:
     """The seconds of ``spec``'s fit, calibration and cells at the sweep's settings, from probe
-    units run on ``pool`` (see the module docstring)."""
+    units run on ``pool`` (see the module docstring); ``unit_cells``: the cells of each of the
+    detector's units in the run (default: the template's), which bound what a measurement at
+    full settings may cost (:data:`PROBE_SHARE`)."""
     cls = resolve_detector_class(spec.name)
     det = make_detector(cls, spec.params)
     design_fn = next((f for name, f in DESIGNS.items() if cls is resolve_detector_class(name)), None)
     cells = _probe_cells(sweep)
     if design_fn is None:  # unknown cost structure: one unit at full settings
         return dataclasses.replace(_run_probe(pool, template, spec, cells, 0, sweep.probes), source="measured")
-    design = design_fn(det)
+    design = design_fn(det, sweep.probes)
+    cal = design.calibration or _ProbeCalibration(sweep.probes, {}, 1.0)
+
+    def probe(overrides: Overrides, unit_id: int) -> PhaseSeconds:
+        t = _run_probe(pool, template, _with_overrides(spec, det, {**overrides, **cal.overrides}), cells, unit_id,
+                       cal.probes)
+        return dataclasses.replace(t, calibration=t.calibration * cal.scale)
+
     startup = 0.0
     if design.warm_up is not None:  # imports and first-use costs, paid once per worker, kept out of the fit
         startup = _run_probe(pool, template, _with_overrides(spec, det, design.warm_up), cells[:1], 0, 0,
                              check=False).fit
-    measured = [_run_probe(pool, template, _with_overrides(spec, det, p), cells, i + 1, sweep.probes)
-                for i, p in enumerate(design.points)]
-    estimate = design.solve(measured)
-    if len(design.points) > 1 and estimate.unit(len(cells)) <= FULL_PROBE_SECONDS:
+    estimate = design.solve([probe(p, i + 1) for i, p in enumerate(design.points)])
+    total = sum(estimate.unit(n) for n in (unit_cells or (len(template.cells),)))
+    # what measuring at full settings costs: the unit's fit, the probes' calibration, two cells
+    full_cost = estimate.fit + estimate.calibration / (cal.scale or 1.0) + len(cells) * estimate.cell
+    if len(design.points) > 1 and full_cost <= min(FULL_PROBE_SECONDS, PROBE_SHARE * total):
         # cheap at full settings: measure them directly rather than trust an extrapolation from
         # sub-second probes, whose timing noise it magnifies
-        full = _run_probe(pool, template, spec, cells, len(design.points) + 1, sweep.probes)
+        full = probe({}, len(design.points) + 1)
         return dataclasses.replace(full, source="measured", startup=startup)
     return dataclasses.replace(estimate, startup=startup)
 
 
 def stored_phases(sweep: Sweep, spec: DetectorSpec, directory: str | Path) -> PhaseSeconds | None:
     """Seconds per phase from the ``ok`` rows of ``directory``'s store with the sweep's task and
-    ``spec``'s configuration (``None``: there are none)."""
-    path = Path(directory) / DB_NAME
-    if not path.is_file():
-        raise ValueError(f"no results store at {path}")
-    with ResultStore(path) as store:
-        rows = [r for r in store.rows(status=RowStatus.OK)
-                if r["task_id"] == sweep.task_identity() and r["detector_config"] == spec.config_id()]
+    ``spec``'s configuration (``None``: there are none, :func:`why_none_stored` says why)."""
+    rows = [r for r in _stored_rows(directory)
+            if r["task_id"] == sweep.task_identity() and r["detector_config"] == spec.config_id()]
     if not rows:
         return None
     # the cells of a unit share its fit: one value per (seed, fit_time) pair
     fits = {(r["seed"], r["fit_time"]): (r["fit_time"] or 0.0, r["calibration_time"] or 0.0) for r in rows}
     return PhaseSeconds(statistics.median(f for f, _ in fits.values()), statistics.median(c for _, c in fits.values()),
                         statistics.fmean(r["wall_time"] for r in rows), f"{len(rows)} stored rows")
+
+
+def _stored_rows(directory: str | Path) -> list[dict[str, Any]]:
+    path = Path(directory) / DB_NAME
+    if not path.is_file():
+        raise ValueError(f"no results store at {path}")
+    with ResultStore(path) as store:
+        return store.rows(status=RowStatus.OK)
+
+
+def why_none_stored(sweep: Sweep, spec: DetectorSpec, directory: str | Path) -> str:
+    """Why ``directory``'s store has no ``ok`` rows :func:`stored_phases` can use for ``spec``: one
+    phrase (the rows it has of the detector are of another task or configuration, or there are none)."""
+    rows = _stored_rows(directory)
+    task = [r for r in rows if r["task_id"] == sweep.task_identity()]
+    mine = [r for r in rows if r["detector"] == spec.key or r["detector_name"] == spec.name]
+    if not rows:
+        return f"{directory} holds no ok rows"
+    if not task:
+        return (f"none of the {len(rows)} ok rows in {directory} is of this sweep's task (its env, factors or "
+                "values differ)")
+    same_task = [r for r in mine if r["task_id"] == sweep.task_identity()]
+    if same_task:
+        return (f"{directory} has {len(same_task)} ok rows of {spec.name!r} on this task, but with other params "
+                "than the sweep's")
+    return f"{directory} has {len(task)} ok rows of this task, none of {spec.key!r}"
+
+
+def load_factor(load: float, cpus: int, workers: int) -> float:
+    """How many times as long a unit takes in the run as in the probe, given ``load`` other
+    runnable processes on ``cpus`` CPUs (the load average when the plan began).
+
+    The cores are shared evenly: the probe's one worker ran beside the load, at
+    ``min(1, cpus / (load + 1))`` of a core; each of the run's ``workers`` will run at
+    ``min(1, cpus / (load + workers))``. On 2 CPUs with one other busy process, a probe has a core
+    to itself while 2 workers get two thirds of one each: units take 1.5x as long. The estimate
+    assumes the load stays as it was.
+    """
+    cpus = max(1, cpus)
+    probe = max(1.0, (load + 1) / cpus)
+    run = max(1.0, (load + workers) / cpus)
+    return run / probe
 
 
 # -- planning --------------------------------------------------------------------------------------
@@ -335,7 +446,8 @@ def check_plan(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
 
 
 def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[str] | None = None,
-               stored: str | Path | None = None, cells_per_unit: int | None = None) -> SweepCost:
+               stored: str | Path | None = None, cells_per_unit: int | None = None,
+               log: Callable[[str], None] | None = None) -> SweepCost:
     """The cost of running ``sweep`` from scratch on ``workers`` local workers.
 
     Args:
@@ -343,8 +455,9 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
         workers: Worker processes of the run to plan (default: this machine's CPUs).
         detectors: Only these detectors (labels or names), as ``bench run --detector``.
         stored: A run directory whose stored rows give the seconds (detectors without matching
-            rows are measured).
+            rows are measured, and ``log`` says why they had none).
         cells_per_unit: As ``bench run --cells-per-unit``.
+        log: Called with a line before each detector is measured (and why, under ``stored``).
 
     Raises:
         ValueError: the sweep does not fit its env, a detector is unknown or refuses its
@@ -353,26 +466,41 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
         RuntimeError: a probe unit failed (its error is in the message).
     """
     t0 = time.perf_counter()
+    load = os.getloadavg()  # before any probe adds to it: the machine's own load
+    say = log or (lambda line: None)
     sweep = check_plan(sweep, workers=workers, detectors=detectors)
-    workers = workers or max(1, os.cpu_count() or 1)
+    cpus = max(1, os.cpu_count() or 1)
+    workers = workers or cpus
     with tempfile.TemporaryDirectory() as tmp, ResultStore(Path(tmp) / DB_NAME) as empty:
         units = plan_units(sweep, empty, workers=workers, cells_per_unit=cells_per_unit)
     costs, pool = [], None
     try:
         for spec in sweep.detectors:
             mine = [u for u in units if u.detector.key == spec.key]
+            n_cells = tuple(len(u.cells) for u in mine)
             seconds = stored_phases(sweep, spec, stored) if stored is not None else None
             if seconds is None:
+                why = f" ({why_none_stored(sweep, spec, stored)})" if stored is not None else ""
+                say(f"measuring {spec.key}{why}: a few probe units at reduced budgets ...")
                 pool = pool or make_executor("local", workers=1)
-                seconds = measure_phases(sweep, spec, mine[0], pool)
-            n_cells = tuple(len(u.cells) for u in mine)
-            costs.append(DetectorCost(spec.key, len(mine), len(mine), len(mine) * sweep.probes, sum(n_cells),
-                                      seconds, n_cells, workers))
+                seconds = measure_phases(sweep, spec, mine[0], pool, n_cells)
+                if stored is not None:
+                    seconds = dataclasses.replace(seconds, source=f"{seconds.source} (none stored)")
+            calibrated = uses_calibration(make_detector(resolve_detector_class(spec.name), spec.params))
+            costs.append(DetectorCost(spec.key, len(mine), len(mine), len(mine) * sweep.probes * calibrated,
+                                      sum(n_cells), seconds, n_cells, workers))
     finally:
         if pool is not None:
             pool.close()
-    by_key = {c.label: c for c in costs}
-    schedule = [(u.detector.key, by_key[u.detector.key].seconds.unit(len(u.cells))) for u in units]
-    startup = {c.label: c.seconds.startup for c in costs}
-    return SweepCost(sweep, workers, tuple(costs), _makespan(schedule, startup, workers), time.perf_counter() - t0,
-                     os.getloadavg())
+    factor = load_factor(load[0], cpus, workers)
+    probe_slowdown = max(1.0, (load[0] + 1) / cpus)  # of the probes' worker: idle = measured / this
+
+    def makespan(scale: float) -> float:
+        # stored rows are a real run's seconds, under that run's load: kept as they are
+        by_key = {c.label: (c.seconds, 1.0 if c.seconds.source.endswith("stored rows") else scale) for c in costs}
+        schedule = [(u.detector.key, by_key[u.detector.key][0].unit(len(u.cells)) * by_key[u.detector.key][1])
+                    for u in units]
+        return _makespan(schedule, {k: t.startup * f for k, (t, f) in by_key.items()}, workers)
+
+    return SweepCost(sweep, workers, tuple(costs), makespan(factor), time.perf_counter() - t0, load, cpus,
+                     factor, makespan(1.0 / probe_slowdown))
