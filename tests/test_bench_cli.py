@@ -54,6 +54,39 @@ def test_run_and_report(tmp_path, capsys):
     assert png_size(out / "cli-detection-vs-shift.png") == tuple(round(x * DPI) for x in CURVE_SIZE)
 
 
+def test_a_rerun_with_more_seeds_reports_one_current_pane(tmp_path, capsys):
+    sweep = tiny_sweep(name="rerun", seeds=1, seen=(0.4,), detectors=[DetectorSpec(FAKE, label="fake")])
+    path, out = sweep.save(tmp_path / "rerun.toml"), tmp_path / "run"
+
+    def run(*extra):
+        assert main(["bench", "run", str(path), "--out", str(out), "--executor", "inline", "--no-progress",
+                     *extra]) == 0
+        assert main(["bench", "report", str(out), "--bootstrap", "10"]) == 0
+        return capsys.readouterr().out
+
+    run()
+    two = sweep.select(n_seeds=2)
+    (out / f"rerun-{sweep.identity()[:8]}-heatmaps.png").write_bytes(b"an earlier naming's plot")
+    (out / "notes.png").write_bytes(b"not the report's")
+    text = run("--seeds", "2")
+    # the latest run has the plain name and the plots; the earlier one is named as older, unplotted
+    older = f"rerun-older-{sweep.identity()[:8]}"
+    assert f"[{older}: an older run of rerun in this directory, 1 seeds, differing from the latest " \
+           f"({two.identity()[:8]}, 2 seeds) in seeds;" in text
+    assert sorted(p.name for p in out.glob("*.png")) == ["notes.png", "rerun-detection-vs-shift.png",
+                                                         "rerun-heatmaps.png"]
+    assert f"removed {out / ('rerun-' + sweep.identity()[:8] + '-heatmaps.png')}" in text
+    with (out / "metrics.csv").open() as f:
+        lines = {r["sweep"]: int(r["rows"]) for r in csv.DictReader(f)}
+    assert lines == {"rerun": 4, older: 2}
+    # running the 1-seed sweep again makes it the current one
+    text = run()
+    assert f"[rerun-older-{two.identity()[:8]}: an older run of rerun in this directory, 2 seeds" in text
+    with (out / "metrics.csv").open() as f:
+        assert {r["sweep"]: int(r["rows"]) for r in csv.DictReader(f)} == {"rerun": 2,
+                                                                           f"rerun-older-{two.identity()[:8]}": 4}
+
+
 def test_run_errors_and_usage(tmp_path, capsys):
     sweep = tiny_sweep(name="bad", seeds=1, detectors=[DetectorSpec(FAKE, {"fail_at": 0.4})])
     path = sweep.save(tmp_path / "bad.toml")

@@ -75,7 +75,9 @@ class ActiveSection(ReportSection):
     def empty(self) -> bool:
         return not self.metrics
 
-    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+    plot_suffixes = ("-heatmaps.png", "-detection-vs-shift.png")
+
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path, current: bool = True) -> list[Path]:
         rows = store.rows(sweep)
         by_detector = {d.key: [r for r in rows if r["detector"] == d.key] for d in sweep.detectors}
         by_detector = {k: v for k, v in by_detector.items() if v}
@@ -90,7 +92,7 @@ class ActiveSection(ReportSection):
             if calibration is not None:
                 self.calibration_times[(stem, label)] = calibration
         self.metrics += found
-        if not self.plots:
+        if not (self.plots and current):
             return []
         counts = {m.detector: (m.flagged, m.total) for m in found}
         title = f"{sweep.name}: {sweep.env_id}, {len(sweep.seeds)} seeds"

@@ -131,6 +131,8 @@ def _report(args: argparse.Namespace) -> int:
     print(report.table())
     for path in report.files:
         print(f"wrote {path}")
+    for path in report.removed:
+        print(f"removed {path} (an earlier report's plot of a run no longer current)")
     return 0
 
 

@@ -150,12 +150,14 @@ class HarmSection(ReportSection):
     def empty(self) -> bool:
         return not self.lines
 
-    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+    plot_suffixes = ("-harm.png",)
+
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path, current: bool = True) -> list[Path]:
         rows = store.rows(sweep)
         if not rows:
             return []
         self.lines.append(harm_line(rows, sweep, stem))
-        if not self.plots:
+        if not (self.plots and current):
             return []
         from galilai_detect.bench.plots import plot_harm_heatmap
 

@@ -150,7 +150,7 @@ class PassiveSection(ReportSection):
     def empty(self) -> bool:
         return not self.lines
 
-    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path, current: bool = True) -> list[Path]:
         self.lines += passive_metrics(store.rows(sweep), sweep=stem, env_id=sweep.env_id,
                                       target_false_alarm_rate=sweep.alarm.false_alarm_rate)
         return []

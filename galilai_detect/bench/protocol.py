@@ -75,11 +75,16 @@ class ReportSection(abc.ABC):
     """One protocol's part of a run directory's report (:func:`~galilai_detect.bench.report.make_report`):
     the sweeps' lines, their printed table, their CSVs and plots."""
 
+    #: How the section's plots of a sweep are named: ``<stem><suffix>`` in the run directory (the
+    #: report removes those of earlier reports that it did not write again).
+    plot_suffixes: tuple[str, ...] = ()
+
     @abc.abstractmethod
-    def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
+    def add(self, store: Any, sweep: Any, stem: str, directory: Path, current: bool = True) -> list[Path]:
         """Take in the rows of one registered ``sweep`` of this protocol from ``store`` (a
         :class:`~galilai_detect.bench.store.ResultStore`; ``stem``: how files and tables name
-        the sweep); return the files written for it (plots)."""
+        the sweep; ``current``: whether it is the latest run of its name, the only one plotted);
+        return the files written for it (plots)."""
 
     @property
     @abc.abstractmethod

@@ -16,15 +16,18 @@ robot, factor, shift size, detector, aggregate), and ``DIR/passive_metrics.csv``
 passive rows are in ``DIR/passive_results.csv``. A store without rows reports an empty active
 table.
 
-``<sweep>`` is the sweep's name, or name and short identity when several registered sweeps
-share the name (for example the same sweep run with different ``--seeds``). When rows record a
-``calibration_time``, the printed table has a column with each detector's mean seconds per
-calibration.
+``<sweep>`` is the sweep's name. When several registered sweeps share a name (the same sweep run
+with different ``--seeds`` or ``--probes``, or an edited file), the one run last is the current
+one: it alone has the plain name and the plots; each other is named ``<name>-older-<identity[:8]>``
+in the tables and CSVs, and the printed report says how it differs from the current one. Plots
+that earlier reports wrote and this one did not write again (those of a registration now older,
+or named by an earlier naming) are removed, so the directory holds one current set per pane.
+When rows record a ``calibration_time``, the printed table has a column with each detector's
+mean seconds per calibration.
 """
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +39,7 @@ from galilai_detect.bench.protocol import ReportSection
 from galilai_detect.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS, protocol_of
 from galilai_detect.bench.store import DB_NAME, ResultStore
 
-__all__ = ["Report", "make_report", "format_table", "mean_calibration_time"]
+__all__ = ["Report", "make_report", "older_stem", "format_table", "mean_calibration_time"]
 
 
 @dataclass
@@ -47,11 +50,16 @@ class Report:
         sections: Each protocol's part, by protocol name, in :data:`~galilai_detect.bench.protocols.PROTOCOLS` order.
         files: The files written.
         n_bootstrap: Bootstrap resamples of the intervals.
+        older: For each registration older than the latest of its name, its name in the tables
+            (``<name>-older-<id>``) and how it differs from the latest.
+        removed: Plots of earlier reports this one removed (stale: not written again).
     """
 
     sections: dict[str, ReportSection] = field(default_factory=dict)
     files: list[Path] = field(default_factory=list)
     n_bootstrap: int = DEFAULT_BOOTSTRAP
+    older: dict[str, str] = field(default_factory=dict)
+    removed: list[Path] = field(default_factory=list)
 
     @property
     def metrics(self) -> list[DetectorMetrics]:
@@ -78,8 +86,12 @@ class Report:
         return found or [self._section(DEFAULT_PROTOCOL)]
 
     def table(self) -> str:
-        """The printed tables of the sections with lines (the active sweeps', then the passive ones')."""
-        return "\n\n".join(s.table() for s in self.shown())
+        """The printed tables of the sections with lines (the active sweeps', then the passive
+        ones'), then a line per older registration."""
+        out = "\n\n".join(s.table() for s in self.shown())
+        if self.older:
+            out += "\n\n" + "\n".join(f"[{stem}: {what}]" for stem, what in self.older.items())
+        return out
 
 
 def make_report(directory: str | Path, n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0,
@@ -93,10 +105,50 @@ def make_report(directory: str | Path, n_bootstrap: int = DEFAULT_BOOTSTRAP, see
                     n_bootstrap=n_bootstrap)
     with ResultStore(db) as store:
         sweeps = store.sweeps()
-        names = Counter(s.name for s in sweeps)
+        latest = {s.name: s for s in sweeps}  # the last registered of each name: the one run last
         for sweep in sweeps:
-            stem = sweep.name if names[sweep.name] == 1 else f"{sweep.name}-{sweep.identity()[:8]}"
-            report.files += report.sections[protocol_of(sweep).name].add(store, sweep, stem, directory)
+            current = latest[sweep.name]
+            if sweep is current:
+                stem = sweep.name
+            else:
+                stem = older_stem(sweep)
+                report.older[stem] = _how_older(sweep, current)
+            report.files += report.sections[protocol_of(sweep).name].add(store, sweep, stem, directory,
+                                                                         current=sweep is current)
         for section in report.shown():
             report.files += section.write(store, directory)
+    if plots:
+        report.removed = _remove_stale_plots(directory, sweeps, report.files)
     return report
+
+
+def older_stem(sweep: Any) -> str:
+    """How a report names a registration older than the latest of its name."""
+    return f"{sweep.name}-older-{sweep.identity()[:8]}"
+
+
+def _how_older(sweep: Any, current: Any) -> str:
+    """One phrase: what ``sweep`` is and where it differs from ``current``, the latest of its name."""
+    mine, theirs = sweep.to_dict(), current.to_dict()
+    differ = [k for k in sorted(set(mine) | set(theirs)) if k != "description" and mine.get(k) != theirs.get(k)]
+    return (f"an older run of {sweep.name} in this directory, {len(sweep.seeds)} seeds, differing from the latest "
+            f"({current.identity()[:8]}, {len(current.seeds)} seeds) in {', '.join(differ) or 'nothing but order'}; "
+            "its lines are in the CSVs, the plots are the latest's")
+
+
+def _remove_stale_plots(directory: Path, sweeps: list[Any], written: list[Path]) -> list[Path]:
+    """Remove the plots a report of ``directory`` could have written for a registered sweep, under
+    this naming or the earlier one (``<name>-<identity[:8]>``), that this report did not write:
+    older registrations and former names. Other files are never touched."""
+    keep = {Path(p).resolve() for p in written}
+    suffixes = {x for name in PROTOCOLS for x in PROTOCOLS[name].report_section(1, 0, False).plot_suffixes}
+    stems = {s.name for s in sweeps}
+    stems |= {f"{s.name}-{s.identity()[:8]}" for s in sweeps} | {older_stem(s) for s in sweeps}
+    removed = []
+    for stem in sorted(stems):
+        for suffix in sorted(suffixes):
+            path = directory / f"{stem}{suffix}"
+            if path.is_file() and path.resolve() not in keep:
+                path.unlink()
+                removed.append(path)
+    return removed

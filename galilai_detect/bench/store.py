@@ -348,18 +348,23 @@ class ResultStore:
 
     # -- sweeps ----------------------------------------------------------------------------------
     def register_sweep(self, sweep: AnySweep) -> str:
-        """Remember ``sweep`` (idempotent); return its identity."""
+        """Remember ``sweep`` as the latest registered (a sweep registered before moves to the
+        end of :meth:`sweeps`, its ``registered_at`` now); return its identity."""
         self._check_writable()
         sweep_id = sweep.identity()
         with self._transaction():
+            # REPLACE: a new rowid, so the order of sweeps() is that of their latest runs even
+            # within a millisecond
             self._conn.execute(
-                "INSERT OR IGNORE INTO sweeps VALUES (?, ?, ?, ?, ?)",
+                "INSERT OR REPLACE INTO sweeps VALUES (?, ?, ?, ?, ?)",
                 (sweep_id, sweep.task_identity(), sweep.name, canonical_json(sweep.to_dict()), utc_now()),
             )
         return sweep_id
 
     def sweeps(self) -> list[AnySweep]:
-        """The sweeps registered, oldest first (active :class:`Sweep` and :class:`PassiveSweep` alike)."""
+        """The sweeps registered, by their latest registration, the latest last (active
+        :class:`Sweep`, :class:`PassiveSweep` and harm sweeps alike): a run registers its sweep
+        each time it starts, so the last of a name is the one last run."""
         rows = self._conn.execute("SELECT spec FROM sweeps ORDER BY registered_at, rowid").fetchall()
         return [sweep_from_dict(json.loads(r["spec"])) for r in rows]
 
