@@ -126,3 +126,9 @@ def test_cli(tmp_path, capsys):
     assert "measuring fake (" in err and "4 ok rows of 'bench_fakes:FakeDetector' on this task, but with other " \
         "params" in err
     assert "measured (none stored)" in out
+
+
+def test_a_small_budget_is_measured_rather_than_extrapolated():
+    # probing a budget of 3 at 1 and 2 costs as much as at 3, and doubles the noise of the difference
+    assert plan_mod._linear_points(3, 1) == (3, 3) and plan_mod._linear_points(20, 1) == (1, 5)
+    assert plan_mod._linear_points(12, 1) == (1, 3) and plan_mod._linear_points(20, 2) == (2, 5)

@@ -170,10 +170,12 @@ def _with_overrides(spec: DetectorSpec, detector: Any, overrides: Overrides) -> 
 def _linear_points(full: int, low: int) -> tuple[int, int]:
     """Two probe values of a budget whose cost is linear in it: ``low`` and a quarter of the full
     value (at least ``2 * low``: the wider apart, the less timing noise the extrapolation
-    magnifies), or the full value twice when that is no dearer."""
+    magnifies), or the full value twice when one probe at it costs no more than the two (a
+    budget of 3 is measured, not extrapolated from 1 and 2, which doubles the noise of their
+    difference)."""
     low = max(1, min(low, full))
     high = max(2 * low, math.ceil(full / 4))
-    return (full, full) if full <= high else (low, high)
+    return (full, full) if full <= low + high else (low, high)
 
 
 def _extrapolate(values: tuple[int, int], seconds: tuple[float, float], full: int) -> float:
