@@ -248,7 +248,7 @@ def _galilai_design(det: Any, probes: int) -> _Design:
 def _pnn_design(det: Any, probes: int) -> _Design:
     # every phase costs a + b I + c I E: rollouts and KL grow with the search's iterations I (the
     # experiments), training with I times the epochs E. Probes at (1, 1), (I', 1), (I', E') with
-    # I', E' a quarter of the full values solve for a, b, c; a search of up to 4 iterations is
+    # I', E' a quarter of the full values solve for a, b, c; a search of up to 3 iterations is
     # probed at its full size and only E extrapolated.
     full_i, full_e = det.search.n_iterations, det.train_params["epochs"]
     i_lo, i_hi = _linear_points(full_i, 1)
