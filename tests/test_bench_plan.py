@@ -92,7 +92,7 @@ def test_the_probes_calibrate_on_two_envs_and_the_sweeps_count_is_extrapolated(v
     assert virtual.now < 0.5 * (calibrated.core_seconds + paper.core_seconds)
 
 
-def test_load_scales_the_wall_time(virtual, monkeypatch, capsys):
+def test_load_scales_the_wall_time(virtual, monkeypatch, tmp_path):
     assert plan_mod.load_factor(0.0, 2, 2) == 1.0
     assert plan_mod.load_factor(1.0, 2, 2) == pytest.approx(1.5)  # the probe had a core, each worker 2/3 of one
     assert plan_mod.load_factor(4.0, 2, 2) == pytest.approx(6 / 5)
@@ -106,6 +106,11 @@ def test_load_scales_the_wall_time(virtual, monkeypatch, capsys):
     assert loaded.wall_seconds == pytest.approx(1.5 * idle.wall_seconds)
     assert loaded.idle_wall_seconds == pytest.approx(idle.wall_seconds)  # the probe had a core to itself
     assert "load average 1.00 1.00 1.00 on 2 CPUs" in str(loaded) and "1.50x the probe's seconds" in str(loaded)
+    # stored rows are a run's own seconds, under its own load: not scaled
+    run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    stored = plan_sweep(sweep, workers=2, stored=tmp_path)
+    assert stored.wall_seconds == pytest.approx(max(stored.detectors[0].seconds.unit(n)
+                                                    for n in stored.detectors[0].unit_cells))
 
 
 def test_cli(tmp_path, capsys):

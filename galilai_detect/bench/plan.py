@@ -131,9 +131,9 @@ class SweepCost:
                         if self.idle_wall_seconds is not None and abs(self.idle_wall_seconds - self.wall_seconds) >= 1
                         else ""))
         lines.append(f"load average {load:.2f} {self.load_average[1]:.2f} {self.load_average[2]:.2f} on {self.cpus} "
-                     f"CPUs when the plan began: the probe's one worker shared the CPUs with it, the run's "
-                     f"{self.workers} will too, so a unit takes {self.load_factor:.2f}x the probe's seconds "
-                     "(in the wall time, not in the seconds per phase)")
+                     f"CPUs when the plan began: the probes ran on one worker beside it, the run's {self.workers} "
+                     f"workers will too, so a unit will take {self.load_factor:.2f}x the probe's seconds (in the "
+                     "wall time, not in the seconds per phase)")
         share = f", {self.probe_seconds / self.wall_seconds:.0%} of the run" if self.wall_seconds > 0 else ""
         lines.append(f"estimated in {self.probe_seconds:.0f} s{share}")
         return "\n".join(lines)
@@ -475,20 +475,24 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
     workers = workers or cpus
     with tempfile.TemporaryDirectory() as tmp, ResultStore(Path(tmp) / DB_NAME) as empty:
         units = plan_units(sweep, empty, workers=workers, cells_per_unit=cells_per_unit)
-    costs, pool = [], None
+    costs, pool, from_rows = [], None, set()
     try:
         for spec in sweep.detectors:
             mine = [u for u in units if u.detector.key == spec.key]
             n_cells = tuple(len(u.cells) for u in mine)
+            calibrated = uses_calibration(make_detector(resolve_detector_class(spec.name), spec.params))
             seconds = stored_phases(sweep, spec, stored) if stored is not None else None
-            if seconds is None:
+            if seconds is not None:
+                from_rows.add(spec.key)
+                if not calibrated:  # rows of a version that calibrated it anyway: the run will not
+                    seconds = dataclasses.replace(seconds, calibration=0.0)
+            else:
                 why = f" ({why_none_stored(sweep, spec, stored)})" if stored is not None else ""
                 say(f"measuring {spec.key}{why}: a few probe units at reduced budgets ...")
                 pool = pool or make_executor("local", workers=1)
                 seconds = measure_phases(sweep, spec, mine[0], pool, n_cells)
                 if stored is not None:
                     seconds = dataclasses.replace(seconds, source=f"{seconds.source} (none stored)")
-            calibrated = uses_calibration(make_detector(resolve_detector_class(spec.name), spec.params))
             costs.append(DetectorCost(spec.key, len(mine), len(mine), len(mine) * sweep.probes * calibrated,
                                       sum(n_cells), seconds, n_cells, workers))
     finally:
@@ -499,7 +503,7 @@ def plan_sweep(sweep: Sweep, *, workers: int | None = None, detectors: Sequence[
 
     def makespan(scale: float) -> float:
         # stored rows are a real run's seconds, under that run's load: kept as they are
-        by_key = {c.label: (c.seconds, 1.0 if c.seconds.source.endswith("stored rows") else scale) for c in costs}
+        by_key = {c.label: (c.seconds, 1.0 if c.label in from_rows else scale) for c in costs}
         schedule = [(u.detector.key, by_key[u.detector.key][0].unit(len(u.cells)) * by_key[u.detector.key][1])
                     for u in units]
         return _makespan(schedule, {k: t.startup * f for k, (t, f) in by_key.items()}, workers)
