@@ -85,11 +85,14 @@ class CalibratedFakeDetector(FakeDetector):
     verdict does). It keeps each probe's causal factors and simulator state, reads them through
     ``env.unwrapped`` (only a test double may), returns them in ``info`` and subtracts the mean
     probe mass from its scores, so the probes reach the results. ``fail_calibrate``: raise there.
+    ``uses_calibration=False``: a verdict that reads no calibration (as GalilAI's paper verdict),
+    which detects uncalibrated.
     """
 
-    def __init__(self, *args, fail_calibrate: bool = False, **kwargs) -> None:
+    def __init__(self, *args, fail_calibrate: bool = False, uses_calibration: bool = True, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.fail_calibrate = fail_calibrate
+        self.uses_calibration = uses_calibration
         self.probes = None
 
     def calibrate(self, envs):
@@ -101,7 +104,9 @@ class CalibratedFakeDetector(FakeDetector):
 
     def detect(self, test_env, seed=None):
         if self.probes is None:
-            raise RuntimeError("not calibrated")
+            if self.uses_calibration:
+                raise RuntimeError("not calibrated")
+            return super().detect(test_env, seed)
         d = super().detect(test_env, seed)
         shift = float(np.mean([p["factors"]["mass"] for p in self.probes]))
         return Detection(d.is_ootd, d.score - shift, {**d.info, "probes": self.probes})
@@ -157,11 +162,35 @@ class BudgetFakeDetector(FakeDetector):
         return super().detect(test_env, seed)
 
 
+class CalibratedBudgetFakeDetector(BudgetFakeDetector):
+    """A BudgetFakeDetector with ``calibrate``, which spends ``per_probe`` seconds per probe env
+    and, as a conformal verdict, refuses fewer than ``min_probes(alpha)`` of them; ``verdict``:
+    ``"paper"`` reads no calibration (as GalilAI's)."""
+
+    def __init__(self, alpha: float = 0.05, guarantee: str = "marginal", per_probe: float = 0.05,
+                 verdict: str = "calibrated", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.alpha, self.guarantee, self.per_probe, self.verdict = alpha, guarantee, per_probe, verdict
+
+    @property
+    def uses_calibration(self) -> bool:
+        return self.verdict == "calibrated"
+
+    def calibrate(self, envs):
+        from galilai_detect.conformal import min_probes
+
+        if len(envs) < min_probes(self.alpha):
+            raise ValueError(f"alpha={self.alpha} needs {min_probes(self.alpha)} probes, got {len(envs)}")
+        self._spend(self.per_probe * len(envs))
+        return self
+
+
 # -- tiny sweeps -----------------------------------------------------------------------------------
 FAKE = "bench_fakes:FakeDetector"
 THREADS = "bench_fakes:ThreadsFakeDetector"
 CALIBRATED = "bench_fakes:CalibratedFakeDetector"
 BUDGET = "bench_fakes:BudgetFakeDetector"
+CALIBRATED_BUDGET = "bench_fakes:CalibratedBudgetFakeDetector"
 
 
 def tiny_sweep(name="tiny", detectors=None, seeds=2, unseen=(0.0, 5.0), seen=(0.4, 1.4), **kw):

@@ -54,6 +54,39 @@ def test_run_and_report(tmp_path, capsys):
     assert png_size(out / "cli-detection-vs-shift.png") == tuple(round(x * DPI) for x in CURVE_SIZE)
 
 
+def test_a_rerun_with_more_seeds_reports_one_current_pane(tmp_path, capsys):
+    sweep = tiny_sweep(name="rerun", seeds=1, seen=(0.4,), detectors=[DetectorSpec(FAKE, label="fake")])
+    path, out = sweep.save(tmp_path / "rerun.toml"), tmp_path / "run"
+
+    def run(*extra):
+        assert main(["bench", "run", str(path), "--out", str(out), "--executor", "inline", "--no-progress",
+                     *extra]) == 0
+        assert main(["bench", "report", str(out), "--bootstrap", "10"]) == 0
+        return capsys.readouterr().out
+
+    run()
+    two = sweep.select(n_seeds=2)
+    (out / f"rerun-{sweep.identity()[:8]}-heatmaps.png").write_bytes(b"an earlier naming's plot")
+    (out / "notes.png").write_bytes(b"not the report's")
+    text = run("--seeds", "2")
+    # the latest run has the plain name and the plots; the earlier one is named as older, unplotted
+    older = f"rerun-older-{sweep.identity()[:8]}"
+    assert f"[{older}: an older run of rerun in this directory, 1 seeds, differing from the latest " \
+           f"({two.identity()[:8]}, 2 seeds) in seeds;" in text
+    assert sorted(p.name for p in out.glob("*.png")) == ["notes.png", "rerun-detection-vs-shift.png",
+                                                         "rerun-heatmaps.png"]
+    assert f"removed {out / ('rerun-' + sweep.identity()[:8] + '-heatmaps.png')}" in text
+    with (out / "metrics.csv").open() as f:
+        lines = {r["sweep"]: int(r["rows"]) for r in csv.DictReader(f)}
+    assert lines == {"rerun": 4, older: 2}
+    # running the 1-seed sweep again makes it the current one
+    text = run()
+    assert f"[rerun-older-{two.identity()[:8]}: an older run of rerun in this directory, 2 seeds" in text
+    with (out / "metrics.csv").open() as f:
+        assert {r["sweep"]: int(r["rows"]) for r in csv.DictReader(f)} == {"rerun": 2,
+                                                                           f"rerun-older-{two.identity()[:8]}": 4}
+
+
 def test_run_errors_and_usage(tmp_path, capsys):
     sweep = tiny_sweep(name="bad", seeds=1, detectors=[DetectorSpec(FAKE, {"fail_at": 0.4})])
     path = sweep.save(tmp_path / "bad.toml")
@@ -70,8 +103,22 @@ def test_list_and_envs(capsys):
     assert main(["bench", "list"]) == 0
     out = capsys.readouterr().out
     assert "hopper-gravity_x-mass " in out and "hopper-gravity_x-mass-quick" in out and "trifinger-" in out
+    assert out.splitlines()[0].split()[:2] == ["sweep", "env"]  # a header
     assert main(["envs"]) == 0
     assert "GalilAI/Hopper-v0" in capsys.readouterr().out
+
+
+def test_list_verbose_names_every_detector_of_every_sweep(capsys):
+    from galilai_detect.bench.sweep import shipped_sweeps
+
+    assert main(["bench", "list", "-v"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for name, sweep in shipped_sweeps().items():
+        at = next(i for i, line in enumerate(lines) if line.split()[0] == name)
+        named = next(line for line in lines[at + 1:] if line.split()[0] in ("detectors:", "policy:"))
+        assert [d.summary() for d in sweep.detectors] == named.split(": ", 1)[1].split("; "), name
+    assert "detectors: pedm; pedm-error: pedm, score='error'; gaussian; knn; linear" in "\n".join(lines)
+    assert "galilai-paper: galilai, search={n_plans=8, n_iterations=3}, verdict='paper'" in "\n".join(lines)
 
 
 @pytest.mark.parametrize("command", [[], ["envs"], ["bench"], ["bench", "list"], ["bench", "run"], ["bench", "plan"],

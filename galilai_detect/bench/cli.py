@@ -31,11 +31,19 @@ def _list(args: argparse.Namespace) -> int:
 
     sweeps = shipped_sweeps()
     width = max(len(n) for n in sweeps)
+    print(f"{'sweep'.ljust(width)}  {'env':24s} {_LIST_COLUMNS}")
     for name, s in sweeps.items():
         print(f"{name.ljust(width)}  {protocol_of(s).describe(s)}")
-        if args.verbose and s.description:
-            print(f"{'':{width}}  {s.description}")
+        if args.verbose:
+            if s.description:
+                print(f"{'':{width}}  {s.description}")
+            # from the sweep itself, so it names every detector whatever the description says
+            print(f"{'':{width}}  {protocol_of(s).detectors_word}: {'; '.join(d.summary() for d in s.detectors)}")
     return 0
+
+
+#: The header of `bench list`'s third column (each protocol's ``describe``).
+_LIST_COLUMNS = "factors; cells, seeds, probes (passive: shifts, episodes); detectors (harm: the policy)"
 
 
 def _sweep_of(args: argparse.Namespace) -> Any:
@@ -101,10 +109,8 @@ def _plan(args: argparse.Namespace) -> int:
         _check_counts(args)
         sweep = _sweep_of(args)
         check_plan(sweep, workers=args.workers, detectors=args.detector)
-        if args.stored is None:
-            print("measuring: a few probe units of each detector at reduced budgets ...", file=sys.stderr)
         cost = plan_sweep(sweep, workers=args.workers, detectors=args.detector, stored=args.stored,
-                          cells_per_unit=args.cells_per_unit)
+                          cells_per_unit=args.cells_per_unit, log=lambda line: print(line, file=sys.stderr))
     except (ValueError, RuntimeError) as e:
         print(f"galilai bench plan: {e}", file=sys.stderr)
         return 2
@@ -125,6 +131,8 @@ def _report(args: argparse.Namespace) -> int:
     print(report.table())
     for path in report.files:
         print(f"wrote {path}")
+    for path in report.removed:
+        print(f"removed {path} (an earlier report's plot of a run no longer current)")
     return 0
 
 
