@@ -23,6 +23,7 @@ import json
 import shutil
 from pathlib import Path
 
+from galilai_detect.bench.active_report import sweep_title
 from galilai_detect.bench.metrics import detector_metrics, write_metrics_csv
 from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.bench.store import RESULT_COLUMNS, ResultStore
@@ -78,14 +79,14 @@ def collect_pane(run_dir: Path, dest: Path, n_bootstrap: int) -> list[dict]:
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
     n_seeds = max(m.n_seeds for m in metrics)
-    title = f"{sweep.name}: {sweep.env_id}, {n_seeds} seed{'s' if n_seeds > 1 else ''}"
+    title = sweep_title(sweep, n_seeds)
     # counts are shown "of n_seeds"; a detector with fewer complete seeds is drawn on its own scale
     for group in sorted({m.n_seeds for m in metrics}, reverse=True):
         sub = {k: v for k, v in counts.items() if next(m for m in metrics if m.detector == k).n_seeds == group}
         suffix = "" if group == n_seeds else f"-{group}seeds"
         plot_heatmaps(sub, sweep.unseen_values, sweep.seen_test_values, sweep.nominal, group,
                       dest / f"heatmaps{suffix}.png", unseen_factor=sweep.unseen_factor,
-                      seen_factor=sweep.seen_factor, title=title if not suffix else f"{sweep.name}, {group} seeds")
+                      seen_factor=sweep.seen_factor, title=sweep_title(sweep, group), train_values=sweep.train_values)
     plot_detection_vs_shift(counts, sweep.unseen_values, sweep.nominal, dest / "detection-vs-shift.png",
                             unseen_factor=sweep.unseen_factor, title=title)
     write_metrics_csv(metrics, dest / "metrics.csv")

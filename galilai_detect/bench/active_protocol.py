@@ -83,7 +83,7 @@ class ActiveProtocol(SweepProtocol):
     def check_plannable(self, sweep: Sweep) -> None:
         return None
 
-    def report_section(self, n_bootstrap: int, seed: int, plots: bool) -> ReportSection:
+    def report_section(self, n_bootstrap: int, seed: int, plots: bool, style: Any = None) -> ReportSection:
         from galilai_detect.bench.active_report import ActiveSection
 
-        return ActiveSection(n_bootstrap, seed, plots)
+        return ActiveSection(n_bootstrap, seed, plots, style)

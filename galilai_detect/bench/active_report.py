@@ -2,10 +2,11 @@
 
 Each line holds the detector's metrics over the sweep's cells and seeds with their bootstrap
 intervals (:mod:`~galilai_detect.bench.metrics`); ``DIR/metrics.csv`` holds the same lines,
-``DIR/results.csv`` the rows, and ``DIR/<sweep>-heatmaps.png`` and
-``DIR/<sweep>-detection-vs-shift.png`` the plots (:mod:`~galilai_detect.bench.plots`). When
-rows record a ``calibration_time``, the printed table has a column with each detector's mean
-seconds per calibration.
+``DIR/results.csv`` the rows, and ``DIR/<sweep>-heatmaps.<format>`` and
+``DIR/<sweep>-detection-vs-shift.<format>`` the figures (:mod:`~galilai_detect.bench.plots`),
+titled with the robot and the pane's factors (:func:`sweep_title`) and marking the seen
+factor's training range. When rows record a ``calibration_time``, the printed table has a
+column with each detector's mean seconds per calibration.
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from galilai_detect.bench.metrics import DEFAULT_BOOTSTRAP, METRICS, DetectorMetrics, detector_metrics, write_metrics_csv
-from galilai_detect.bench.plots import plot_detection_vs_shift, plot_heatmaps
+from galilai_detect.bench.plots import FigureStyle, detection_vs_shift_figure, heatmap_figure, save_figure
 from galilai_detect.bench.protocol import ReportSection
 from galilai_detect.bench.tables import format_columns, write_rows_csv
 
-__all__ = ["ActiveSection", "format_table", "mean_calibration_time"]
+__all__ = ["ActiveSection", "format_table", "mean_calibration_time", "sweep_title"]
 
 _LABELS = {"fpr": "FPR (ID col)", "detection_rate": "detection", "balanced_accuracy": "bal. acc.",
            "auroc": "AUROC", "average_precision": "AP", "fpr_at_95tpr": "FPR@95TPR"}
@@ -33,6 +34,14 @@ def mean_calibration_time(rows: Sequence[Mapping[str, Any]]) -> float | None:
     """
     times = sorted({(r["seed"], r["calibration_time"]) for r in rows if r.get("calibration_time") is not None})
     return math.fsum(t for _, t in times) / len(times) if times else None
+
+
+def sweep_title(sweep: Any, n_seeds: int | None = None) -> str:
+    """A figure's title for an active or harm ``sweep``: its robot, unseen and seen factors and
+    seeds (``n_seeds``, default the sweep's); never a run's name or hash."""
+    n = len(sweep.seeds) if n_seeds is None else n_seeds
+    robot = sweep.env_id.split("/")[-1]
+    return f"{robot}: unseen {sweep.unseen_factor} \u00d7 seen {sweep.seen_factor}, {n} seed{'s' if n != 1 else ''}"
 
 
 def _cell(value: float, ci: tuple[float, float]) -> str:
@@ -66,8 +75,10 @@ class ActiveSection(ReportSection):
     """The active sweeps' part of a report: :attr:`metrics`, one per (sweep, detector), and
     :attr:`calibration_times`."""
 
-    def __init__(self, n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0, plots: bool = True) -> None:
+    def __init__(self, n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0, plots: bool = True,
+                 style: FigureStyle | None = None) -> None:
         self.n_bootstrap, self.seed, self.plots = n_bootstrap, seed, plots
+        self.style = style or FigureStyle()
         self.metrics: list[DetectorMetrics] = []
         self.calibration_times: dict[tuple[str, str], float] = {}
 
@@ -93,15 +104,14 @@ class ActiveSection(ReportSection):
         if not self.plots:
             return []
         counts = {m.detector: (m.flagged, m.total) for m in found}
-        title = f"{sweep.name}: {sweep.env_id}, {len(sweep.seeds)} seeds"
-        return [
-            plot_heatmaps(counts, sweep.unseen_values, sweep.seen_test_values, sweep.nominal, len(sweep.seeds),
-                          directory / f"{stem}-heatmaps.png", unseen_factor=sweep.unseen_factor,
-                          seen_factor=sweep.seen_factor, title=title),
-            plot_detection_vs_shift(counts, sweep.unseen_values, sweep.nominal,
-                                    directory / f"{stem}-detection-vs-shift.png", unseen_factor=sweep.unseen_factor,
-                                    title=title),
-        ]
+        title = sweep_title(sweep)
+        heat = heatmap_figure(counts, sweep.unseen_values, sweep.seen_test_values, sweep.nominal, len(sweep.seeds),
+                              unseen_factor=sweep.unseen_factor, seen_factor=sweep.seen_factor, title=title,
+                              train_values=sweep.train_values, width=self.style.width)
+        curve = detection_vs_shift_figure(counts, sweep.unseen_values, sweep.nominal,
+                                          unseen_factor=sweep.unseen_factor, title=title, width=self.style.width)
+        return [*save_figure(heat, directory / f"{stem}-heatmaps", self.style),
+                *save_figure(curve, directory / f"{stem}-detection-vs-shift", self.style)]
 
     def table(self) -> str:
         return format_table(self.metrics, self.n_bootstrap, self.calibration_times)

@@ -113,12 +113,15 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    from galilai_detect.bench.plots import FigureStyle
     from galilai_detect.bench.report import make_report
 
     try:
         if args.bootstrap < 1:  # no resample gives no interval: a typo, not a wish
             raise ValueError(f"--bootstrap must be at least 1, got {args.bootstrap}")
-        report = make_report(args.dir, n_bootstrap=args.bootstrap, seed=args.bootstrap_seed, plots=not args.no_plots)
+        style = FigureStyle(width=args.width, formats=tuple(args.format or ("png",)), dpi=args.dpi)
+        report = make_report(args.dir, n_bootstrap=args.bootstrap, seed=args.bootstrap_seed, plots=not args.no_plots,
+                             style=style, detectors=args.detector, sweeps=args.sweep)
     except ValueError as e:
         print(f"galilai bench report: {e}", file=sys.stderr)
         return 2
@@ -204,9 +207,20 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-traceback", action="store_true", help="one line per error, without the tracebacks")
     p.set_defaults(run=_errors)
 
-    p = bsub.add_parser("report", help="metrics table, CSVs and PNG heatmaps of a run directory")
+    p = bsub.add_parser("report", help="metrics table, CSVs and figures of a run directory",
+                        description="Print the metrics of DIR/results.db and write them as CSV, with the raw rows "
+                                    "and the figures (heatmaps, detection against shift, passive alarms and delays).")
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--bootstrap", type=int, default=1000, metavar="N", help="bootstrap resamples (default 1000)")
     p.add_argument("--bootstrap-seed", type=int, default=0, metavar="S", help="bootstrap generator seed (default 0)")
     p.add_argument("--no-plots", action="store_true", help="metrics and CSVs only")
+    p.add_argument("--width", default="page", metavar="W",
+                   help="figure width: column (3.5 in), page (7 in, default) or inches; text is at least 7 pt at "
+                        "that size")
+    p.add_argument("--format", action="append", choices=("png", "pdf", "svg"),
+                   help="figure file type (repeatable: one file of each; default png)")
+    p.add_argument("--dpi", type=int, default=300, metavar="N", help="PNG resolution (default 300)")
+    p.add_argument("--detector", action="append", metavar="NAME",
+                   help="report only this detector (label or name; repeatable)")
+    p.add_argument("--sweep", action="append", metavar="NAME", help="report only this sweep (repeatable)")
     p.set_defaults(run=_report)

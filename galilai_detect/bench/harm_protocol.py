@@ -101,7 +101,7 @@ class HarmProtocol(SweepProtocol):
         raise ValueError(f"{sweep.name} is a harm sweep: plan estimates active sweeps only (a harm sweep's cost "
                          "is its episodes: (cells + probes) x episodes per seed; run its -quick variant to see it)")
 
-    def report_section(self, n_bootstrap: int, seed: int, plots: bool) -> ReportSection:
+    def report_section(self, n_bootstrap: int, seed: int, plots: bool, style: Any = None) -> ReportSection:
         from galilai_detect.bench.harm_report import HarmSection
 
-        return HarmSection(plots)
+        return HarmSection(plots, style)

@@ -4,7 +4,7 @@ Each line (:class:`HarmLine`) counts the sweep's ``ok`` rows (cells x seeds): th
 shifted cells (unseen value off nominal) that are harmful, the share of the in-distribution cells
 that are (about ``alpha`` by construction, up to chance), and the share of the probes below the
 threshold, with the mean threshold and in-distribution median over seeds. ``DIR/harm_metrics.csv``
-holds the lines, ``DIR/harm_results.csv`` every harm row, and ``DIR/<sweep>-harm.png`` the pane's
+holds the lines, ``DIR/harm_results.csv`` every harm row, and ``DIR/<sweep>-harm.<format>`` the pane's
 return ratio per cell (mean over seeds; harmful cells framed: :func:`~galilai_detect.bench.plots.plot_harm_heatmap`).
 """
 
@@ -140,10 +140,14 @@ def write_harm_csv(lines: Sequence[HarmLine], path: str | Path) -> Path:
 
 class HarmSection(ReportSection):
     """The harm sweeps' part of a report: :attr:`lines`, one :class:`HarmLine` per sweep;
-    ``DIR/harm_metrics.csv``, ``DIR/harm_results.csv`` and, with ``plots``, ``DIR/<sweep>-harm.png``."""
+    ``DIR/harm_metrics.csv``, ``DIR/harm_results.csv`` and, with ``plots``, ``DIR/<sweep>-harm.<format>``
+    for each of ``style``'s formats."""
 
-    def __init__(self, plots: bool = True) -> None:
+    def __init__(self, plots: bool = True, style: Any = None) -> None:
+        from galilai_detect.bench.plots import FigureStyle
+
         self.plots = plots
+        self.style = style or FigureStyle()
         self.lines: list[HarmLine] = []
 
     @property
@@ -157,13 +161,15 @@ class HarmSection(ReportSection):
         self.lines.append(harm_line(rows, sweep, stem))
         if not self.plots:
             return []
-        from galilai_detect.bench.plots import plot_harm_heatmap
+        from galilai_detect.bench.active_report import sweep_title
+        from galilai_detect.bench.plots import harm_figure, save_figure
 
         ratio, harmful, total = harm_grid(rows, sweep)
-        return [plot_harm_heatmap(ratio, harmful, total, sweep.unseen_values, sweep.seen_test_values, sweep.nominal,
-                                  directory / f"{stem}-harm.png", unseen_factor=sweep.unseen_factor,
-                                  seen_factor=sweep.seen_factor,
-                                  title=f"{stem}: {sweep.policy.key}'s return ratio ({len(sweep.seeds)} seeds)")]
+        fig = harm_figure(ratio, harmful, total, sweep.unseen_values, sweep.seen_test_values, sweep.nominal,
+                          unseen_factor=sweep.unseen_factor, seen_factor=sweep.seen_factor,
+                          title=f"{sweep.policy.key}'s return ratio, {sweep_title(sweep)}",
+                          train_values=sweep.train_values, width=self.style.width)
+        return save_figure(fig, directory / f"{stem}-harm", self.style)
 
     def table(self) -> str:
         return format_harm_table(self.lines)

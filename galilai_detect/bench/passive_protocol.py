@@ -87,7 +87,7 @@ class PassiveProtocol(SweepProtocol):
         raise ValueError(f"{sweep.name} is a passive sweep: plan estimates active sweeps only (a passive "
                          "sweep's cost is its episodes; run its -quick variant to see it)")
 
-    def report_section(self, n_bootstrap: int, seed: int, plots: bool) -> ReportSection:
+    def report_section(self, n_bootstrap: int, seed: int, plots: bool, style: Any = None) -> ReportSection:
         from galilai_detect.bench.passive_report import PassiveSection
 
-        return PassiveSection()
+        return PassiveSection(plots, style)

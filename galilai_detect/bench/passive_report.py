@@ -3,7 +3,10 @@
 Each line summarises the rows of the sweep's seeds: the mean over seeds of the per-step AUROC,
 AP and FPR@95TPR and of the per-episode false-alarm and detection rates, and the median of every
 detection delay of every seed's test episodes pooled (the delay distribution, not a mean of
-medians). ``DIR/passive_metrics.csv`` holds the same lines.
+medians). ``DIR/passive_metrics.csv`` holds the same lines, and with plots
+``DIR/<sweep>-passive.<format>`` draws them (:func:`~galilai_detect.bench.plots.passive_figure`):
+per shifted factor, each (detector, aggregate)'s detection and false-alarm rates against the
+calibrated target, and its detection delays.
 """
 
 from __future__ import annotations
@@ -140,10 +143,15 @@ def write_passive_csv(metrics: Sequence[PassiveMetrics], path: str | Path) -> Pa
 
 class PassiveSection(ReportSection):
     """The passive sweeps' part of a report: :attr:`lines`, one :class:`PassiveMetrics` per
-    (sweep, factor, shift size, detector, aggregate); ``DIR/passive_metrics.csv`` and
-    ``DIR/passive_results.csv``."""
+    (sweep, factor, shift size, detector, aggregate); ``DIR/passive_metrics.csv``,
+    ``DIR/passive_results.csv`` and, with ``plots``, ``DIR/<sweep>-passive.<format>`` for each of
+    ``style``'s formats."""
 
-    def __init__(self) -> None:
+    def __init__(self, plots: bool = True, style: Any = None) -> None:
+        from galilai_detect.bench.plots import FigureStyle
+
+        self.plots = plots
+        self.style = style or FigureStyle()
         self.lines: list[PassiveMetrics] = []
 
     @property
@@ -151,9 +159,19 @@ class PassiveSection(ReportSection):
         return not self.lines
 
     def add(self, store: Any, sweep: Any, stem: str, directory: Path) -> list[Path]:
-        self.lines += passive_metrics(store.rows(sweep), sweep=stem, env_id=sweep.env_id,
+        rows = store.rows(sweep)
+        self.lines += passive_metrics(rows, sweep=stem, env_id=sweep.env_id,
                                       target_false_alarm_rate=sweep.alarm.false_alarm_rate)
-        return []
+        if not self.plots or not any(r["status"] == "ok" for r in rows):
+            return []
+        from galilai_detect.bench.plots import passive_figure, save_figure
+
+        n = len(sweep.seeds)
+        title = (f"{sweep.env_id.split('/')[-1]}: passive detection of mid-episode shifts, {sweep.policy.name} policy, "
+                 f"{n} seed{'s' if n != 1 else ''}")
+        fig = passive_figure(rows, title=title, target_false_alarm_rate=sweep.alarm.false_alarm_rate,
+                             width=self.style.width)
+        return save_figure(fig, directory / f"{stem}-passive", self.style)
 
     def table(self) -> str:
         return format_passive_table(self.lines)

@@ -30,8 +30,8 @@ are saved at their size (no tight bounding box), so a PNG is ``figure size x dpi
 from __future__ import annotations
 
 import math
-import textwrap
 from collections.abc import Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,7 +55,6 @@ MIN_FONT = 7.0
 
 _SMALL, _MEDIUM = 7.0, 8.0  # ticks, cell labels and legends; labels and titles
 _ID_COLOUR, _TRAIN_COLOUR = "#1f77b4", "#2ca02c"
-_CHAR_W = 0.6  # a DejaVu Sans digit is about 0.6 em wide
 
 
 def figure_width(width: str | float) -> float:
@@ -148,9 +147,15 @@ def _figure(size: tuple[float, float], legend_rows: int = 0) -> tuple[Any, Any, 
 
 def _legend_shape(texts: Sequence[str], width: float) -> tuple[int, int]:
     """``(columns, rows)`` of a legend of ``texts`` across ``width`` inches."""
-    entry = max((_text_width(t) for t in texts), default=0.0) + 0.36  # the handle, its gap and the spacing
-    ncol = max(1, min(len(texts), int((width - 0.1) // entry)))
-    return ncol, math.ceil(len(texts) / ncol)
+    entries = [_text_width(t) + 0.36 for t in texts]  # the handle, its gap and the spacing
+    if not entries:
+        return 1, 0
+    for ncol in range(len(entries), 1, -1):
+        rows = math.ceil(len(entries) / ncol)
+        # matplotlib fills a legend's columns top to bottom, ``rows`` entries each
+        if sum(max(entries[c:c + rows]) for c in range(0, len(entries), rows)) <= width - 0.1:
+            return ncol, rows
+    return 1, len(entries)
 
 
 def _legend(strip: Any, handles: Sequence[Any] | None, ncol: int, **kwargs: Any) -> Any:
@@ -162,12 +167,24 @@ def _legend(strip: Any, handles: Sequence[Any] | None, ncol: int, **kwargs: Any)
 
 
 def _text_width(text: str, size: float = _SMALL) -> float:
-    """Inches a line of ``text`` takes at ``size`` points (an estimate for layout decisions)."""
-    return max((len(line) for line in text.split("\n")), default=0) * _CHAR_W * size / 72.0
+    """Inches the widest line of ``text`` takes at ``size`` points in the default font."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import TextToPath
+
+    font = FontProperties(size=size)
+    measure = TextToPath().get_text_width_height_descent
+    return max((measure(line, font, ismath=False)[0] for line in text.split("\n") if line), default=0.0) / 72.0
 
 
 def _wrap(text: str, width: float, size: float = _MEDIUM) -> str:
-    return "\n".join(textwrap.wrap(text, max(20, int(width / (_CHAR_W * 0.95 * size / 72.0))))) if text else ""
+    """``text`` broken between words into lines that fit ``width`` inches at ``size`` points."""
+    lines: list[str] = []
+    for word in text.split():
+        if lines and _text_width(f"{lines[-1]} {word}", size) <= width - 0.15:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return "\n".join(lines)
 
 
 def axis_decimals(values: Sequence[float], max_decimals: int = 3) -> int:
@@ -343,16 +360,24 @@ def heatmap_figure(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_v
     span = _train_span(seen_values, train_values)
     title = _wrap(title, width)
     handles = _legend_handles(bool(id_cols), span is not None, seen_factor)
-    ncol, legend_rows = _legend_shape([h.get_label() for h in handles], width)
     grid = _grid(len(labels), len(unseen_values), len(seen_values), width, xticks, yticks,
-                 title_lines=title.count("\n") + 1 if title else 0, legend_rows=legend_rows)
+                 title_lines=title.count("\n") + 1 if title else 0, legend_rows=1 if handles else 0)
+    n = max(n_seeds, 1)
+    partial = any(((np.asarray(t) > 0) & (np.asarray(t) < n_seeds)).any() for _, t in counts.values())
+    with_text = _cell_label_fits(grid, str(n))
+    # a cell with fewer finished seeds: "k/n" where that fits, else "k" in italics (told in the legend)
+    italic = partial and with_text and not _cell_label_fits(grid, f"{n}/{n}")
+    if italic:
+        from matplotlib.patches import Patch
+
+        handles.append(Patch(visible=False, label=f"italic: < {n_seeds} seeds done"))
+    ncol, legend_rows = _legend_shape([h.get_label() for h in handles], width)
+    if legend_rows != (1 if handles else 0):
+        grid = dataclasses.replace(grid, size=(grid.size[0], round(grid.size[1] + (legend_rows - 1) * _LEGEND_ROW, 3)))
     fig, main, strip = _figure(grid.size, legend_rows)
     panel_w = grid.cell_w * len(unseen_values)
     axes = main.subplots(grid.nrows, grid.ncols, squeeze=False, sharex=True, sharey=True)
     cmap = matplotlib.colormaps["Reds"].with_extremes(bad="#d9d9d9")
-    n = max(n_seeds, 1)
-    with_text = _cell_label_fits(grid, f"{n}/{n}" if any((t < n_seeds).any() and (t > 0).any()
-                                                          for _, t in counts.values()) else str(n))
     image = None
     for index, ax in enumerate(axes.flat):
         if index >= len(labels):
@@ -366,10 +391,11 @@ def heatmap_figure(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_v
             for i in range(len(seen_values)):
                 for j in range(len(unseen_values)):
                     k, m = int(flagged[i, j]), int(total[i, j])
-                    text = "-" if m == 0 else (str(k) if m == n_seeds else f"{k}/{m}")
+                    short = m == n_seeds or italic
+                    text = "-" if m == 0 else (str(k) if short else f"{k}/{m}")
                     dark = m > 0 and k > 0.6 * n
                     ax.text(j, i, text, ha="center", va="center", fontsize=_SMALL,
-                            color="white" if dark else "black")
+                            color="white" if dark else "black", style="italic" if 0 < m < n_seeds else "normal")
         _mark_pane(ax, id_cols, len(seen_values), span)
         _style_ticks(ax, xticks, yticks, grid, index % grid.ncols == 0)
         ax.tick_params(labelbottom=True)
@@ -550,45 +576,60 @@ def plot_detection_vs_shift(counts: Mapping[str, tuple[np.ndarray, np.ndarray]],
 _SIZE_COLOURS = {"minor": "tab:orange", "severe": "tab:red"}
 
 
+def _group_rows(ok: Sequence[Mapping[str, Any]]) -> dict[tuple[Any, ...], list[Mapping[str, Any]]]:
+    groups: dict[tuple[Any, ...], list[Mapping[str, Any]]] = {}
+    for r in ok:
+        groups.setdefault((r["factor"], r["shift"], r["detector"], r["aggregate"]), []).append(r)
+    return groups
+
+
 def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target_false_alarm_rate: float = math.nan,
                    width: str | float = "page") -> Any:
     """A passive sweep's alarms from its store rows (:meth:`ResultStore.rows` of the sweep) as a
-    figure ``width`` wide: per shifted factor, a panel of each (detector, aggregate)'s detection
-    rate per shift size (filled markers, mean over seeds) and false-alarm rate (crosses) with the
-    calibrated target dashed, and under it a panel of the detection delays (median over every
-    detected episode of every seed, the bar from the first to the third quartile)."""
+    figure ``width`` wide. Per shifted factor, two panels sharing one row per (detector,
+    aggregate): its detection rate per shift size (dots, mean over seeds) and false-alarm rate
+    (crosses) with the calibrated target dashed; and its detection delays, steps from the shift to
+    the alarm (the bar from the first to the third quartile over every detected episode of every
+    seed, a tick at the median). The factors sit side by side (rates above delays) when the width
+    holds them, else one factor per row (rates left of delays)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter
+
     width = figure_width(width)
     ok = [r for r in rows if r["status"] == "ok"]
     if not ok:
         raise ValueError("no ok row to draw")
-    factors = list(dict.fromkeys(r["factor"] for r in ok))
-    sizes = list(dict.fromkeys(r["shift"] for r in ok))
-    aggregates = list(dict.fromkeys(r["aggregate"] for r in ok))
-    series = list(dict.fromkeys((r["detector"], r["aggregate"]) for r in ok))
+    groups = _group_rows(ok)
+    factors = list(dict.fromkeys(k[0] for k in groups))
+    sizes = list(dict.fromkeys(k[1] for k in groups))
+    aggregates = list(dict.fromkeys(k[3] for k in groups))
+    series = list(dict.fromkeys(k[2:] for k in groups))
     names = [d if len(aggregates) == 1 else f"{d} / {a}" for d, a in series]
-    left = _text_width(max(names, key=len)) + 0.12
-    ncols = max(1, min(len(factors), int((width - left - 0.1) // 1.05)))
-    chunks = math.ceil(len(factors) / ncols)
-    panel_h = max(0.75, 0.16 * len(series) * max(1, len(sizes)) / 2 + 0.25)
+    if len(aggregates) > 1 and _text_width("\n".join(names)) > 0.3 * width:  # the aggregate on a line of its own
+        names = [f"{d}\n{a}" for d, a in series]
+    left = _text_width("\n".join(names)) + 0.15
+    across = (width - left - 0.1) // 1.1 >= len(factors)  # every factor side by side
+    panel_h = 0.12 * len(series) * max(1, len(sizes)) + 0.12
     title = _wrap(title, width)
-    legend_texts = [f"{s}: detected" for s in sizes] + ["false alarms", "target 0.05", "delay: quartiles, | median"]
+    legend_texts = [f"{s}: detected" for s in sizes] + ["false alarms", f"target {target_false_alarm_rate:g}",
+                                                        "delay quartiles, median"]
     ncol, legend_rows = _legend_shape(legend_texts, width)
-    height = chunks * 2 * (panel_h + 0.42) + 0.1 + legend_rows * _LEGEND_ROW + (title.count("\n") + 1) * 0.16 * bool(title)
+    n_rows, n_cols = (2, len(factors)) if across else (len(factors), 2)
+    per_row = panel_h + (0.5 if across else 0.2)  # a row's title and, across, its x-labels
+    height = n_rows * per_row + (0 if across else 0.35) + 0.12 + legend_rows * _LEGEND_ROW \
+        + (title.count("\n") + 1) * 0.17 * bool(title)
     fig, main, strip = _figure((round(width, 3), round(height, 3)), legend_rows)
-    axes = main.subplots(2 * chunks, ncols, squeeze=False, sharey=True)
+    axes = main.subplots(n_rows, n_cols, squeeze=False, sharey=True)
     y = np.arange(len(series))[::-1].astype(float)  # first series at the top
     offsets = {s: (i - (len(sizes) - 1) / 2) * 0.22 for i, s in enumerate(sizes)}
-    for index in range(chunks * ncols):
-        rate_ax, delay_ax = axes[2 * (index // ncols)][index % ncols], axes[2 * (index // ncols) + 1][index % ncols]
-        if index >= len(factors):
-            rate_ax.set_visible(False)
-            delay_ax.set_visible(False)
-            continue
-        factor = factors[index]
+    delays_of = {k: [d for r in g for d in (r["info"] or {}).get("delays", [])] for k, g in groups.items()}
+    top = max((max(d) for d in delays_of.values() if d), default=10.0)
+    for f, factor in enumerate(factors):
+        rate_ax, delay_ax = (axes[0][f], axes[1][f]) if across else (axes[f][0], axes[f][1])
         for size in sizes:
             colour = _SIZE_COLOURS.get(size, "tab:purple")
             for i, key in enumerate(series):
-                group = [r for r in ok if (r["factor"], r["shift"], r["detector"], r["aggregate"]) == (factor, size, *key)]
+                group = groups.get((factor, size, *key))
                 if not group:
                     continue
                 yy = y[i] + offsets[size]
@@ -598,7 +639,7 @@ def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target
                     rate_ax.plot([np.mean(det)], [yy], "o", color=colour, markersize=3.5)
                 if far:
                     rate_ax.plot([np.mean(far)], [yy], "x", color=colour, markersize=3.5, markeredgewidth=0.9)
-                delays = [d for r in group for d in (r["info"] or {}).get("delays", [])]
+                delays = delays_of[(factor, size, *key)]
                 if delays:
                     q1, med, q3 = np.percentile(delays, [25, 50, 75])
                     delay_ax.plot([q1, q3], [yy, yy], color=colour, linewidth=1.2, solid_capstyle="butt")
@@ -606,25 +647,29 @@ def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target
         if not math.isnan(target_false_alarm_rate):
             rate_ax.axvline(target_false_alarm_rate, color="0.3", linestyle="--", linewidth=0.7)
         rate_ax.set_xlim(-0.03, 1.03)
-        delay_ax.set_xscale("symlog", linthresh=10)
-        delay_ax.set_xlim(left=0)
-        rate_ax.set_title(factor, fontsize=_SMALL, pad=2)
-        rate_ax.set_xlabel("share of test episodes", fontsize=_SMALL, labelpad=1)
-        delay_ax.set_xlabel("steps from shift to alarm", fontsize=_SMALL, labelpad=1)
-        for ax in (rate_ax, delay_ax):
-            ax.set_yticks(y, names if index % ncols == 0 else [], fontsize=_SMALL)
+        rate_ax.set_xticks([0, 0.5, 1], ["0", "0.5", "1"])
+        delay_ax.set_xscale("symlog", linthresh=10, linscale=0.5)
+        delay_ax.set_xlim(0, max(10.0, top * 1.15))
+        delay_ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        last = across or f == len(factors) - 1
+        for ax, what in ((rate_ax, "share of episodes"), (delay_ax, "delay (steps)")):
+            ax.set_title(factor, fontsize=_SMALL, pad=2)
+            if last:
+                ax.set_xlabel(what, fontsize=_SMALL, labelpad=1)
+            ax.set_yticks(y, names, fontsize=_SMALL, linespacing=1.0)  # shared: set for all, hidden per panel
             ax.set_ylim(-0.6, len(series) - 0.4)
-            ax.tick_params(labelsize=_SMALL, length=2, pad=1.5)
+            ax.tick_params(labelsize=_SMALL, length=2, pad=1.5, labelleft=f == 0 if across else ax is rate_ax)
             ax.grid(axis="x", alpha=0.3, linewidth=0.5)
-    from matplotlib.lines import Line2D
-
+    for ax in axes.flat[len(factors) * 2:]:
+        ax.set_visible(False)
     handles = [Line2D([], [], linestyle="none", marker="o", color=_SIZE_COLOURS.get(s, "tab:purple"), markersize=3.5,
                       label=f"{s}: detected") for s in sizes]
     handles.append(Line2D([], [], linestyle="none", marker="x", color="0.3", markersize=3.5, label="false alarms"))
     if not math.isnan(target_false_alarm_rate):
         handles.append(Line2D([], [], color="0.3", linestyle="--", linewidth=0.7,
                               label=f"target {target_false_alarm_rate:g}"))
-    handles.append(Line2D([], [], color="0.3", linewidth=1.2, label="delay: quartiles, | median"))
+    handles.append(Line2D([], [], color="0.3", linewidth=1.2, marker="|", markersize=6, markeredgewidth=1.4,
+                          label="delay quartiles, median"))
     _legend(strip, handles, ncol)
     if title:
         main.suptitle(title, fontsize=_MEDIUM)

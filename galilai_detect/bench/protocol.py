@@ -179,5 +179,6 @@ class SweepProtocol(abc.ABC):
 
     # -- report --------------------------------------------------------------------------------
     @abc.abstractmethod
-    def report_section(self, n_bootstrap: int, seed: int, plots: bool) -> ReportSection:
-        """A new, empty section of a report."""
+    def report_section(self, n_bootstrap: int, seed: int, plots: bool, style: Any = None) -> ReportSection:
+        """A new, empty section of a report (``style``: its figures'
+        :class:`~galilai_detect.bench.plots.FigureStyle`, ``None`` for the default)."""
