@@ -15,7 +15,7 @@ import pytest
 from bench_fakes import FAKE, tiny_sweep
 
 from galilai_detect.bench import DetectorSpec
-from galilai_detect.bench.plots import CURVE_SIZE, DPI, heatmap_size, plot_detection_vs_shift, plot_heatmaps
+from galilai_detect.bench.plots import DPI, WIDTHS, plot_detection_vs_shift, plot_heatmaps
 from galilai_detect.cli import main
 
 
@@ -49,9 +49,9 @@ def test_run_and_report(tmp_path, capsys):
     assert float(metrics["fake-mass"]["fpr"]) == 1.0
     with (out / "results.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 36
-    heat = out / "cli-heatmaps.png"
-    assert png_size(heat) == tuple(round(x * DPI) for x in heatmap_size(2, 3, 2))
-    assert png_size(out / "cli-detection-vs-shift.png") == tuple(round(x * DPI) for x in CURVE_SIZE)
+    # page-wide figures at the default dpi
+    assert png_size(out / "cli-heatmaps.png")[0] == png_size(out / "cli-detection-vs-shift.png")[0] \
+        == round(WIDTHS["page"] * DPI)
 
 
 def test_run_errors_and_usage(tmp_path, capsys):
@@ -104,10 +104,9 @@ def test_plots_have_the_expected_size(tmp_path, n_detectors):
     counts = {f"det{i}": (rng.integers(0, 5, (3, 4)), np.full((3, 4), 4)) for i in range(n_detectors)}
     counts["det0"][1][0, 0] = 0  # a cell without results
     heat = plot_heatmaps(counts, unseen, seen, 0.0, 4, tmp_path / "h.png", unseen_factor="gravity_x",
-                         seen_factor="mass", title="t")
-    curve = plot_detection_vs_shift(counts, unseen, 0.0, tmp_path / "c.png", unseen_factor="gravity_x")
-    assert png_size(heat) == tuple(round(x * DPI) for x in heatmap_size(n_detectors, 4, 3))
-    assert png_size(curve) == (600, 400)
+                         seen_factor="mass", title="t", width="column", dpi=100)
+    curve = plot_detection_vs_shift(counts, unseen, 0.0, tmp_path / "c.png", unseen_factor="gravity_x", dpi=100)
+    assert png_size(heat)[0] == 350 and png_size(curve)[0] == 700
     assert heat.stat().st_size > 5000 and curve.stat().st_size > 5000
 
 

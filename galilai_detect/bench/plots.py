@@ -105,22 +105,18 @@ class FigureStyle:
 
 def save_figure(fig: Any, stem: str | Path, style: FigureStyle) -> list[Path]:
     """Write ``fig`` as ``stem.<format>`` for each of ``style``'s formats; return the paths."""
-    out = []
-    for fmt in style.formats:
-        path = Path(f"{stem}.{fmt}")
-        fig.savefig(path, dpi=style.dpi, metadata=_metadata(fmt))
-        out.append(path)
-    return out
-
-
-def _metadata(fmt: str) -> dict[str, Any] | None:
-    # no creation date in PDF/SVG: the same data gives the same file
-    return {"CreationDate": None} if fmt == "pdf" else ({"Date": None} if fmt == "svg" else None)
+    return [_save(fig, f"{stem}.{fmt}", style.dpi) for fmt in style.formats]
 
 
 def _save(fig: Any, path: str | Path, dpi: int) -> Path:
+    import matplotlib
+
     path = Path(path)
-    fig.savefig(path, dpi=dpi, metadata=_metadata(path.suffix.lstrip(".").lower()))
+    fmt = path.suffix.lstrip(".").lower()
+    # the same figure gives the same file: no date in a PDF or SVG, no random ids in an SVG
+    metadata = {"CreationDate": None} if fmt == "pdf" else ({"Date": None} if fmt == "svg" else None)
+    with matplotlib.rc_context({"svg.hashsalt": "galilai"}):
+        fig.savefig(path, dpi=dpi, metadata=metadata)
     return path
 
 
@@ -313,7 +309,10 @@ def _legend_handles(has_id: bool, has_train: bool, seen_factor: str, extra: Sequ
 
 def _style_ticks(ax: Any, xticks: Sequence[str], yticks: Sequence[str], grid: _Grid, first_col: bool) -> None:
     # the axes share x and y: tick labels set on one are every panel's; hiding is per panel
-    ax.set_xticks(range(len(xticks)), xticks, fontsize=_SMALL, rotation=90 if grid.rotate else 0)
+    # upright labels one line high: where cells are narrower, every k-th column is labelled
+    every = max(1, math.ceil(_SMALL / 72 * 1.25 / grid.cell_w)) if grid.rotate else 1
+    shown = [t if j % every == 0 else "" for j, t in enumerate(xticks)]
+    ax.set_xticks(range(len(xticks)), shown, fontsize=_SMALL, rotation=90 if grid.rotate else 0)
     ax.set_yticks(range(len(yticks)), yticks, fontsize=_SMALL)
     ax.tick_params(length=2, pad=1.5, labelbottom=True)
     ax.tick_params(axis="y", pad=6.5, labelleft=first_col)  # room for the training-range bar
