@@ -115,7 +115,8 @@ def _save(fig: Any, path: str | Path, dpi: int) -> Path:
     fmt = path.suffix.lstrip(".").lower()
     # the same figure gives the same file: no date in a PDF or SVG, no random ids in an SVG
     metadata = {"CreationDate": None} if fmt == "pdf" else ({"Date": None} if fmt == "svg" else None)
-    with matplotlib.rc_context({"svg.hashsalt": "galilai"}):
+    # TrueType fonts in a PDF (Type 3 ones are refused by some publishers' checks)
+    with matplotlib.rc_context({"svg.hashsalt": "galilai", "pdf.fonttype": 42}):
         fig.savefig(path, dpi=dpi, metadata=metadata)
     return path
 
