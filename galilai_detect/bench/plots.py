@@ -372,8 +372,11 @@ def heatmap_figure(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_v
 
         handles.append(Patch(visible=False, label=f"italic: < {n_seeds} seeds done"))
     ncol, legend_rows = _legend_shape([h.get_label() for h in handles], width)
-    if legend_rows != (1 if handles else 0):
-        grid = dataclasses.replace(grid, size=(grid.size[0], round(grid.size[1] + (legend_rows - 1) * _LEGEND_ROW, 3)))
+    bar_label = f"seeds flagging OOTD (of {n_seeds})"
+    # tall enough for the colorbar's label and the y-label, upright beside the panels
+    height = max(grid.size[1] + (legend_rows - (1 if handles else 0)) * _LEGEND_ROW,
+                 _text_width(f"{seen_factor} (seen, test values)", _MEDIUM) + 0.5 + legend_rows * _LEGEND_ROW)
+    grid = dataclasses.replace(grid, size=(grid.size[0], round(height, 3)))
     fig, main, strip = _figure(grid.size, legend_rows)
     panel_w = grid.cell_w * len(unseen_values)
     axes = main.subplots(grid.nrows, grid.ncols, squeeze=False, sharex=True, sharey=True)
@@ -405,7 +408,7 @@ def heatmap_figure(counts: Mapping[str, tuple[np.ndarray, np.ndarray]], unseen_v
     main.supylabel(f"{seen_factor} (seen, test values)", fontsize=_MEDIUM)
     bar = main.colorbar(image, ax=axes.ravel().tolist(), location="right", fraction=0.04, pad=0.015,
                        aspect=max(10.0, 12.0 * grid.nrows))
-    bar.set_label(f"seeds flagging OOTD (of {n_seeds})", fontsize=_SMALL)
+    bar.set_label(bar_label, fontsize=_SMALL)
     bar.ax.tick_params(labelsize=_SMALL, length=2)
     if n_seeds <= 20:
         step = 1 if n_seeds <= 5 else (2 if n_seeds <= 10 else 5)
@@ -450,6 +453,10 @@ def harm_figure(ratio: np.ndarray, harmful: np.ndarray, total: np.ndarray, unsee
     ncol, legend_rows = _legend_shape([h.get_label() for h in handles], width)
     grid = _grid(1, len(unseen_values), len(seen_values), width, xticks, yticks,
                  title_lines=title.count("\n") + 1 if title else 0, panel_title_lines=0, legend_rows=legend_rows)
+    # tall enough for the colorbar's label and the y-label, upright beside the panel
+    height = max(grid.size[1], _text_width("return / in-distribution median") + 0.5 + legend_rows * _LEGEND_ROW,
+                 _text_width(f"{seen_factor} (seen, test values)", _MEDIUM) + 0.5 + legend_rows * _LEGEND_ROW)
+    grid = dataclasses.replace(grid, size=(grid.size[0], round(height, 3)))
     fig, main, strip = _figure(grid.size, legend_rows)
     ax = main.subplots()
     cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="#d9d9d9")
