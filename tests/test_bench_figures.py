@@ -22,6 +22,7 @@ from galilai_detect.bench.plots import (
     harm_figure,
     heatmap_figure,
     passive_figure,
+    passive_traces_figure,
     save_figure,
 )
 from galilai_detect.bench.report import make_report
@@ -47,9 +48,12 @@ def _passive_rows():
             for detector in ("pedm", "pedm-error", "gaussian"):
                 for aggregate in ("raw", "window_mean(window=10)", "cusum(drift=1.0)"):
                     for seed in (0, 1):
+                        trace = list(np.linspace(0.0, 30.0 if shift == "severe" else 12.0, 60) ** 1.5)
                         rows.append(dict(status="ok", factor=factor, shift=shift, detector=detector,
                                          aggregate=aggregate, seed=seed, detection_rate=0.7, false_alarm_rate=0.04,
-                                         info={"delays": [3, 8, 40, 150]}))
+                                         threshold=20.0 + seed,
+                                         info={"delays": [3, 8, 40, 150], "traces": [trace, trace[:40]],
+                                               "shift_steps": [25, 10]}))
     return rows
 
 
@@ -67,6 +71,8 @@ FIGURES = {
                                   seen_factor="mass", train_values=[0.24, 1.84], title="harm", width=w),
     "passive": lambda w: passive_figure(_passive_rows(), title="Hopper-v0: passive", target_false_alarm_rate=0.05,
                                         width=w),
+    "traces": lambda w: passive_traces_figure([r for r in _passive_rows() if r["detector"] != "gaussian"],
+                                                title="Hopper-v0: the alarm statistic", width=w),
 }
 
 
@@ -178,6 +184,14 @@ def test_passive_figure_draws_each_series_rates_delays_and_the_target():
     assert len(delays) == 3 * 2 * 9  # the quartiles of 3, 8, 40, 150 for each factor, size and series
     with pytest.raises(ValueError, match="no ok row"):
         passive_figure([{**_passive_rows()[0], "status": "error"}])
+
+
+def test_passive_traces_are_aligned_at_each_episodes_shift_with_the_median_threshold():
+    fig = passive_traces_figure(_passive_rows()[:2], width="column")  # one series, one factor, one size, 2 seeds
+    (ax,) = [ax for ax in fig.axes if ax.get_visible()]
+    traces = [line for line in ax.lines if len(line.get_xdata()) > 2]
+    assert sorted((line.get_xdata()[0], len(line.get_xdata())) for line in traces) == [(-25, 60)] * 2 + [(-10, 40)] * 2
+    assert any(list(line.get_ydata()) == [20.5, 20.5] for line in ax.lines)  # thresholds 20 and 21
 
 
 def test_widths_and_styles_are_checked():

@@ -216,7 +216,8 @@ def test_report_has_a_passive_table_and_csvs(tmp_path):
         ("mass", "minor", "gaussian"), ("mass", "severe", "gaussian")]
     table = report.table()
     assert "AUROC" in table and "severe (1.5)" in table and "Hopper-v0" in table
-    assert {p.name for p in report.files} == {"tiny-passive-passive.png", "passive_metrics.csv", "passive_results.csv"}
+    assert {p.name for p in report.files} == {"tiny-passive-passive.png", "tiny-passive-passive-traces.png",
+                                              "passive_metrics.csv", "passive_results.csv"}
     m = report.passive[1]
     assert m.n_rows == 1 and 0.0 <= m.auroc <= 1.0 and m.target_false_alarm_rate == 0.05
     assert (tmp_path / "passive_metrics.csv").read_text().count("\n") == 5

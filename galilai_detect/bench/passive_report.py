@@ -6,7 +6,8 @@ detection delay of every seed's test episodes pooled (the delay distribution, no
 medians). ``DIR/passive_metrics.csv`` holds the same lines, and with plots
 ``DIR/<sweep>-passive.<format>`` draws them (:func:`~galilai_detect.bench.plots.passive_figure`):
 per shifted factor, each (detector, aggregate)'s detection and false-alarm rates against the
-calibrated target, and its detection delays.
+calibrated target, and its detection delays; ``DIR/<sweep>-passive-traces.<format>`` the alarm
+statistic of the episodes the rows keep, around their shift, with the threshold.
 """
 
 from __future__ import annotations
@@ -144,8 +145,8 @@ def write_passive_csv(metrics: Sequence[PassiveMetrics], path: str | Path) -> Pa
 class PassiveSection(ReportSection):
     """The passive sweeps' part of a report: :attr:`lines`, one :class:`PassiveMetrics` per
     (sweep, factor, shift size, detector, aggregate); ``DIR/passive_metrics.csv``,
-    ``DIR/passive_results.csv`` and, with ``plots``, ``DIR/<sweep>-passive.<format>`` for each of
-    ``style``'s formats."""
+    ``DIR/passive_results.csv`` and, with ``plots``, ``DIR/<sweep>-passive.<format>`` and
+    ``DIR/<sweep>-passive-traces.<format>`` for each of ``style``'s formats."""
 
     def __init__(self, plots: bool = True, style: Any = None) -> None:
         from galilai_detect.bench.plots import FigureStyle
@@ -164,14 +165,19 @@ class PassiveSection(ReportSection):
                                       target_false_alarm_rate=sweep.alarm.false_alarm_rate)
         if not self.plots or not any(r["status"] == "ok" for r in rows):
             return []
-        from galilai_detect.bench.plots import passive_figure, save_figure
+        from galilai_detect.bench.plots import passive_figure, passive_traces_figure, save_figure
 
         n = len(sweep.seeds)
         title = (f"{sweep.env_id.split('/')[-1]}: passive detection of mid-episode shifts, {sweep.policy.name} policy, "
                  f"{n} seed{'s' if n != 1 else ''}")
         fig = passive_figure(rows, title=title, target_false_alarm_rate=sweep.alarm.false_alarm_rate,
                              width=self.style.width)
-        return save_figure(fig, directory / f"{stem}-passive", self.style)
+        files = save_figure(fig, directory / f"{stem}-passive", self.style)
+        if any((r["info"] or {}).get("traces") for r in rows if r["status"] == "ok"):
+            traces = passive_traces_figure(rows, title=f"{title}: the alarm statistic around the shift",
+                                           width=self.style.width)
+            files += save_figure(traces, directory / f"{stem}-passive-traces", self.style)
+        return files
 
     def table(self) -> str:
         return format_passive_table(self.lines)

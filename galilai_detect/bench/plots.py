@@ -18,7 +18,9 @@
   side with their own marker and named as such, the legend below the axes.
 * :func:`passive_figure`: a passive sweep's alarms: per shifted factor, each (detector,
   aggregate)'s detection rate per shift size and false-alarm rate against the calibrated target,
-  and below them the detection delays (median and quartiles over every detected episode).
+  and below them the detection delays (median and quartiles over every detected episode);
+  :func:`passive_traces_figure`: the alarm statistic of the stored test episodes around their
+  shift, with the threshold.
 
 Sizes: a figure is ``width`` inches wide (:data:`WIDTHS`: ``"column"`` 3.5 in, ``"page"`` 7 in, or
 any number of inches), its height following from the grid, and every text is at least
@@ -40,7 +42,7 @@ import numpy as np
 
 __all__ = [
     "plot_heatmaps", "plot_harm_heatmap", "plot_detection_vs_shift", "heatmap_figure", "harm_figure",
-    "detection_vs_shift_figure", "passive_figure", "save_figure", "FigureStyle", "figure_width", "axis_decimals",
+    "detection_vs_shift_figure", "passive_figure", "passive_traces_figure", "save_figure", "FigureStyle", "figure_width", "axis_decimals",
     "WIDTHS", "FORMATS", "MIN_FONT", "DPI",
 ]
 
@@ -677,6 +679,72 @@ def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target
                               label=f"target {target_false_alarm_rate:g}"))
     handles.append(Line2D([], [], color="0.3", linewidth=1.2, marker="|", markersize=6, markeredgewidth=1.4,
                           label="delay quartiles, median"))
+    _legend(strip, handles, ncol)
+    if title:
+        main.suptitle(title, fontsize=_MEDIUM)
+    return fig
+
+
+def passive_traces_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", width: str | float = "page") -> Any:
+    """The alarm statistic around the shift, from the test episodes a passive sweep's rows keep
+    (``info["traces"]``, :data:`~galilai_detect.bench.passive_work.TRACES` per row) as a figure
+    ``width`` wide: one panel per (detector, aggregate) and shifted factor, x the steps from the
+    episode's shift, each episode a thin line coloured by shift size, the calibrated threshold
+    dashed (the median over seeds). The y-range holds the 1st to 99th percentile of the traces
+    and the threshold, so one runaway episode does not flatten the rest."""
+    from matplotlib.lines import Line2D
+
+    width = figure_width(width)
+    ok = [r for r in rows if r["status"] == "ok" and (r["info"] or {}).get("traces")]
+    if not ok:
+        raise ValueError("no ok row with traces to draw")
+    groups = _group_rows(ok)
+    factors = list(dict.fromkeys(k[0] for k in groups))
+    sizes = list(dict.fromkeys(k[1] for k in groups))
+    aggregates = list(dict.fromkeys(k[3] for k in groups))
+    series = list(dict.fromkeys(k[2:] for k in groups))
+    names = [d if len(aggregates) == 1 else f"{d}\n{a}" for d, a in series]
+    title = _wrap(title, width)
+    legend_texts = [f"{s} shift" for s in sizes] + ["threshold"]
+    ncol, legend_rows = _legend_shape(legend_texts, width)
+    panel_h = max(0.75, max(_text_width(n.split("\n")[-1]) for n in names) * 0.9)  # room for its y-label
+    height = len(series) * (panel_h + 0.15) + 0.45 + legend_rows * _LEGEND_ROW \
+        + (title.count("\n") + 1) * 0.17 * bool(title)
+    fig, main, strip = _figure((round(width, 3), round(height, 3)), legend_rows)
+    axes = main.subplots(len(series), len(factors), squeeze=False, sharex=True)
+    for i, key in enumerate(series):
+        for f, factor in enumerate(factors):
+            ax = axes[i][f]
+            values, thresholds = [], []
+            for size in sizes:
+                for r in groups.get((factor, size, *key), []):
+                    info = r["info"]
+                    for trace, at in zip(info["traces"], info.get("shift_steps", []), strict=False):
+                        t = np.asarray(trace, dtype=float)
+                        ax.plot(np.arange(len(t)) - at, t, color=_SIZE_COLOURS.get(size, "tab:purple"),
+                                linewidth=0.6, alpha=0.7)
+                        values.append(t[np.isfinite(t)])
+                    if r.get("threshold") is not None:
+                        thresholds.append(float(r["threshold"]))
+            if thresholds:
+                ax.axhline(float(np.median(thresholds)), color="0.2", linestyle="--", linewidth=0.7)
+            pooled = np.concatenate(values) if values else np.array([])
+            if pooled.size:
+                lo, hi = np.percentile(np.r_[pooled, thresholds], [1, 99])
+                hi = max(hi, *thresholds) if thresholds else hi
+                pad = 0.08 * (hi - lo) or 1.0
+                ax.set_ylim(lo - pad, hi + pad)
+            ax.axvline(0, color="0.5", linewidth=0.6, linestyle=":")
+            ax.tick_params(labelsize=_SMALL, length=2, pad=1.5)
+            ax.grid(alpha=0.3, linewidth=0.5)
+            if i == 0:
+                ax.set_title(factor, fontsize=_SMALL, pad=2)
+            if f == 0:
+                ax.set_ylabel(names[i], fontsize=_SMALL, labelpad=2)
+    main.supxlabel("steps from the shift", fontsize=_MEDIUM)
+    handles = [Line2D([], [], color=_SIZE_COLOURS.get(s, "tab:purple"), linewidth=1.0, label=f"{s} shift")
+               for s in sizes]
+    handles.append(Line2D([], [], color="0.2", linestyle="--", linewidth=0.7, label="threshold"))
     _legend(strip, handles, ncol)
     if title:
         main.suptitle(title, fontsize=_MEDIUM)
