@@ -143,6 +143,7 @@ def test_tick_labels_round_every_value_of_an_axis_alike():
     assert axis_decimals([0.0, 2.0, 3.9556, 5.9111]) == 0  # 3.9556 is 4 on this axis
     assert axis_decimals([1, 2, 3]) == 0
     assert axis_decimals([0.045, 0.05, 0.055]) == 3
+    assert axis_decimals([-0.001, 0.5, 1.0]) == 1  # a value near 0 is judged against the axis's span
     fig = heatmap_figure(_counts(1, shape=(2, 3)), [-12.26, -2.0, 5.5], [0.2, 1.0], -2.0, 10, width="page")
     ax = next(ax for ax in fig.axes if ax.get_title())
     assert [t.get_text() for t in ax.get_xticklabels()] == ["-12.3", "-2.0", "5.5"]

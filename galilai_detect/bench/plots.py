@@ -189,25 +189,29 @@ def _wrap(text: str, width: float, size: float = _MEDIUM) -> str:
 def axis_decimals(values: Sequence[float], max_decimals: int = 3) -> int:
     """The decimals that label every value of one axis alike: the fewest (up to ``max_decimals``)
     that keep the values apart and move none by more than 5% of the smallest gap between them
-    or 2% of itself."""
+    or by more than 2% of itself (0.2% of the axis's span, for values near 0)."""
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     if not len(v):
         return 0
     gaps = np.diff(np.unique(v))
     gap = float(gaps.min()) if len(gaps) else math.inf
+    span = float(v.max() - v.min())  # a value near 0 is judged against the axis, not itself
     for d in range(max_decimals + 1):
         r = np.round(v, d)
         err = np.abs(r - v)
         if len(np.unique(r)) == len(np.unique(v)) and np.all(err <= 0.05 * gap + 1e-12) \
-                and np.all(err <= 0.02 * np.abs(v) + 1e-12):
+                and np.all(err <= np.maximum(0.02 * np.abs(v), 0.002 * span) + 1e-12):
             return d
     return max_decimals
 
 
 def _labels(values: Sequence[float]) -> list[str]:
     d = axis_decimals(values)
-    return [f"{round(float(v), d) + 0.0:.{d}f}" for v in values]  # + 0.0: no "-0.0"
+    out = [f"{round(float(v), d) + 0.0:.{d}f}" for v in values]  # + 0.0: no "-0.0"
+    if len(set(out)) < len(set(values)):  # too fine for fixed decimals (1e-4 apart): significant digits
+        out = [f"{float(v):.3g}" for v in values]
+    return out
 
 
 # -- heatmap grids -------------------------------------------------------------------------------------
