@@ -59,3 +59,26 @@ done
 galilai bench run "$HERE/sweeps/trifinger-mujoco-perception_frequency-block_mass-3x3.toml" \
   --out "$RUNS/verdicts/trifinger-mujoco-perception_frequency-block_mass-3x3" --workers 1
 # collect with: python docs/results/collect.py RUNS --groups verdicts
+
+# 8. Release 0.3, the paper's seed count. (a) GalilAI's default fit (`fit = "distribution"`: 17
+#    outcome-placed training values, its own 158 probes, the conditional guarantee) on the MuJoCo
+#    panes, 10 seeds, gravity panes first (the sweeps in docs/results/sweeps/default/; see
+#    docs/results.md for which finished). (b) The shipped sweeps' `galilai` entry (the default
+#    statistic on the pane's own training values, 19 shared probes, marginal guarantee), 10 seeds,
+#    and the TriFinger panes on both engines at the seeds stated on the results page.
+for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
+            hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
+            hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
+  galilai bench run "$HERE/sweeps/default/$pane-default.toml" --out "$RUNS/default/$pane-default" --workers 2
+done
+for pane in hopper-gravity-mass hopper-gravity_x-mass hopper-mass-friction \
+            walker2d-gravity-mass walker2d-gravity_x-mass walker2d-mass-friction; do
+  galilai bench run "$pane" --out "$RUNS/panes10/$pane" --detector galilai --workers 2
+done
+galilai bench run trifinger-mujoco-block_mass-block_size --out "$RUNS/panes10/trifinger-mujoco-block_mass-block_size" \
+  --detector galilai --seeds 5 --workers 1
+galilai bench run trifinger-mujoco-perception_frequency-block_mass \
+  --out "$RUNS/panes10/trifinger-mujoco-perception_frequency-block_mass" --detector galilai --seeds 2 --workers 1
+galilai bench run trifinger-block_mass-block_size --out "$RUNS/panes10/trifinger-block_mass-block_size" \
+  --detector galilai --seeds 2 --workers 1
+# collect with: python docs/results/collect.py RUNS --groups default panes10
