@@ -16,9 +16,12 @@ from galilai_detect.bench.metrics import (
     detector_metrics,
     fpr_at_tpr,
     heatmap_counts,
+    rate_intervals,
     rates,
     write_metrics_csv,
 )
+from galilai_detect.bench.active_report import format_table
+from galilai_detect.conformal import exact_interval
 
 INF = math.inf
 
@@ -134,3 +137,16 @@ def test_bootstrap_leaves_out_resamples_without_negatives_for_average_precision(
     ci = bootstrap_ci([True] * 10, labels, scores, n_bootstrap=400, seed=0)
     assert ci["average_precision"][1] < 1.0
     assert ci["average_precision"][0] <= average_precision(scores, labels) <= ci["average_precision"][1]
+
+
+def test_rate_intervals_are_exact_where_every_row_agrees():
+    # 6 in-distribution rows none flagged, 4 shifted rows all flagged: a bootstrap gives [0, 0] and
+    # [1, 1]; the exact interval of 0/6 reaches 1 - 0.025**(1/6) and that of 4/4 down to 0.025**(1/4)
+    rows = [_row(0.0, 1.0, False, 0.1 * i) for i in range(6)] + [_row(5.0, 1.0, True, 2.0 + i) for i in range(4)]
+    m = detector_metrics(rows, [0.0, 5.0], [1.0], n_bootstrap=50)
+    assert m.ci["fpr"] == exact_interval(0, 6) and m.ci["fpr"][1] == pytest.approx(1 - 0.025 ** (1 / 6), abs=1e-9)
+    assert m.ci["detection_rate"] == exact_interval(4, 4)
+    assert m.ci["detection_rate"][0] == pytest.approx(0.025 ** (1 / 4), abs=1e-9)
+    assert m.ci["auroc"] == (1.0, 1.0)  # the score metrics keep their bootstrap
+    assert all(math.isnan(v) for v in rate_intervals([True], [True])["fpr"])  # no in-distribution row
+    assert "exact (Clopper-Pearson" in format_table([m], 50)

@@ -11,9 +11,12 @@ mid-ranks); AP and FPR@95TPR put tied scores at one threshold, as a thresholded 
 Scores may be ``inf``/``-inf`` (ranked above/below every finite score, tied among themselves);
 NaN scores (and error rows) are left out of the score metrics.
 
-Confidence intervals: a percentile bootstrap over rows, resampled with replacement
-(``n_bootstrap`` resamples, 1000 by default, a seeded generator); a resample without both a
-positive and a negative row is left out of the score metrics' and balanced accuracy's intervals.
+Confidence intervals: the two rates (:data:`RATE_METRICS`, ``k`` of ``n`` rows flagged) get the
+exact Clopper-Pearson interval (:func:`galilai_detect.conformal.exact_interval`), which stays
+wide on few rows: 0 of 6 in-distribution rows flagged is an FPR in [0, 0.46], not [0, 0]. The
+other metrics get a percentile bootstrap over rows, resampled with replacement (``n_bootstrap``
+resamples, 1000 by default, a seeded generator); a resample without both a positive and a
+negative row is left out of the score metrics' and balanced accuracy's intervals.
 """
 
 from __future__ import annotations
@@ -27,14 +30,18 @@ from typing import Any
 
 import numpy as np
 
+from galilai_detect.conformal import exact_interval
+
 __all__ = [
     "auroc", "average_precision", "fpr_at_tpr", "rates", "heatmap_counts", "bootstrap_ci",
-    "DetectorMetrics", "detector_metrics", "write_metrics_csv", "METRICS", "DEFAULT_BOOTSTRAP",
+    "rate_intervals", "RATE_METRICS", "DetectorMetrics", "detector_metrics", "write_metrics_csv", "METRICS", "DEFAULT_BOOTSTRAP",
 ]
 
 DEFAULT_BOOTSTRAP = 1000
 #: Metric names, in table order.
 METRICS = ("fpr", "detection_rate", "balanced_accuracy", "auroc", "average_precision", "fpr_at_95tpr")
+#: The metrics that are shares of rows: their intervals in :func:`detector_metrics` are exact.
+RATE_METRICS = ("fpr", "detection_rate")
 
 
 def _split(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,6 +117,24 @@ def rates(flags: Sequence[bool], labels: Sequence[bool]) -> dict[str, float]:
     return {"fpr": fpr, "detection_rate": tpr, "balanced_accuracy": (tpr + 1.0 - fpr) / 2.0}
 
 
+def rate_intervals(flags: Sequence[bool], labels: Sequence[bool], level: float = 0.95) -> dict[str, tuple[float, float]]:
+    """The exact (Clopper-Pearson) interval at ``level`` of each of :data:`RATE_METRICS`: the FPR
+    from the flagged share of the in-distribution rows, the detection rate from that of the others;
+    ``(nan, nan)`` for a rate without rows.
+
+    A bootstrap over rows cannot widen an interval past the rows it resamples: when every row
+    agrees it gives ``[0, 0]`` or ``[1, 1]`` however few the rows are. The exact interval covers the
+    true rate with probability at least ``level`` at any number of rows.
+    """
+    f = np.asarray(flags, dtype=bool)
+    y = np.asarray(labels, dtype=bool)
+    out = {}
+    for metric, rows in (("fpr", ~y), ("detection_rate", y)):
+        n = int(rows.sum())
+        out[metric] = exact_interval(int(f[rows].sum()), n, level) if n else (math.nan, math.nan)
+    return out
+
+
 def heatmap_counts(unseen: Sequence[float], seen: Sequence[float], flags: Sequence[bool],
                    unseen_values: Sequence[float], seen_values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """``(flagged, total)``, each ``(len(seen_values), len(unseen_values))``: per cell, how many
@@ -138,7 +163,8 @@ def _all_metrics(flags: np.ndarray, labels: np.ndarray, scores: np.ndarray) -> d
 def bootstrap_ci(flags: Sequence[bool], labels: Sequence[bool], scores: Sequence[float],
                  n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0,
                  level: float = 0.95) -> dict[str, tuple[float, float]]:
-    """Percentile intervals of every metric, resampling rows with replacement."""
+    """Percentile intervals of every metric, resampling rows with replacement (the report gives
+    the rates :func:`rate_intervals` instead: a bootstrap of ``k`` of ``n`` collapses at 0 and n)."""
     f = np.asarray(flags, dtype=bool)
     y = np.asarray(labels, dtype=bool)
     s = np.asarray(scores, dtype=float)
@@ -163,7 +189,9 @@ def bootstrap_ci(flags: Sequence[bool], labels: Sequence[bool], scores: Sequence
 
 @dataclass
 class DetectorMetrics:
-    """One detector's metrics on one sweep."""
+    """One detector's metrics on one sweep: ``ci`` holds each metric's 95% interval, exact
+    (Clopper-Pearson) for :data:`RATE_METRICS`, percentile bootstrap (``n_bootstrap`` resamples)
+    for the others."""
 
     sweep: str
     sweep_id: str
@@ -191,7 +219,8 @@ def detector_metrics(rows: Sequence[Mapping[str, Any]], unseen_values: Sequence[
                      *, sweep: str = "", sweep_id: str = "", detector: str = "", n_seeds: int = 0,
                      n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0) -> DetectorMetrics:
     """Metrics from one detector's store rows (``status``, ``is_ootd``, ``score``,
-    ``in_distribution``, ``unseen_value``, ``seen_value``); error rows are counted and left out."""
+    ``in_distribution``, ``unseen_value``, ``seen_value``); error rows are counted and left out.
+    The rates' intervals are exact (:func:`rate_intervals`), the others' bootstrapped."""
     ok = [r for r in rows if r["status"] == "ok"]
     flags = np.array([bool(r["is_ootd"]) for r in ok], dtype=bool)
     labels = np.array([not r["in_distribution"] for r in ok], dtype=bool)
@@ -200,12 +229,14 @@ def detector_metrics(rows: Sequence[Mapping[str, Any]], unseen_values: Sequence[
                                     unseen_values, seen_values)
     values = _all_metrics(flags, labels, scores) if ok else {m: math.nan for m in METRICS}
     ci = bootstrap_ci(flags, labels, scores, n_bootstrap, seed)
+    ci.update(rate_intervals(flags, labels))
     return DetectorMetrics(sweep, sweep_id, detector, len(ok), len(rows) - len(ok), n_seeds, values, ci,
                            n_bootstrap, flagged, total)
 
 
 def write_metrics_csv(metrics: Sequence[DetectorMetrics], path: str | Path) -> Path:
-    """One CSV row per (sweep, detector): every metric with its interval."""
+    """One CSV row per (sweep, detector): every metric with its interval (``_lo``, ``_hi``; exact for
+    :data:`RATE_METRICS`, bootstrapped for the others)."""
     path = Path(path)
     rows = [m.as_row() for m in metrics]
     header = list(rows[0]) if rows else ["sweep", "sweep_id", "detector"]
