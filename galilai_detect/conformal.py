@@ -273,8 +273,28 @@ class Calibration:
         n = len(self.probe_statistics)
         return (n + 1 - conditional_threshold_rank(n, self.alpha, self.delta)) / (n + 1)
 
+    @property
+    def p_value_floor(self) -> float:
+        """The smallest p-value :meth:`p_value` can give, ``1 / (n + 1)`` with ``n`` probes: that of
+        a test env whose statistic is above every probe's. A p-value at the floor says "beyond all
+        the probes", not how far beyond; more probes lower the floor."""
+        return 1.0 / (len(self.probe_statistics) + 1)
+
+    @property
+    def threshold(self) -> float:
+        """The statistic's value above which a test env is flagged (:meth:`is_ootd` is
+        ``statistic > threshold``), in the statistic's own units: for the marginal guarantee
+        :func:`threshold` at ``alpha``, for the training-conditional one the
+        :func:`conditional_threshold_rank`-th smallest probe statistic."""
+        if self.delta is None:
+            return threshold(self.probe_statistics, self.alpha, "probe statistics")
+        j = conditional_threshold_rank(len(self.probe_statistics), self.alpha, self.delta)
+        return sorted(self.probe_statistics)[j - 1]
+
     def p_value(self, statistic: float) -> float:
-        """The test env's conformal p-value."""
+        """The test env's conformal p-value: the share of the ``n + 1`` statistics (the probes' and
+        the test env's) at or above the test env's, so in ``[p_value_floor, 1]``. The statistic's
+        scale (higher = more OOTD, in the units of :attr:`statistic`) plays no part beyond its rank."""
         return p_value(statistic, self.probe_statistics)
 
     def is_ootd(self, statistic: float) -> bool:

@@ -22,9 +22,13 @@ class Detection:
 
     Attributes:
         is_ootd: Whether the test env is out of the task distribution the detector was fitted on.
-        score: Continuous evidence; higher means more OOTD. Comparable across test envs for one
-            fitted detector (used for AUROC and friends), not across detectors.
-        info: Detector-specific diagnostics (belief set, clusters, rewards, ...).
+        score: Continuous evidence; higher means more OOTD. In the units of the detector's
+            statistic (a calibrated detector names it in ``info["statistic"]`` and flags scores
+            above ``calibration.threshold``), so comparable across test envs for one fitted
+            detector (used for AUROC and friends), not across detectors.
+        info: Detector-specific diagnostics (belief set, clusters, rewards, ...). A calibrated
+            detector's ``info["p_value"]`` is conformal: never below ``1 / (n + 1)`` with ``n``
+            probes (``calibration.p_value_floor``), reached by any score above every probe's.
     """
 
     is_ootd: bool

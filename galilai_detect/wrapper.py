@@ -119,8 +119,8 @@ class OOTDProbeWrapper(ResponseMixin, ForwardsInterventions, gym.Wrapper, gym.ut
     | key | value |
     |---|---|
     | `info["ootd"]` | `True`/`False`, or `None` before the first probe |
-    | `info["ootd_score"]` | the detector's score (higher = more OOTD), or `None` |
-    | `info["ootd_p_value"]` | the calibrated verdict's p-value (flagged when at most the calibration's `level`), or `None` |
+    | `info["ootd_score"]` | the detector's score (higher = more OOTD, in its statistic's units: flagged above `calibration.threshold`), or `None` |
+    | `info["ootd_p_value"]` | the calibrated verdict's p-value (flagged when at most the calibration's `level`; never below `calibration.p_value_floor`, `1 / (n + 1)` with `n` probes), or `None` |
     | `info["ootd_response"]` | `"none"` (the policy has control), `"report"`, `"stop"`, `"fallback"` or `"handler"` |
     | `info["ootd_harmful"]` | policy-aware guard only: `True`/`False`, or `None` |
     | `info["ootd_expected_return"]` | policy-aware guard only: the policy's mean return in copies of the env, or `None` |

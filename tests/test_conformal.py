@@ -94,3 +94,15 @@ def test_a_rate_estimate_prints_its_interval_and_refuses_impossible_counts():
     for flagged, n in ((5, 4), (-1, 4), (0, 0), (True, 4)):
         with pytest.raises(ValueError):
             RateEstimate(flagged, n)
+
+
+@pytest.mark.parametrize("delta", [None, 0.1])
+def test_a_calibrations_floor_and_threshold_are_those_its_verdict_uses(delta):
+    probes = tuple(float(v) for v in np.random.default_rng(1).normal(size=158))
+    cal = Calibration("local_views", 0.05, probes, "distribution", delta=delta)
+    assert cal.p_value_floor == 1 / 159 == cal.p_value(max(probes) + 1.0)
+    t = cal.threshold
+    assert t in probes and not cal.is_ootd(t) and cal.is_ootd(np.nextafter(t, np.inf))
+    # every statistic is flagged exactly when above the threshold, probes and values between them
+    for s in sorted(probes) + [(a + b) / 2 for a, b in zip(sorted(probes), sorted(probes)[1:])]:
+        assert cal.is_ootd(s) == (s > t)
