@@ -14,7 +14,8 @@ saw, mild and severe), one real seeded episode each is run:
 
 An env is *harmful* when the real episode's return falls below the 5th percentile of the
 in-distribution probes' returns. Prints a table (and how many harmful envs each guard caught), and
-writes a plot.
+writes a plot: the returns against the harm threshold, and the detector's scores against the
+calibrated threshold the verdict flags above.
 
     python examples/guarded_deployment.py                          # Hopper, the paper's search
     python examples/guarded_deployment.py --robot GalilAI/Walker2d-v0 --plans 8 --iterations 3
@@ -98,6 +99,46 @@ def episode(env: gym.Env, policy, steps: int, seed: int) -> tuple[float, dict]:
     return total, first
 
 
+def deployment_figure(rows: list[dict], harm_threshold: float, calibration=None) -> plt.Figure:
+    """Per test env, the returns against the harm threshold (left) and the detector's score
+    against the calibrated threshold it flags above (right; no line without a ``calibration``).
+
+    A score of +inf (the experiment made the env diverge) is drawn at the panel's edge, marked.
+    """
+    fig, (ax, ax_score) = plt.subplots(1, 2, figsize=(11, 4), sharey=True, gridspec_kw={"width_ratios": (3, 2)})
+    y = np.arange(len(rows))
+    real = np.array([r["unguarded"] for r in rows])
+    expected = np.array([r["expected"] for r in rows])
+    ax.barh(y - 0.2, real, 0.4, color=["tab:red" if r["harmful"] else "tab:green" for r in rows], label="real return")
+    ax.barh(y + 0.2, expected, 0.4, color="0.6", label="guard's expected return")
+    ax.axvline(harm_threshold, color="k", ls="--", lw=0.8, label="harm threshold")
+    ax.set_yticks(y, [("* " if r["ootd"] else "") + r["env"] for r in rows], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("episode return (red: harmful; * flagged OOTD)")
+    ax.legend(fontsize=7)
+
+    scores = np.array([np.nan if r["score"] is None else float(r["score"]) for r in rows])
+    finite = scores[np.isfinite(scores)]
+    cut = None if calibration is None else calibration.threshold
+    edge = max([*finite, *([] if cut is None else [cut]), 0.0]) * 1.1 + 1e-9
+    drawn = np.where(np.isposinf(scores), edge, scores)
+    ax_score.barh(y, drawn, 0.5, color=["tab:orange" if r["ootd"] else "tab:blue" for r in rows],
+                  label="score (orange: flagged)")
+    for i in np.flatnonzero(np.isposinf(scores)):
+        ax_score.text(edge, i, " +inf", va="center", fontsize=7)
+    if cut is not None:
+        # the line the verdict flags above, in the statistic's units; the p-value cannot go below 1/(n+1)
+        ax_score.axvline(cut, color="tab:red", ls="--", lw=1.0,
+                         label=f"calibrated threshold (FPR <= {calibration.alpha:g}"
+                               + ("" if calibration.delta is None else f" w.p. {1 - calibration.delta:g}")
+                               + f"; p-value floor 1/{len(calibration.probe_statistics) + 1})")
+    statistic = "score" if calibration is None else calibration.statistic
+    ax_score.set_xlabel(f"detector score: {statistic} (higher = more OOTD)")
+    ax_score.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def main() -> None:
     args = parse_args()
     if args.torch_threads < 1:
@@ -127,7 +168,7 @@ def main() -> None:
         real_seed = args.seed + 1000
         unguarded, _ = episode(gym.make(args.robot, do=do), policy, args.steps, real_seed)
         fallback, _ = episode(guarded, policy, args.steps, real_seed)  # no second probe; SafeStop if flagged
-        rows.append({"env": label, "ootd": bool(info["ootd"]), "p": info["ootd_p_value"],
+        rows.append({"env": label, "ootd": bool(info["ootd"]), "p": info["ootd_p_value"], "score": info["ootd_score"],
                      "expected": info["ootd_expected_return"], "harm_p": info["ootd_harm_p_value"],
                      "predicted_harmful": bool(info["ootd_harmful"]), "unguarded": unguarded,
                      "harmful": unguarded < harm.threshold, "fallback": fallback, "probe_s": probe_time})
@@ -142,8 +183,8 @@ def main() -> None:
         lines.append(line)
         print(line)
 
-    emit(f"\n| test env | OOTD (p) | expected return (harm p) | real return | harmful | stop on OOTD | "
-         f"stop on harm | fallback on OOTD | probe s |")
+    emit("\n| test env | OOTD (p) | expected return (harm p) | real return | harmful | stop on OOTD | "
+         "stop on harm | fallback on OOTD | probe s |")
     emit("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         emit(f"| {r['env']} | {'yes' if r['ootd'] else 'no'} ({r['p']:.3f}) | {r['expected']:.0f} "
@@ -171,16 +212,8 @@ def main() -> None:
         Path(args.markdown).write_text(f"<!-- written by examples/guarded_deployment.py --robot {args.robot} --plans "
                                        f"{args.plans} --iterations {args.iterations} --seed {args.seed} -->\n"
                                        + "\n".join(lines).lstrip("\n") + "\n")
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    y = np.arange(len(rows))
-    ax.barh(y - 0.2, real, 0.4, color=["tab:red" if r["harmful"] else "tab:green" for r in rows], label="real return")
-    ax.barh(y + 0.2, expected, 0.4, color="0.6", label="guard's expected return")
-    ax.axvline(harm.threshold, color="k", ls="--", lw=0.8, label="harm threshold")
-    ax.set_yticks(y, [("* " if r["ootd"] else "") + r["env"] for r in rows], fontsize=7)
-    ax.invert_yaxis()
-    ax.set_xlabel("episode return (red: harmful; * flagged OOTD)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    calibration = detector.calibration
+    fig = deployment_figure(rows, harm.threshold, calibration)
     fig.savefig(args.plot, dpi=120)
     print(f"\nplot written to {args.plot}")
 

@@ -39,6 +39,33 @@ def test_custom_detector_is_benchmarked_against_the_pnn(tmp_path):
 
 
 
+def _example(script: str, monkeypatch):
+    """The example's module, loaded without running it."""
+    spec = importlib.util.spec_from_file_location(f"example_{script[:-3]}", ROOT / "examples" / script)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)  # not as __main__: nothing runs
+    return module
+
+
+def test_the_deployment_plot_draws_the_calibrated_threshold(monkeypatch):
+    from galilai_detect.conformal import Calibration
+
+    calibration = Calibration("local_views", 0.05, tuple(float(v) for v in range(158)), "distribution", delta=0.1)
+    rows = [{"env": e, "ootd": o, "score": s, "harmful": o, "unguarded": 900.0 - 500 * o, "expected": 800.0}
+            for e, o, s in (("in", False, 3.0), ("wind", True, 400.0), ("broken", True, float("inf")))]
+    example = _example("guarded_deployment.py", monkeypatch)
+    fig = example.deployment_figure(rows, 500.0, calibration)
+    _, ax_score = fig.axes[:2]
+    (line,) = [ln for ln in ax_score.get_lines() if ln.get_label().startswith("calibrated threshold")]
+    assert set(line.get_xdata()) == {calibration.threshold}
+    assert "p-value floor 1/159" in line.get_label()
+    legend = [t.get_text() for t in ax_score.get_legend().get_texts()]
+    assert line.get_label() in legend and "local_views" in ax_score.get_xlabel()
+    no_line = example.deployment_figure(rows, 500.0, None)
+    assert not no_line.axes[1].get_lines()  # an uncalibrated detector has no threshold to draw
+
+
 @pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "examples").glob("*.py")))
 def test_every_examples_options_have_a_description_and_a_default(script, monkeypatch):
     spec = importlib.util.spec_from_file_location(f"example_{script[:-3]}", ROOT / "examples" / script)
