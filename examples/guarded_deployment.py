@@ -115,7 +115,7 @@ def deployment_figure(rows: list[dict], harm_threshold: float, calibration=None)
     ax.set_yticks(y, [("* " if r["ootd"] else "") + r["env"] for r in rows], fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel("episode return (red: harmful; * flagged OOTD)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3)
 
     scores = np.array([np.nan if r["score"] is None else float(r["score"]) for r in rows])
     finite = scores[np.isfinite(scores)]
@@ -129,12 +129,12 @@ def deployment_figure(rows: list[dict], harm_threshold: float, calibration=None)
     if cut is not None:
         # the line the verdict flags above, in the statistic's units; the p-value cannot go below 1/(n+1)
         ax_score.axvline(cut, color="tab:red", ls="--", lw=1.0,
-                         label=f"calibrated threshold (FPR <= {calibration.alpha:g}"
+                         label=f"calibrated threshold\n(FPR <= {calibration.alpha:g}"
                                + ("" if calibration.delta is None else f" w.p. {1 - calibration.delta:g}")
                                + f"; p-value floor 1/{len(calibration.probe_statistics) + 1})")
     statistic = "score" if calibration is None else calibration.statistic
     ax_score.set_xlabel(f"detector score: {statistic} (higher = more OOTD)")
-    ax_score.legend(fontsize=7)
+    ax_score.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     fig.tight_layout()
     return fig
 
