@@ -147,6 +147,9 @@ def test_rate_intervals_are_exact_where_every_row_agrees():
     assert m.ci["fpr"] == exact_interval(0, 6) and m.ci["fpr"][1] == pytest.approx(1 - 0.025 ** (1 / 6), abs=1e-9)
     assert m.ci["detection_rate"] == exact_interval(4, 4)
     assert m.ci["detection_rate"][0] == pytest.approx(0.025 ** (1 / 4), abs=1e-9)
+    # balanced accuracy: both rates' 97.5% intervals at once (a bootstrap gives [1, 1])
+    fpr_hi, tpr_lo = exact_interval(0, 6, 0.975)[1], exact_interval(4, 4, 0.975)[0]
+    assert m.ci["balanced_accuracy"] == pytest.approx(((tpr_lo + 1 - fpr_hi) / 2, 1.0))
     assert m.ci["auroc"] == (1.0, 1.0)  # the score metrics keep their bootstrap
     assert all(math.isnan(v) for v in rate_intervals([True], [True])["fpr"])  # no in-distribution row
     assert "exact (Clopper-Pearson" in format_table([m], 50)

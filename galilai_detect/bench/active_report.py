@@ -64,9 +64,9 @@ def format_table(metrics: list[DetectorMetrics], n_bootstrap: int = DEFAULT_BOOT
             t = calibration_times.get((m.sweep, m.detector))
             line.append("-" if t is None else f"{t:.2f}")
     out = format_columns(header, lines)
-    out.append(f"[95% intervals: FPR and detection exact (Clopper-Pearson, k of n rows), the others percentile "
-               f"bootstrap, {n_bootstrap} resamples of rows; FPR on the in-distribution column, detection rate "
-               "off it; scores read one-sided, higher = more OOTD]")
+    out.append(f"[95% intervals: FPR and detection exact (Clopper-Pearson, k of n rows), bal. acc. the two joined, "
+               f"the score metrics percentile bootstrap, {n_bootstrap} resamples of rows; FPR on the "
+               "in-distribution column, detection rate off it; scores read one-sided, higher = more OOTD]")
     if calibration_times:
         out.append("[calib. s: mean seconds of one calibration on the sweep's probes, once per fit]")
     return "\n".join(out)

@@ -11,10 +11,10 @@ mid-ranks); AP and FPR@95TPR put tied scores at one threshold, as a thresholded 
 Scores may be ``inf``/``-inf`` (ranked above/below every finite score, tied among themselves);
 NaN scores (and error rows) are left out of the score metrics.
 
-Confidence intervals: the two rates (:data:`RATE_METRICS`, ``k`` of ``n`` rows flagged) get the
-exact Clopper-Pearson interval (:func:`galilai_detect.conformal.exact_interval`), which stays
-wide on few rows: 0 of 6 in-distribution rows flagged is an FPR in [0, 0.46], not [0, 0]. The
-other metrics get a percentile bootstrap over rows, resampled with replacement (``n_bootstrap``
+Confidence intervals: the two rates (``k`` of ``n`` rows flagged) get the exact Clopper-Pearson
+interval (:func:`galilai_detect.conformal.exact_interval`), which stays wide on few rows: 0 of 6
+in-distribution rows flagged is an FPR in [0, 0.46], not [0, 0]; balanced accuracy gets the two
+joined (:func:`rate_intervals`). The score metrics get a percentile bootstrap over rows, resampled with replacement (``n_bootstrap``
 resamples, 1000 by default, a seeded generator); a resample without both a positive and a
 negative row is left out of the score metrics' and balanced accuracy's intervals.
 """
@@ -40,8 +40,9 @@ __all__ = [
 DEFAULT_BOOTSTRAP = 1000
 #: Metric names, in table order.
 METRICS = ("fpr", "detection_rate", "balanced_accuracy", "auroc", "average_precision", "fpr_at_95tpr")
-#: The metrics that are shares of rows: their intervals in :func:`detector_metrics` are exact.
-RATE_METRICS = ("fpr", "detection_rate")
+#: The metrics read from the verdicts' counts: their intervals in :func:`detector_metrics` are exact
+#: (:func:`rate_intervals`), not bootstrapped.
+RATE_METRICS = ("fpr", "detection_rate", "balanced_accuracy")
 
 
 def _split(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +119,11 @@ def rates(flags: Sequence[bool], labels: Sequence[bool]) -> dict[str, float]:
 
 
 def rate_intervals(flags: Sequence[bool], labels: Sequence[bool], level: float = 0.95) -> dict[str, tuple[float, float]]:
-    """The exact (Clopper-Pearson) interval at ``level`` of each of :data:`RATE_METRICS`: the FPR
-    from the flagged share of the in-distribution rows, the detection rate from that of the others;
-    ``(nan, nan)`` for a rate without rows.
+    """The interval at ``level`` of each of :data:`RATE_METRICS`, from the verdicts' counts: the
+    exact (Clopper-Pearson) interval of the FPR from the flagged share of the in-distribution rows, the detection rate from that of the others;
+    ``(nan, nan)`` for a rate without rows. Balanced accuracy's interval joins the two rates' exact
+    intervals at ``(1 + level) / 2`` each, so that both hold together with probability at least
+    ``level`` (a union bound: conservative).
 
     A bootstrap over rows cannot widen an interval past the rows it resamples: when every row
     agrees it gives ``[0, 0]`` or ``[1, 1]`` however few the rows are. The exact interval covers the
@@ -128,10 +131,13 @@ def rate_intervals(flags: Sequence[bool], labels: Sequence[bool], level: float =
     """
     f = np.asarray(flags, dtype=bool)
     y = np.asarray(labels, dtype=bool)
-    out = {}
+    out, joint = {}, {}
     for metric, rows in (("fpr", ~y), ("detection_rate", y)):
-        n = int(rows.sum())
-        out[metric] = exact_interval(int(f[rows].sum()), n, level) if n else (math.nan, math.nan)
+        n, k = int(rows.sum()), int(f[rows].sum())
+        out[metric] = exact_interval(k, n, level) if n else (math.nan, math.nan)
+        joint[metric] = exact_interval(k, n, (1 + level) / 2) if n else (math.nan, math.nan)
+    (fpr_lo, fpr_hi), (tpr_lo, tpr_hi) = joint["fpr"], joint["detection_rate"]
+    out["balanced_accuracy"] = ((tpr_lo + 1 - fpr_hi) / 2, (tpr_hi + 1 - fpr_lo) / 2)
     return out
 
 
@@ -164,7 +170,8 @@ def bootstrap_ci(flags: Sequence[bool], labels: Sequence[bool], scores: Sequence
                  n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0,
                  level: float = 0.95) -> dict[str, tuple[float, float]]:
     """Percentile intervals of every metric, resampling rows with replacement (the report gives
-    the rates :func:`rate_intervals` instead: a bootstrap of ``k`` of ``n`` collapses at 0 and n)."""
+    :data:`RATE_METRICS` :func:`rate_intervals` instead: a bootstrap of ``k`` of ``n`` collapses at
+    0 and n)."""
     f = np.asarray(flags, dtype=bool)
     y = np.asarray(labels, dtype=bool)
     s = np.asarray(scores, dtype=float)
@@ -189,8 +196,8 @@ def bootstrap_ci(flags: Sequence[bool], labels: Sequence[bool], scores: Sequence
 
 @dataclass
 class DetectorMetrics:
-    """One detector's metrics on one sweep: ``ci`` holds each metric's 95% interval, exact
-    (Clopper-Pearson) for :data:`RATE_METRICS`, percentile bootstrap (``n_bootstrap`` resamples)
+    """One detector's metrics on one sweep: ``ci`` holds each metric's 95% interval, from
+    exact (Clopper-Pearson) ones for :data:`RATE_METRICS` (:func:`rate_intervals`), percentile bootstrap (``n_bootstrap`` resamples)
     for the others."""
 
     sweep: str
@@ -220,7 +227,7 @@ def detector_metrics(rows: Sequence[Mapping[str, Any]], unseen_values: Sequence[
                      n_bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0) -> DetectorMetrics:
     """Metrics from one detector's store rows (``status``, ``is_ootd``, ``score``,
     ``in_distribution``, ``unseen_value``, ``seen_value``); error rows are counted and left out.
-    The rates' intervals are exact (:func:`rate_intervals`), the others' bootstrapped."""
+    The verdicts' metrics get :func:`rate_intervals`, the score metrics bootstrapped ones."""
     ok = [r for r in rows if r["status"] == "ok"]
     flags = np.array([bool(r["is_ootd"]) for r in ok], dtype=bool)
     labels = np.array([not r["in_distribution"] for r in ok], dtype=bool)
@@ -235,8 +242,8 @@ def detector_metrics(rows: Sequence[Mapping[str, Any]], unseen_values: Sequence[
 
 
 def write_metrics_csv(metrics: Sequence[DetectorMetrics], path: str | Path) -> Path:
-    """One CSV row per (sweep, detector): every metric with its interval (``_lo``, ``_hi``; exact for
-    :data:`RATE_METRICS`, bootstrapped for the others)."""
+    """One CSV row per (sweep, detector): every metric with its interval (``_lo``, ``_hi``; from exact
+    intervals for :data:`RATE_METRICS`, bootstrapped for the others)."""
     path = Path(path)
     rows = [m.as_row() for m in metrics]
     header = list(rows[0]) if rows else ["sweep", "sweep_id", "detector"]
