@@ -33,6 +33,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from bench_power import _done
 from bench_verdict import clopper_pearson
 from verdict_study import PANES, ROBOTS
 
@@ -82,12 +83,6 @@ def examine(det: GalilAIDetector, env: gym.Env, seed: int, second_search: bool) 
     stats = available(ex)
     paper = is_alone(ex.labels[ex.best], len(ex.labels[ex.best]) - 1) if ex.searched else None
     return {"statistics": {k: float(v) for k, v in stats.items()}, "paper": paper}
-
-
-def _done(path: Path) -> set[tuple]:
-    if not path.exists():
-        return set()
-    return {tuple(r["group"]) for r in map(json.loads, path.read_text().splitlines()) if r.get("done")}
 
 
 def run(args: argparse.Namespace) -> None:

@@ -10,6 +10,7 @@ published metrics byte for byte, and the published rows field for field.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -24,21 +25,17 @@ from galilai_detect.bench.runner import DB_NAME
 
 PANE = Path(__file__).resolve().parent.parent / "docs" / "results" / "verdicts" / "hopper-gravity-mass-quick"
 
-_FLOATS = {"unseen_value", "seen_value", "score", "fit_time", "calibration_time", "detect_time", "wall_time"}
-_INTS = {"seed", "cell_seed", "attempts"}
-_BOOLS = {"in_distribution", "is_ootd"}
+
+def _rebuild_module():
+    """``docs/results/rebuild.py``, which puts published rows back into a store (what this test checks)."""
+    path = PANE.parent.parent / "rebuild.py"
+    spec = importlib.util.spec_from_file_location("published_rebuild", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def _value(column: str, text: str):
-    if text == "":
-        return None
-    if column in _FLOATS:
-        return float(text)
-    if column in _INTS:
-        return int(text)
-    if column in _BOOLS:
-        return {"True": True, "False": False}[text]
-    return text
+_value = _rebuild_module()._value
 
 
 class _NoWork(Executor):
