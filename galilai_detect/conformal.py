@@ -302,8 +302,7 @@ class Calibration:
         calibrated active detector flags by)."""
         if self.delta is None:
             return self.p_value(statistic) <= self.alpha
-        j = conditional_threshold_rank(len(self.probe_statistics), self.alpha, self.delta)
-        return not math.isnan(statistic) and statistic > sorted(self.probe_statistics)[j - 1]
+        return not math.isnan(statistic) and statistic > self.threshold
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (infinite probe statistics as strings, which JSON lacks)."""

@@ -72,6 +72,7 @@ def collect_pane(run_dir: Path, dest: Path, n_bootstrap: int) -> list[dict]:
                 "worker_min": (sum(r["wall_time"] or 0 for r in det_rows)
                                + sum(t for _, t in {(r["seed"], r["fit_time"]) for r in ok})) / 60,
                 "versions": ok[0]["versions"] if ok else {},
+                "fifths": per_fifth(ok, list(sweep.seen_test_values)),
             })
     if not metrics:
         return []
@@ -124,29 +125,28 @@ def markdown(summaries: list[dict], group: str) -> str:
     return "\n".join(lines)
 
 
-def fifths(run_dirs: list[Path]) -> str:
-    """Per pane and detector, false positives (in-distribution column) and detection (every other
-    column) per fifth of the seen test values, lowest first: the verdict over the whole seen range."""
+def per_fifth(rows: list[dict], seen_values: list[float]) -> dict[str, list[str]]:
+    """False positives (in-distribution column) and detection (every other column) per fifth of
+    the seen test values, lowest first, as ``k/n``: the verdict over the whole seen range."""
+    seen = sorted(seen_values)
+    part = {v: min(4, 5 * i // len(seen)) for i, v in enumerate(seen)}
+    out = {}
+    for label, in_dist in (("false pos.", True), ("detection", False)):
+        cells = []
+        for k in range(5):
+            sel = [r["is_ootd"] for r in rows if part[r["seen_value"]] == k and bool(r["in_distribution"]) == in_dist]
+            cells.append(f"{sum(sel)}/{len(sel)}" if sel else "-")
+        out[label] = cells
+    return out
+
+
+def fifths(summaries: list[dict]) -> str:
+    """The per-fifth lines of every pane and detector collected."""
     lines = ["| pane | detector | seeds | | " + " | ".join(f"fifth {k + 1}" for k in range(5)) + " |",
              "|---|---|---|---|" + "---|" * 5]
-    for run_dir in run_dirs:
-        with ResultStore(run_dir / "results.db") as store:
-            sweep = max(store.sweeps(), key=lambda s: (len(s.seeds), len(s.detectors)))
-            rows = store.rows(sweep)
-            seen = sorted(sweep.seen_test_values)
-            part = {v: min(4, 5 * i // len(seen)) for i, v in enumerate(seen)}
-            for det in sweep.detectors:
-                det_rows = [r for r in rows if r["detector"] == det.key]
-                seeds = _complete_seeds(det_rows, len(sweep.cells))
-                ok = [r for r in det_rows if r["seed"] in seeds and r["status"] == "ok"]
-                if not ok:
-                    continue
-                for label, in_dist in (("false pos.", True), ("detection", False)):
-                    cells = []
-                    for k in range(5):
-                        sel = [r["is_ootd"] for r in ok if part[r["seen_value"]] == k and r["in_distribution"] == in_dist]
-                        cells.append(f"{sum(sel)}/{len(sel)}" if sel else "-")
-                    lines.append(f"| {sweep.name} | {det.key} | {len(seeds)} | {label} | " + " | ".join(cells) + " |")
+    for s in summaries:
+        for label, cells in s["fifths"].items():
+            lines.append(f"| {s['pane']} | {s['detector']} | {s['seeds']} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -167,9 +167,7 @@ def main() -> None:
         if not root.is_dir():
             continue
         summaries = []
-        run_dirs = sorted(p for p in root.iterdir() if (p / "results.db").exists())
-        (OUT / f"{group}-fifths.txt").write_text(fifths(run_dirs) + "\n")
-        for run_dir in run_dirs:
+        for run_dir in sorted(p for p in root.iterdir() if (p / "results.db").exists()):
             found = collect_pane(run_dir, OUT / group / run_dir.name, args.bootstrap)
             summaries += found
             versions = versions or next((s["versions"] for s in found if s["versions"]), None)
@@ -177,6 +175,7 @@ def main() -> None:
         table = markdown(summaries, "results/" + group)
         (OUT / f"{group}-table.txt").write_text(table + "\n")
         (OUT / f"{group}-images.txt").write_text(images(summaries, "results/" + group) + "\n")
+        (OUT / f"{group}-fifths.txt").write_text(fifths(summaries) + "\n")
         print(f"\n## {group}\n\n{table}")
     if versions:
         text = ", ".join(f"{k} {v}" for k, v in versions.items())

@@ -596,6 +596,13 @@ def _group_rows(ok: Sequence[Mapping[str, Any]]) -> dict[tuple[Any, ...], list[M
     return groups
 
 
+def _group_axes(groups: Mapping[tuple, Any]) -> tuple[list, list, list, list]:
+    """The shifted factors, shift sizes, aggregates and (detector, aggregate) series of
+    :func:`_group_rows`'s keys, each in first-seen order: what the passive figures lay out by."""
+    return (list(dict.fromkeys(k[0] for k in groups)), list(dict.fromkeys(k[1] for k in groups)),
+            list(dict.fromkeys(k[3] for k in groups)), list(dict.fromkeys(k[2:] for k in groups)))
+
+
 def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target_false_alarm_rate: float = math.nan,
                    width: str | float = "page") -> Any:
     """A passive sweep's alarms from its store rows (:meth:`ResultStore.rows` of the sweep) as a
@@ -613,10 +620,7 @@ def passive_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "", target
     if not ok:
         raise ValueError("no ok row to draw")
     groups = _group_rows(ok)
-    factors = list(dict.fromkeys(k[0] for k in groups))
-    sizes = list(dict.fromkeys(k[1] for k in groups))
-    aggregates = list(dict.fromkeys(k[3] for k in groups))
-    series = list(dict.fromkeys(k[2:] for k in groups))
+    factors, sizes, aggregates, series = _group_axes(groups)
     names = [d if len(aggregates) == 1 else f"{d} / {a}" for d, a in series]
     if len(aggregates) > 1 and _text_width("\n".join(names)) > 0.3 * width:  # the aggregate on a line of its own
         names = [f"{d}\n{a}" for d, a in series]
@@ -703,10 +707,7 @@ def passive_traces_figure(rows: Sequence[Mapping[str, Any]], *, title: str = "",
     if not ok:
         raise ValueError("no ok row with traces to draw")
     groups = _group_rows(ok)
-    factors = list(dict.fromkeys(k[0] for k in groups))
-    sizes = list(dict.fromkeys(k[1] for k in groups))
-    aggregates = list(dict.fromkeys(k[3] for k in groups))
-    series = list(dict.fromkeys(k[2:] for k in groups))
+    factors, sizes, aggregates, series = _group_axes(groups)
     names = [d if len(aggregates) == 1 else f"{d}\n{a}" for d, a in series]
     title = _wrap(title, width)
     legend_texts = [f"{s} shift" for s in sizes] + ["threshold"]
