@@ -345,6 +345,7 @@ def test_a_first_stage_statistic_needs_no_second_search():
     d = det.detect(hopper(gravity_x=10.0))
     assert d.info["paper_verdict"] is None and "labels" not in d.info  # no second search ran
     assert set(d.info["statistics"]) == {"nearest_ratio", "interpolation", "local_interpolation", "multi_experiment",
-                                         "multi_experiment_median", "local_views"}  # not "active": no verification
+                                         "multi_experiment_median", "local_views", "local_views_iqm",
+                                         "local_views_median"}  # not "active": no verification
     assert d.info["p_value"] is not None
     assert d.score == d.info["statistics"]["nearest_ratio"]

@@ -57,3 +57,40 @@ def test_divergence_under_a_view_is_infinite_for_both():
 
 def test_the_median_statistic_is_known_by_name():
     assert resolve_statistic("multi_experiment_median") is multi_experiment_median
+
+
+def noisy_examination(test_offset: np.ndarray) -> Examination:
+    """:func:`examination` with the training envs off their line by a little noise, so that they
+    interpolate each other only so well (a departure needs a local spread to compare with)."""
+    ex = examination(test_offset)
+    train = ex.view_train + 0.05 * np.random.default_rng(1).normal(size=ex.view_train.shape)
+    return Examination(**{**ex.__dict__, "view_train": train})
+
+
+def test_the_robust_departure_statistics_ignore_a_few_outlying_views_and_see_a_broad_shift():
+    from galilai_detect.galilai.statistics import available, local_views, local_views_iqm, local_views_median
+
+    quiet = noisy_examination(np.full(VIEWS, 0.05))
+    two_off = noisy_examination(np.r_[np.full(VIEWS - 2, 0.05), 1e4, 1e4])  # two views jump (a contact, say)
+    shifted = noisy_examination(np.r_[np.full(VIEWS - 2, 3.0), 0.05, 0.05])
+    assert local_views(two_off) > local_views(quiet) + 1.0  # the mean follows the two views
+    for statistic in (local_views_iqm, local_views_median):
+        assert statistic(two_off) == pytest.approx(statistic(quiet), abs=0.3)
+        assert statistic(shifted) > statistic(quiet) + 2.0
+    # available() computes the departures once and gives the same values as each function alone
+    stats = available(two_off)
+    for name, fn in (("local_views", local_views), ("local_views_iqm", local_views_iqm),
+                     ("local_views_median", local_views_median)):
+        assert stats[name] == fn(two_off)
+
+
+def test_a_divergence_is_never_trimmed_away():
+    from galilai_detect.galilai.statistics import interquartile_mean, local_views_iqm, local_views_median
+
+    ex = noisy_examination(np.full(VIEWS, 0.05))
+    view_test = ex.view_test.copy()
+    view_test[3] = np.nan
+    diverged = Examination(**{**ex.__dict__, "view_test": view_test})
+    assert local_views_iqm(diverged) == np.inf == local_views_median(diverged)
+    assert interquartile_mean(np.array([5.0, 1.0, 2.0, 3.0, -7.0, 4.0, 100.0, 0.0])) == pytest.approx(2.5)
+    assert interquartile_mean(np.array([1.0, 3.0])) == 2.0

@@ -16,6 +16,8 @@ ones, not to be on any particular scale.
 | `multi_experiment` | the fit's search's first 40 plans | `interpolation` and `nearest_ratio` under each, the mean of their logarithms |
 | `multi_experiment_median` | the same | the same, the median over experiments: robust to a few outlying ones |
 | `local_views` | the same | each experiment's `local_interpolation` (its departure, :mod:`~galilai_detect.galilai.verification`), the mean of their logarithms |
+| `local_views_iqm` | the same | the same departures, their interquartile mean: robust to a quarter of the views jumping either way |
+| `local_views_median` | the same | the same departures, their median |
 | `active` | the active verification | the largest departure over the views and a search for the experiment under which the test env departs most |
 """
 
@@ -31,7 +33,7 @@ from galilai_detect.galilai.verification import segment_residual as _segment_res
 
 __all__ = ["Examination", "Statistic", "STATISTICS", "StatisticFn", "isolation", "isolation_margin",
            "nearest_ratio", "interpolation", "local_interpolation", "multi_experiment", "multi_experiment_median",
-           "local_views", "active", "view_terms", "statistic_entry", "resolve_statistic", "available"]
+           "local_views", "local_views_iqm", "local_views_median", "interquartile_mean", "active", "view_terms", "statistic_entry", "resolve_statistic", "available"]
 
 _TINY = 1e-12
 
@@ -212,8 +214,49 @@ def local_views(ex: Examination) -> float:
     interpolated from) under each of the fit's views, the mean over views. The views alone,
     normalised by the local spread of the training envs; ``+inf`` when the test env diverges under
     a view no training env diverged under."""
+    return _mean_departure(_view_departures(ex))
+
+
+def _view_departures(ex: Examination) -> np.ndarray:
     train, test = _require_views(ex)
-    return float(np.mean(departures(train, test)))
+    return departures(train, test)
+
+
+def _mean_departure(d: np.ndarray) -> float:
+    return float(np.mean(d))
+
+
+def interquartile_mean(values: np.ndarray) -> float:
+    """The mean of the values between the lower and upper quartile (a quarter dropped on each side,
+    rounded down; all of them when fewer than four); ``+inf`` if any value is ``+inf`` (a
+    divergence is evidence, never trimmed away)."""
+    values = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    if np.isposinf(values).any():
+        return float("inf")
+    cut = len(values) // 4
+    return float(values[cut:len(values) - cut].mean())
+
+
+def local_views_iqm(ex: Examination) -> float:
+    """:func:`local_views` with the interquartile mean over views instead of the mean.
+
+    A view can make an in-distribution env's departure jump either way: where no training env
+    touches an object that the env does touch (a contact between neighbouring training values),
+    or where the training envs' outcomes coincide and their leave-one-out residual is numerical
+    noise. A few such views set a mean's threshold above every shift (TriFinger's perception
+    pane on MuJoCo); the interquartile mean ignores a quarter of the views on each side and still
+    averages the half in between, where a shift that moves most views shows.
+    """
+    return interquartile_mean(_view_departures(ex))
+
+
+def local_views_median(ex: Examination) -> float:
+    """:func:`local_views` with the median over views: the most robust, the least efficient."""
+    return _median_departure(_view_departures(ex))
+
+
+def _median_departure(d: np.ndarray) -> float:
+    return float("inf") if np.isposinf(d).any() else float(np.median(d))
 
 
 def active(ex: Examination) -> float:
@@ -240,7 +283,8 @@ class Statistic:
     detection or a probe that uses it searches again on the belief set, seconds instead of one
     rollout); ``views``: it compares under the fit's views, as a reduction (``reduce``) of the
     per-view terms (:func:`view_terms`), which :func:`available` computes once for all of them;
-    ``reads_views``: it reads the views otherwise; ``verify``: it reads the active verification
+    ``over_departures``: it is a reduction of the test env's departure under each view, which
+    :func:`available` also computes once; ``reads_views``: it reads the views otherwise; ``verify``: it reads the active verification
     (:mod:`~galilai_detect.galilai.verification`), a search at every detection and probe.
     """
 
@@ -248,13 +292,14 @@ class Statistic:
     fn: StatisticFn
     second_search: bool = False
     reduce: Callable[[np.ndarray], float] | None = None
+    over_departures: Callable[[np.ndarray], float] | None = None
     reads_views: bool = False
     verify: bool = False
 
     @property
     def views(self) -> bool:
         """Whether the statistic compares under the fit's views."""
-        return self.reduce is not None or self.reads_views or self.verify
+        return self.reduce is not None or self.over_departures is not None or self.reads_views or self.verify
 
     def __call__(self, ex: Examination) -> float:
         return self.fn(ex)
@@ -278,7 +323,9 @@ STATISTICS: dict[str, Statistic] = _catalogue(
     Statistic("local_interpolation", local_interpolation),
     Statistic("multi_experiment", multi_experiment, reduce=_mean_over_views),
     Statistic("multi_experiment_median", multi_experiment_median, reduce=_median_over_views),
-    Statistic("local_views", local_views, reads_views=True),
+    Statistic("local_views", local_views, over_departures=_mean_departure),
+    Statistic("local_views_iqm", local_views_iqm, over_departures=interquartile_mean),
+    Statistic("local_views_median", local_views_median, over_departures=_median_departure),
     Statistic("active", active, verify=True),
 )
 
@@ -297,8 +344,17 @@ def resolve_statistic(name: str) -> StatisticFn:
 
 def available(ex: Examination) -> dict[str, float]:
     """Every statistic the examination can give (:meth:`Statistic.applies`), in catalogue order;
-    the views' terms, the costliest part, are computed once for every statistic that uses them."""
+    the views' terms and departures, the costliest parts, are computed once for every statistic
+    that uses them."""
     entries = [entry for entry in STATISTICS.values() if entry.applies(ex)]
     terms = view_terms(ex) if any(entry.reduce is not None for entry in entries) else None
-    return {entry.name: entry.reduce(terms) if entry.reduce is not None and terms is not None else entry(ex)
-            for entry in entries}
+    deps = _view_departures(ex) if any(entry.over_departures is not None for entry in entries) else None
+    out = {}
+    for entry in entries:
+        if entry.reduce is not None and terms is not None:
+            out[entry.name] = entry.reduce(terms)
+        elif entry.over_departures is not None and deps is not None:
+            out[entry.name] = entry.over_departures(deps)
+        else:
+            out[entry.name] = entry(ex)
+    return out
