@@ -15,11 +15,17 @@ import gymnasium as gym
 from galilai_envs.distribution import TaskDistribution
 from galilai_envs.factors import CausalFactorsMixin, FactorSpec, factor_table
 from galilai_envs.locomotion import CausalHalfCheetahEnv, CausalHopperEnv, CausalWalker2dEnv
+from galilai_envs.robots import (
+    ROBOTS, CausalAntEnv, CausalHumanoidEnv, CausalHumanoidStandupEnv, CausalInvertedDoublePendulumEnv,
+    CausalInvertedPendulumEnv, CausalPusherEnv, CausalReacherEnv, CausalSwimmerEnv,
+)
 from galilai_envs.wrappers import CheckedReset, ScheduledIntervention
 
 __all__ = [
     "CausalFactorsMixin", "FactorSpec", "factor_table", "ENV_IDS", "TaskDistribution",
     "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv", "ScheduledIntervention", "CheckedReset",
+    "ROBOTS", "CausalAntEnv", "CausalHumanoidEnv", "CausalHumanoidStandupEnv", "CausalSwimmerEnv", "CausalReacherEnv",
+    "CausalPusherEnv", "CausalInvertedPendulumEnv", "CausalInvertedDoublePendulumEnv",
 ]
 __version__ = "0.1.0"
 
@@ -30,6 +36,7 @@ _REGISTRY = {
     "GalilAI/Hopper-v0": ("galilai_envs.locomotion:CausalHopperEnv", 1000),
     "GalilAI/Walker2d-v0": ("galilai_envs.locomotion:CausalWalker2dEnv", 1000),
     "GalilAI/HalfCheetah-v0": ("galilai_envs.locomotion:CausalHalfCheetahEnv", 1000),
+    **{robot.env_id: (f"galilai_envs.robots:Causal{name}Env", robot.steps) for name, robot in ROBOTS.items()},
     "GalilAI/TriFingerPush-v0": ("galilai_envs.trifinger_engines:make_trifinger_push", 250),  # 10 s at 25 Hz
     "GalilAI/FetchPush-v0": ("galilai_envs.fetch:CausalFetchPushEnv", 50),  # as FetchPush-v4
 }

@@ -2,39 +2,64 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from typing import Any
+from types import MappingProxyType
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
+import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
 from galilai_envs.factors import factor_table, intervention_table
-from galilai_envs.mujoco_env import MujocoFactorsMixin
-from galilai_envs.mujoco_factors import LOCOMOTION_FACTORS, MujocoFactorWriter
+from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME, MujocoFactorsMixin
+from galilai_envs.mujoco_factors import LOCOMOTION_FACTORS, FactorTarget, MujocoFactorWriter
 
 __all__ = ["CausalMujocoMixin", "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv"]
 
 
 class CausalMujocoMixin(MujocoFactorsMixin):
-    """The locomotion factors for a Gymnasium ``MujocoEnv``: writes them into ``self.model``.
+    """Causal factors for a Gymnasium ``MujocoEnv``: writes them into ``self.model``.
 
     Put it before the env class in the bases; ``do`` and ``randomize`` are its constructor's own
     arguments, the others go to the env's. Stepping is the base env's own ``step``: interventions
-    cost nothing per step.
+    cost nothing per step. A subclass sets ``factor_specs`` (default: the seven locomotion
+    factors), ``factor_targets`` for factors whose name does not say where they are written
+    (:class:`~galilai_envs.mujoco_factors.FactorTarget`), and ``experiment_qpos`` for a robot
+    whose experiments should not start from ``qpos0``.
     """
 
     factor_specs = LOCOMOTION_FACTORS
+    #: Factor name -> where it is written, for names :meth:`FactorTarget.of` cannot place.
+    factor_targets: ClassVar[Mapping[str, FactorTarget]] = MappingProxyType({})
+    #: ``model -> qpos`` of the keyframe :data:`~galilai_envs.mujoco_env.EXPERIMENT_KEYFRAME` the
+    #: env's model gets (where the MuJoCo backend starts every experiment); ``None``: no keyframe
+    #: (experiments start from ``qpos0``, at rest) unless the model's XML has one.
+    experiment_qpos: ClassVar[Callable[[mujoco.MjModel], np.ndarray] | None] = None
 
     def __init__(self, do: Mapping[str, float] | None = None,
                  randomize: Mapping[str, tuple[float, float]] | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)  # the base env's constructor: next in the MRO
         gym.utils.EzPickle.__init__(self, do=do, randomize=randomize, **kwargs)  # pickles rebuild from these
-        self._writer = MujocoFactorWriter(self.model)
+        self._writer = MujocoFactorWriter(self.model, self.factor_specs, self.factor_targets)
         self._init_factors(do, randomize)
+
+    def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        """The base env's model, with the experiment keyframe added if the class gives one."""
+        model, data = super()._initialize_simulation()  # type: ignore[misc]
+        make_qpos = type(self).experiment_qpos
+        if make_qpos is None or EXPERIMENT_KEYFRAME in [model.key(k).name for k in range(model.nkey)]:
+            return model, data
+        # A keyframe cannot be added to a compiled model: the same XML is compiled again with it.
+        spec = mujoco.MjSpec.from_file(self.fullpath)  # type: ignore[attr-defined]
+        spec.add_key(name=EXPERIMENT_KEYFRAME, qpos=np.asarray(make_qpos(model), np.float64).tolist())
+        keyed = spec.compile()
+        keyed.vis.global_.offwidth = model.vis.global_.offwidth
+        keyed.vis.global_.offheight = model.vis.global_.offheight
+        return keyed, mujoco.MjData(keyed)
 
 
 def _docstring(name: str, base: str, summary: str) -> str:
