@@ -14,11 +14,13 @@ from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
-from galilai_envs.factors import factor_table, intervention_table
+from galilai_envs.factors import FactorSpec, factor_table, intervention_table
 from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME, MujocoFactorsMixin
-from galilai_envs.mujoco_factors import LOCOMOTION_FACTORS, FactorTarget, MujocoFactorWriter
+from galilai_envs.mujoco_factors import (
+    LOCOMOTION_FACTORS, SCALE_KINDS, FactorTarget, MujocoFactorWriter, element_plural, model_names,
+)
 
-__all__ = ["CausalMujocoMixin", "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv"]
+__all__ = ["CausalMujocoMixin", "check_nominals", "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv"]
 
 
 class CausalMujocoMixin(MujocoFactorsMixin):
@@ -45,7 +47,20 @@ class CausalMujocoMixin(MujocoFactorsMixin):
         super().__init__(**kwargs)  # the base env's constructor: next in the MRO
         gym.utils.EzPickle.__init__(self, do=do, randomize=randomize, **kwargs)  # pickles rebuild from these
         self._writer = MujocoFactorWriter(self.model, self.factor_specs, self.factor_targets)
+        check_nominals(self._writer, self.model, self.factor_specs)
         self._init_factors(do, randomize)
+
+    def _spec(self, name: object) -> FactorSpec:
+        try:
+            return super()._spec(name)
+        except ValueError as err:
+            kind = name.partition(":")[0] if isinstance(name, str) and ":" in name else None
+            if kind not in SCALE_KINDS:
+                raise
+            element = SCALE_KINDS[kind]
+            raise ValueError(f"{err}. A factor on a named element is declared when the env class is made "
+                             f"(galilai_envs.custom.causal_mujoco_env(..., factors=[..., {name!r}])); this model's "
+                             f"{element_plural(element)}: {[n for n in model_names(self.model, element) if n]}") from None
 
     def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         """The base env's model, with the experiment keyframe added if the class gives one."""
@@ -60,6 +75,17 @@ class CausalMujocoMixin(MujocoFactorsMixin):
         keyed.vis.global_.offwidth = model.vis.global_.offwidth
         keyed.vis.global_.offheight = model.vis.global_.offheight
         return keyed, mujoco.MjData(keyed)
+
+
+def check_nominals(writer: MujocoFactorWriter, model: mujoco.MjModel, specs: Mapping[str, FactorSpec]) -> None:
+    """Raise ``ValueError`` unless every factor reads back from the compiled ``model`` as its nominal
+    value: with no intervention, the env must be its base env (a model without gravity cannot have
+    ``gravity``'s nominal -9.81)."""
+    read = writer.read(model)
+    for name, spec in specs.items():
+        if read[name] != spec.nominal:
+            raise ValueError(f"factor {name!r}: its nominal is {spec.nominal:g}, the model's value is {read[name]:g}; "
+                             f"give it a FactorSpec with nominal {read[name]:g} (dataclasses.replace(spec, nominal=...))")
 
 
 def _docstring(name: str, base: str, summary: str) -> str:

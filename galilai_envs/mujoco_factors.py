@@ -15,7 +15,7 @@ import numpy as np
 from galilai_envs.factors import FactorSpec, specs_by_name
 
 __all__ = ["LOCOMOTION_FACTORS", "FLUID_FACTORS", "SCALE_KINDS", "VALUE_KINDS", "FactorTarget", "MujocoFactorWriter",
-           "model_names", "AIR_DENSITY", "AIR_VISCOSITY"]
+           "model_names", "element_plural", "AIR_DENSITY", "AIR_VISCOSITY"]
 
 #: Air at 20 degrees C and sea level; used only while ``wind`` is non-zero (see ``wind`` below).
 AIR_DENSITY = 1.204  # kg/m^3
@@ -47,6 +47,7 @@ SCALE_KINDS = {"mass": "body", "friction": "geom", "damping": "joint", "actuator
 VALUE_KINDS = ("gravity", "gravity_x", "wind", "fluid_density", "fluid_viscosity")
 _OBJ = {"body": mujoco.mjtObj.mjOBJ_BODY, "geom": mujoco.mjtObj.mjOBJ_GEOM,
         "joint": mujoco.mjtObj.mjOBJ_JOINT, "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR}
+_PLURAL = {"body": "bodies", "geom": "geoms", "joint": "joints", "actuator": "actuators"}
 #: Options of fluid models, beside the standard factors (the Swimmer's water, a user's own fluid).
 FLUID_FACTORS = specs_by_name(
     FactorSpec("fluid_density", 0.0, 0.0, 20000.0, "kg/m^3",
@@ -86,6 +87,11 @@ class FactorTarget:
             raise ValueError(f"factor {name!r} has no target: its name is none of {sorted(SCALE_KINDS)} or "
                              f"{list(VALUE_KINDS)}, nor '<kind>:<element name>'; give its FactorTarget")
         return cls(kind)
+
+
+def element_plural(element: str) -> str:
+    """``"bodies"`` for ``"body"``, and so on (in messages)."""
+    return _PLURAL[element]
 
 
 def model_names(model: mujoco.MjModel, element: str) -> list[str]:
@@ -188,7 +194,7 @@ class MujocoFactorWriter:
         names = model_names(model, element)
         for n in (*(target.names or ()), *target.exclude):
             if n not in names:
-                raise ValueError(f"factor {name!r}: the model has no {element} named {n!r}; its {element}s: "
+                raise ValueError(f"factor {name!r}: the model has no {element} named {n!r}; its {_PLURAL[element]}: "
                                  f"{[x for x in names if x]}")
         if target.names is None:
             if target.kind == "damping":
