@@ -67,8 +67,17 @@ nav:
       - Hopper: environments/hopper.md
       - Walker2d: environments/walker2d.md
       - HalfCheetah: environments/halfcheetah.md
+      - Ant: environments/ant.md
+      - Humanoid: environments/humanoid.md
+      - HumanoidStandup: environments/humanoid-standup.md
+      - Swimmer: environments/swimmer.md
+      - Reacher: environments/reacher.md
+      - Pusher: environments/pusher.md
+      - InvertedPendulum: environments/inverted-pendulum.md
+      - InvertedDoublePendulum: environments/inverted-double-pendulum.md
       - TriFinger push: environments/trifinger-push.md
       - Fetch push: environments/fetch-push.md
+      - Your own robot: environments/your-robot.md
   - Detectors:
       - GalilAI: detectors/galilai.md
       - "GalilAI: which experiments detect": detectors/galilai-ablation.md
