@@ -161,3 +161,32 @@ def test_a_galilai_detector_fits_and_detects_on_the_users_robot():
     assert det.fitted.backend.name == "mujoco"
     d = det.detect(gym.make(ENV_ID, do={"gravity": -20.0}))
     assert isinstance(d.is_ootd, bool) and np.isfinite(d.score) and len(d.info["labels"]) == 3
+
+
+def test_the_pnn_baseline_fits_and_detects_on_the_users_robot():
+    import torch
+
+    from galilai_detect import PNNDetector
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        det = PNNDetector(search=CEMConfig(n_plans=4, n_iterations=1), ensemble_size=2, hidden_sizes=(16, 16),
+                          epochs=2, calibration_seeds=1, calibration_envs=2, progress=False, verdict="paper")
+        det.fit(TaskDistribution(ENV_ID, {"mass:thigh": (0.5, 2.0)}).grid_envs(3), seed=0)
+        d = det.detect(gym.make(ENV_ID, do={"gravity": -20.0}))
+    finally:
+        torch.set_num_threads(threads)
+    assert isinstance(d.is_ootd, bool) and np.isfinite(d.score)
+
+
+def test_wind_blows_a_models_own_fluid_and_air_only_in_a_vacuum():
+    from gymnasium.envs.mujoco.swimmer_v5 import SwimmerEnv
+
+    Swimmer = causal_mujoco_env(SwimmerEnv, ["wind"], name="Swimmer")
+    water = Swimmer(do={"wind": 2.0}).model.opt
+    assert (water.density, water.viscosity, water.wind[0]) == (4000.0, 0.1, 2.0)
+    air = TwoLinkLeg(do={"mass": 1.0}).model.opt  # a vacuum: air flows only while the wind blows
+    assert air.density == 0.0
+    Windy = causal_mujoco_env(TWO_LINK_LEG_XML, ["wind"], name="Windy")
+    assert Windy(do={"wind": 2.0}).model.opt.density > 0 and Windy(do={"wind": 0.0}).model.opt.density == 0.0

@@ -345,3 +345,33 @@ def test_galilai_envs_lists_every_robot_with_its_factors(capsys):
         section = out.split(f"## {robot.env_id}\n", 1)[1].split("## ", 1)[0]
         assert all(f"| `{name}` |" in section for name in robot.factors)
         assert not any(f"| `{name}` |" in section for name in robot.left_out)
+
+
+# -- the detectors run on every robot ---------------------------------------------------------------
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_mujoco_backend_rolls_out_exactly_what_the_env_steps(env_id):
+    env = make(env_id, do={"actuator_strength": 0.7})
+    acts = np.random.default_rng(0).uniform(env.action_space.low, env.action_space.high, (1, 8, env.action_space.shape[0]))
+    copy_ = MujocoBackend.copy_env(env)
+    with MujocoBackend([copy_]) as backend:
+        traj = backend.rollout(acts)
+    assert traj.valid.all()
+    env.reset(seed=0)
+    mujoco.mj_setState(env.model, env.data, copy_.initial_state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    for t in range(8):
+        env.step(acts[0, t].astype(np.float32))
+        np.testing.assert_array_equal(traj.obs[0, 0, t], np.concatenate([env.data.qpos, env.data.qvel]))
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_a_galilai_detector_fits_and_detects_on_every_robot(env_id):
+    from galilai_detect import CEMConfig, GalilAIDetector
+
+    dist = galilai_envs.TaskDistribution(env_id, {"actuator_strength": (0.6, 1.4)})
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), k=2, progress=False,
+                          verdict="paper").fit(dist.grid_envs(3), seed=0)
+    assert det.fitted.backend.name == "mujoco"
+    name = next(n for n in ROBOTS[env_id.split("/")[1][:-3]].factors if n != "actuator_strength")
+    d = det.detect(gym.make(env_id, do={name: shifted(env_id, name)}))
+    assert isinstance(d.is_ootd, bool) and np.isfinite(d.score)
