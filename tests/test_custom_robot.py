@@ -190,3 +190,17 @@ def test_wind_blows_a_models_own_fluid_and_air_only_in_a_vacuum():
     assert air.density == 0.0
     Windy = causal_mujoco_env(TWO_LINK_LEG_XML, ["wind"], name="Windy")
     assert Windy(do={"wind": 2.0}).model.opt.density > 0 and Windy(do={"wind": 0.0}).model.opt.density == 0.0
+
+
+def test_the_benchmark_harness_runs_a_sweep_on_the_users_robot(tmp_path):
+    from bench_fakes import ok_rows
+
+    from galilai_detect.bench import DetectorSpec, Sweep, run_sweep
+
+    detector = DetectorSpec("galilai", {"search": {"n_plans": 4, "n_iterations": 1}, "verdict": "paper", "k": 2})
+    sweep = Sweep(name="two-link-leg", env_id=ENV_ID, seen_factor="mass:thigh", train_values=(0.5, 1.0, 1.5),
+                  seen_test_values=(0.8,), unseen_factor="gravity", unseen_values=(-9.81, -25.0), nominal=-9.81,
+                  detectors=(detector,), seeds=(0,))
+    run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    rows = ok_rows(tmp_path, sweep, 2)
+    assert {r["unseen_value"] for r in rows} == {-9.81, -25.0}

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
+import galilai_envs
 from galilai_envs.factors import CausalFactorsMixin, FactorSpec, specs_by_name
 from galilai_envs.locomotion import CausalHalfCheetahEnv, CausalHopperEnv, CausalMujocoMixin, CausalWalker2dEnv
 from galilai_envs.mujoco_env import MujocoFactorsMixin
@@ -63,7 +64,8 @@ def test_bad_options_raise_before_the_episode_starts():
     assert env.resets == [] and env.sim == {"gain": 0.5}
 
 
-@pytest.mark.parametrize("cls", [CausalHopperEnv, CausalWalker2dEnv, CausalHalfCheetahEnv])
+@pytest.mark.parametrize("cls", [CausalHopperEnv, CausalWalker2dEnv, CausalHalfCheetahEnv, *(
+    getattr(galilai_envs.robots, f"Causal{name}Env") for name in galilai_envs.ROBOTS)], ids=lambda c: c.__name__)
 def test_locomotion_envs_use_the_shared_plumbing(cls):
     assert issubclass(cls, CausalMujocoMixin) and issubclass(CausalMujocoMixin, MujocoFactorsMixin)
     assert cls.reset is CausalFactorsMixin.reset

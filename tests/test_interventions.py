@@ -13,7 +13,10 @@ import galilai_envs  # noqa: F401
 from galilai_envs import ScheduledIntervention
 
 ENV_IDS = ["GalilAI/Hopper-v0", "GalilAI/Walker2d-v0", "GalilAI/HalfCheetah-v0", "GalilAI/TriFingerPush-v0",
-           ("GalilAI/TriFingerPush-v0", {"engine": "mujoco"}), "GalilAI/FetchPush-v0"]
+           ("GalilAI/TriFingerPush-v0", {"engine": "mujoco"}), "GalilAI/FetchPush-v0",
+           # the other Gymnasium robots with vertical gravity (tests/test_robots.py covers them all)
+           "GalilAI/Ant-v0", "GalilAI/Humanoid-v0", "GalilAI/HumanoidStandup-v0", "GalilAI/InvertedPendulum-v0",
+           "GalilAI/InvertedDoublePendulum-v0"]
 #: A gravity each env feels at once (the nominal is -9.81 everywhere).
 SHIFTED = {"gravity": -16.0}
 STEPS, AT = 8, 4
