@@ -369,9 +369,27 @@ def test_a_galilai_detector_fits_and_detects_on_every_robot(env_id):
     from galilai_detect import CEMConfig, GalilAIDetector
 
     dist = galilai_envs.TaskDistribution(env_id, {"actuator_strength": (0.6, 1.4)})
-    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1), k=2, progress=False,
+    # 4 plans of 2 actions held 5 steps each: the smallest search there is (Humanoid is the slowest model)
+    det = GalilAIDetector(search=CEMConfig(n_plans=4, n_iterations=1, n_actions=2, hold=5), k=2, progress=False,
                           verdict="paper").fit(dist.grid_envs(3), seed=0)
     assert det.fitted.backend.name == "mujoco"
     name = next(n for n in ROBOTS[env_id.split("/")[1][:-3]].factors if n != "actuator_strength")
     d = det.detect(gym.make(env_id, do={name: shifted(env_id, name)}))
     assert isinstance(d.is_ootd, bool) and np.isfinite(d.score)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_copies_keep_factors_and_episode(env_id):
+    import copy
+    import pickle
+
+    env = gym.make(env_id, randomize={"actuator_strength": (0.5, 1.5)})
+    env.reset(seed=5, options={"do": {"mass": 1.3}})
+    env.action_space.seed(0)
+    for _ in range(3):
+        env.step(env.action_space.sample())
+    a = env.action_space.sample()
+    for twin in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        assert twin.unwrapped.causal_factors == env.unwrapped.causal_factors
+        np.testing.assert_array_equal(twin.step(a)[0], copy.deepcopy(env).step(a)[0])
+        assert twin.reset()[1]["causal_factors"] == copy.deepcopy(env).reset()[1]["causal_factors"]
