@@ -131,7 +131,8 @@ ROBOTS: Mapping[str, Robot] = MappingProxyType({r.name: r for r in (
            "gravity": "the arm's hinges are vertical: vertical gravity exerts no torque on them.",
            "gravity_x": "a horizontal pull would slide the target (on unactuated, undamped slide joints) to the "
                         "edge of its range: it would change the task, not the arm.",
-           "wind": "air drag on the 1 cm links is below 0.1 N m against motors of 200 N m."},
+           "wind": "air drag on the 2 cm thick links is about 0.2 N m at the strongest wind, against motors of "
+                   "200 N m."},
           steps=50,
           notes="Its joints' armature (1 kg m^2) dominates the links' own inertia, so `mass` changes the arm's "
                 "motion only a little; `damping` and `actuator_strength` change it a lot."),
@@ -147,7 +148,8 @@ ROBOTS: Mapping[str, Robot] = MappingProxyType({r.name: r for r in (
           {"friction": "every contact of the model is frictionless (condim 1): friction acts on nothing.",
            "gravity_x": "the base env has no gravity; `gravity` adds it, and a sideways pull would only repeat "
                         "that in another direction.",
-           "wind": "the object is lighter than air (density 0.01 kg/m^3): any air in the model would float it."},
+           "wind": "the object weighs 8 mg (density 0.01 kg/m^3, less than air's): a wind's drag would outweigh "
+                   "everything else acting on it, a change of task more than of dynamics."},
           steps=100,
           targets={"mass": FactorTarget("mass", exclude=("object", "goal")),
                    "object_mass": FactorTarget("mass", ("object",))},
@@ -155,7 +157,7 @@ ROBOTS: Mapping[str, Robot] = MappingProxyType({r.name: r for r in (
           keyframe_note=f"the object at {PUSHER_OBJECT_START} from the goal (a start the env itself draws; "
                         "`qpos0` has the object on the goal, where the env never starts it)",
           notes="The object weighs 8 mg at nominal (density 0.01): its motion is set by its joints' damping "
-                "more than by its mass until `object_mass` is in the hundreds."),
+                "more than by its mass until `object_mass` is in the thousands."),
     Robot("InvertedPendulum", InvertedPendulumEnv, "A cart on a rail that balances a pole upright.",
           _factors("mass", "gravity", "gravity_x", "wind", "damping", "actuator_strength"),
           {"friction": _NO_CONTACT + "."},

@@ -393,3 +393,24 @@ def test_copies_keep_factors_and_episode(env_id):
         assert twin.unwrapped.causal_factors == env.unwrapped.causal_factors
         np.testing.assert_array_equal(twin.step(a)[0], copy.deepcopy(env).step(a)[0])
         assert twin.reset()[1]["causal_factors"] == copy.deepcopy(env).reset()[1]["causal_factors"]
+
+
+def test_every_robot_page_shows_what_it_leaves_out_from_the_table():
+    import importlib.util
+    from pathlib import Path
+
+    pytest.importorskip("mkdocs")
+    from mkdocs.exceptions import PluginError
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    spec = importlib.util.spec_from_file_location("galilai_tables", docs / "hooks" / "galilai_tables.py")
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    for robot in ROBOTS.values():
+        marker = f"<!-- omitted-table: {robot.env_id} -->"
+        assert [p for p in (docs / "environments").glob("*.md") if marker in p.read_text()], marker
+        table = hook.render("omitted-table", f": {robot.env_id}", "test")
+        assert all(f"| `{name}` | {why} |" in table for name, why in robot.left_out.items())
+        assert robot.left_out or table.startswith("None")
+    with pytest.raises(PluginError, match="not a robot"):
+        hook.render("omitted-table", ": GalilAI/Hopper-v0", "test")

@@ -6,7 +6,9 @@ Markers (HTML comments, so an unprocessed page still renders cleanly):
   (:func:`galilai_envs.factors.factor_table` with the simulator-field column);
 * ``<!-- intervention-table: GalilAI/Hopper-v0 | "gravity": -19.6 | "mass": 1.5 | "mass": (0.2, 2.0) -->``:
   :func:`galilai_envs.factors.intervention_table` with those example arguments (construct, reset, randomize);
-* ``<!-- env-table -->``: every registered id with its episode length and factor names.
+* ``<!-- env-table -->``: every registered id with its episode length and factor names;
+* ``<!-- omitted-table: GalilAI/Pusher-v0 -->``: the standard factors a robot of
+  :data:`galilai_envs.robots.ROBOTS` leaves out, and why.
 
 An unknown env id, a malformed marker or an unknown ``*-table`` marker fails the build.
 """
@@ -61,6 +63,19 @@ def env_table() -> str:
     return "\n".join(rows)
 
 
+def omitted_table(env_id: str, where: str) -> str:
+    """The standard factors a robot of ``galilai_envs.robots.ROBOTS`` leaves out, and why."""
+    from galilai_envs.robots import ROBOTS
+
+    robots = {robot.env_id: robot for robot in ROBOTS.values()}
+    if env_id not in robots:
+        raise PluginError(f"{where}: omitted-table: {env_id!r} is not a robot of galilai_envs.robots.ROBOTS")
+    left_out = robots[env_id].left_out
+    if not left_out:
+        return "None: every standard factor means something for it."
+    return "\n".join(["| left out | why |", "|---|---|", *(f"| `{name}` | {why} |" for name, why in left_out.items())])
+
+
 def render(kind: str, rest: str, where: str) -> str:
     """The Markdown that replaces one marker."""
     if kind == "factor-table":
@@ -73,6 +88,8 @@ def render(kind: str, rest: str, where: str) -> str:
         env_id, construct, reset, randomize = parts
         _specs(env_id, where)
         return intervention_table(env_id, construct, reset, randomize)
+    if kind == "omitted-table":
+        return omitted_table(_argument(kind, rest, where), where)
     if kind == "env-table":
         if rest.strip():
             raise PluginError(f"{where}: env-table takes no argument")
