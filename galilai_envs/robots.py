@@ -58,7 +58,7 @@ class Robot:
         steps: episode length (the base env's).
         targets: where factors are written whose names do not say (see ``FactorTarget``).
         experiment_qpos: ``model -> qpos`` of its experiment keyframe, when that is not ``qpos0``.
-        keyframe_note: why the keyframe is where it is.
+        keyframe_note: why the experiments start where they do (the keyframe, or ``qpos0``).
         notes: what else is special, for its docstring.
     """
 
@@ -104,9 +104,15 @@ _AIR = "air on the robot"
 #: name -> robot. The three locomotion robots are in :mod:`galilai_envs.locomotion`.
 ROBOTS: Mapping[str, Robot] = MappingProxyType({r.name: r for r in (
     Robot("Ant", AntEnv, "A four-legged 3D robot that walks in any direction on a plane.",
-          _factors(*LOCOMOTION_FACTORS), {}),
+          _factors(*LOCOMOTION_FACTORS), {},
+          keyframe_note="its `qpos0` holds the torso 0.5 m above the floor (the env's own start too): it lands "
+                        "within 0.35 s, and with its motors off its legs then sag slowly for seconds, so there is "
+                        "no resting pose to start from but this one"),
     Robot("Humanoid", HumanoidEnv, "A 3D two-legged humanoid that walks forward without falling.",
           _factors(*LOCOMOTION_FACTORS), {},
+          keyframe_note="its `qpos0` stands 0.1 m above the floor (the env's own start too) and no standing pose "
+                        "is at rest: it falls within a second under any experiment, and that fall is what the "
+                        "experiments compare",
           notes="The largest model (23 degrees of freedom, 17 actuators, a 0.003 s timestep): strong shifts "
                 "make it fall within a few steps."),
     Robot("HumanoidStandup", HumanoidStandupEnv, "The 3D humanoid, lying on the ground, that must stand up.",
@@ -178,7 +184,7 @@ def robot_docstring(robot: Robot) -> str:
     start = (f"Its model has the keyframe `experiment_start`, where the detectors' MuJoCo backend starts every "
              f"experiment: {robot.keyframe_note}." if robot.experiment_qpos is not None else
              "The detectors' MuJoCo backend starts every experiment from `qpos0` at rest, the base env's own "
-             "start without its reset noise.")
+             "start without its reset noise" + (f": {robot.keyframe_note}." if robot.keyframe_note else "."))
     example = next(iter(robot.factors))
     spec = robot.factors[example]
     value = f"{(spec.nominal + spec.high) / 2:g}"
