@@ -56,6 +56,7 @@ are refused (fit and save again): loading them would mean trusting them unchecke
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import errno
 import hashlib
 import json
@@ -145,13 +146,15 @@ class Persistent:
         return save_detector(self, path)  # type: ignore[arg-type]
 
     @classmethod
-    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True) -> Any:
+    def load(cls, path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True,
+             device: Any = None) -> Any:
         """Read a detector saved by ``save``, checked (see :func:`load_detector`).
 
         ``train_envs``: the training envs, in the fit's order, where its backend cannot store
-        copies of them; ``verify=False`` skips replaying the fit on them.
+        copies of them; ``verify=False`` skips replaying the fit on them; ``device``: the torch
+        device of a detector that takes one (default: the saved one).
         """
-        detector = load_detector(path, train_envs, verify=verify)
+        detector = load_detector(path, train_envs, verify=verify, device=device)
         if not isinstance(detector, cls):
             raise ValueError(f"{path} holds a {type(detector).__name__}, not a {cls.__name__}")
         return detector
@@ -428,6 +431,18 @@ def _state_of(detector: Any) -> DetectorState:
     return state
 
 
+def _device_param(cls: type, device: Any) -> str:
+    """``device`` as the saved parameter of a detector of class ``cls`` (``ValueError``: ``cls``
+    takes no device, or the device is not available here)."""
+    import inspect
+
+    from galilai_detect.torch_device import check_device, device_name
+
+    if "device" not in inspect.signature(cls).parameters:
+        raise ValueError(f"a {cls.__name__} takes no device (load it without device=)")
+    return device_name(check_device(device))
+
+
 def _resolve_state_class(name: str, kind: str, what: str) -> type:
     """The class a state's ``detector`` name and ``kind`` name (``ValueError`` saying why not)."""
     from galilai_detect.registry import resolve_detector_class, resolve_passive_detector_class
@@ -503,7 +518,8 @@ def _check_signatures(backend_cls: type[Any], copies: Sequence[Any], stored_sign
             raise ValueError(signature_mismatch(signature, stored_signature, what, "the envs it was fitted on"))
 
 
-def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True) -> Any:
+def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None, verify: bool = True,
+                  device: Any = None) -> Any:
     """Read a detector written by :func:`save_detector`, of whatever kind it is, checked.
 
     Args:
@@ -515,10 +531,14 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
             second on MuJoCo, about one experiment's time per env on the step loop or pybullet),
             and refuse copies that do not reproduce it. ``False`` skips only this replay; the
             files are checked against the manifest and their content against the fit regardless.
+        device: for a detector that takes ``device`` (the PNN, PEDM): the torch device to put its
+            models on instead of the saved one (a save holds CPU arrays whatever the device it
+            was fitted on: one fitted on a GPU loads on a CPU-only machine with ``device="cpu"``).
 
     Raises:
         FileNotFoundError: no ``detector.json`` at ``path``.
-        ValueError: a save of another format version, or missing ``train_envs`` the save needs.
+        ValueError: a save of another format version, missing ``train_envs`` the save needs, or
+            a ``device`` that is not available here or given for a detector that takes none.
         CorruptDetectorError: anything wrong with the files or their content, training envs of
             another signature than the fit's (spaces, control timing, robot; checked even with
             ``verify=False``), or training envs whose rollouts differ from the fit's (the message
@@ -563,7 +583,10 @@ def load_detector(path: str | Path, train_envs: Sequence[gym.Env] | None = None,
         kind = state_value(meta, "kind", str, META_FILE) if "kind" in meta else "active"  # saves before passive ones
         state = DetectorState(state_value(meta, "detector", str, META_FILE), state_value(meta, "params", dict, META_FILE),
                               state_value(meta, "meta", dict, META_FILE), arrays, backend, copies, kind)
-        detector = _resolve_state_class(state.detector, kind, what=META_FILE).from_state(state)
+        cls = _resolve_state_class(state.detector, kind, what=META_FILE)
+        if device is not None:
+            state = dataclasses.replace(state, params={**state.params, "device": _device_param(cls, device)})
+        detector = cls.from_state(state)
     check = getattr(detector, "check_copies", None)
     if verify and callable(check):
         with _reading(path):

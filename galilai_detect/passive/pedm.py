@@ -15,6 +15,7 @@ from galilai_detect.passive.transitions import Transitions
 from galilai_detect.persistence import state_value
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state, moment_match
 from galilai_detect.pnn.training import check_fit_arguments
+from galilai_detect.torch_device import check_device, device_name
 from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 
 __all__ = ["PEDMDetector", "SCORES"]
@@ -67,11 +68,16 @@ class PEDMDetector(PassiveDetector):
         torch_threads: Torch threads of the fit and of batched scores (default 1, fastest for
             networks this small; ``None``: torch's own setting). See
             :mod:`galilai_detect.torch_threads`.
+        device: The torch device the ensemble trains and scores on (``"cpu"``, ``"cuda:0"``, a
+            :class:`torch.device`); the same seed gives the CPU's model there, to float32
+            roundoff. :meth:`score_step` (one row) always runs on a numpy copy on the CPU, and
+            rows scored again in float64 on a CPU copy. See :mod:`galilai_detect.torch_device`.
     """
 
     def __init__(self, *, ensemble_size: int = 5, hidden_sizes: Sequence[int] = (200, 200), epochs: int = 40,
                  batch_size: int = 256, lr: float = 1e-3, chunk_size: int = 8192, score: str = "nll",
-                 seed: int | None = 0, torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
+                 seed: int | None = 0, torch_threads: int | None = DEFAULT_TORCH_THREADS,
+                 device: str | torch.device = "cpu") -> None:
         super().__init__(seed=seed)
         if score not in SCORES:
             raise ValueError(f"score must be one of {SCORES}, got {score!r}")
@@ -84,11 +90,12 @@ class PEDMDetector(PassiveDetector):
         self.epochs, self.batch_size, self.lr, self.chunk_size = epochs, batch_size, lr, chunk_size
         self.score_kind = score
         self.torch_threads = check_torch_threads(torch_threads)
+        self.device = check_device(device)
         self.model: ProbabilisticEnsemble | None = None
 
     def _fit(self, transitions: Transitions) -> None:
         model = ProbabilisticEnsemble(transitions.obs_dim, transitions.action_dim, ensemble_size=self.ensemble_size,
-                                      hidden_sizes=self.hidden_sizes)
+                                      hidden_sizes=self.hidden_sizes).to(self.device)
         with torch_threads(self.torch_threads):
             model.fit(transitions.obs.astype(np.float32), transitions.actions.astype(np.float32),
                       transitions.next_obs.astype(np.float32), epochs=self.epochs, batch_size=self.batch_size,
@@ -118,13 +125,15 @@ class PEDMDetector(PassiveDetector):
     def _float64_model(self) -> ProbabilisticEnsemble:
         assert self.model is not None
         if getattr(self, "_model64", (None, None))[0] is not self.model:
-            self._model64 = (self.model, copy.deepcopy(self.model).double())
+            # on the CPU: not every device has float64 (Apple's MPS has not)
+            self._model64 = (self.model, copy.deepcopy(self.model).cpu().double())
         return self._model64[1]
 
     def _forward(self, m: ProbabilisticEnsemble, x: torch.Tensor, delta: torch.Tensor) -> np.ndarray:
         """The scores of rows ``x = [obs, action]``, ``delta = next_obs - obs`` under ``m``, in ``x``'s dtype."""
         out = np.empty(len(x))
         log_m = math.log(m.ensemble_size)
+        x, delta = x.to(m.input_mean.device), delta.to(m.input_mean.device)
         with torch.inference_mode():
             for start in range(0, len(x), self.chunk_size):
                 xs = (x[start:start + self.chunk_size] - m.input_mean) / m.input_std
@@ -136,7 +145,7 @@ class PEDMDetector(PassiveDetector):
                 else:
                     member_ll = -0.5 * ((y - mean).square() * torch.exp(-logvar) + logvar + _LOG_2PI).sum(-1)
                     s = log_m - torch.logsumexp(member_ll, dim=0)
-                out[start:start + len(xs)] = s.double().numpy()
+                out[start:start + len(xs)] = s.cpu().double().numpy()
         return out
 
     def _score_step(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> float:
@@ -163,7 +172,7 @@ class PEDMDetector(PassiveDetector):
         unexpected = sorted(k for k in arrays if not k.startswith(_MODEL))
         if unexpected:
             raise ValueError(f"unexpected arrays {unexpected}")
-        model = ensemble_from_state(model_meta, arrays, _MODEL)
+        model = ensemble_from_state(model_meta, arrays, _MODEL).to(self.device)
         model.eval()
         self._rows = _NumpyEnsemble(model)
         self.model = model
@@ -171,7 +180,7 @@ class PEDMDetector(PassiveDetector):
     def get_params(self) -> dict[str, Any]:
         return {**super().get_params(), "ensemble_size": self.ensemble_size, "hidden_sizes": list(self.hidden_sizes),
                 "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr, "chunk_size": self.chunk_size,
-                "score": self.score_kind, "torch_threads": self.torch_threads}
+                "score": self.score_kind, "torch_threads": self.torch_threads, "device": device_name(self.device)}
 
 
 class _NumpyEnsemble:

@@ -6,6 +6,12 @@ seed); for a test env, the same action sequences rolled out there. One
 ensemble is fitted on the training transitions, one on the test env's; the score is
 ``KL(f_test || f_train)`` averaged over the test transitions' inputs.
 
+Cost: a test model per probe and per test env, each trained as the training model is (the
+paper's method). ``test_epochs`` and ``warm_start`` are named departures from it that make the test
+models cheaper; ``stack_calibration`` trains a calibration's test models as one stack (the same
+models, per member the same updates: what an accelerator needs to be busy). ``device`` puts every
+model on a torch device.
+
 Two verdicts. ``"calibrated"`` (default), as GalilAI's: the conformal p-value of the score among
 held-out in-distribution probe envs, flagged at most ``alpha``. ``"paper"``: flagged above a
 threshold, the mean score of in-distribution envs over calibration seeds that the evaluation
@@ -22,6 +28,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from galilai_detect.active import ActiveDetector
@@ -34,10 +41,11 @@ from galilai_detect.galilai.planner import CEMConfig, expand_plan
 from galilai_detect.galilai.search import learn_experiment, search_config, training_copies
 from galilai_detect.persistence import DetectorState, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
-from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state
+from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state, fit_ensembles
 from galilai_detect.pnn.kl import kl_score
 from galilai_detect.pnn.training import check_fit_arguments, check_hyperparameters
 from galilai_detect.seeding import Stream, derive_seed
+from galilai_detect.torch_device import check_device, device_name
 from galilai_detect.torch_threads import DEFAULT_TORCH_THREADS, check_torch_threads, torch_threads
 from galilai_envs.distribution import TaskDistribution
 
@@ -78,6 +86,21 @@ class PNNDetector(ActiveDetector):
         torch_threads: torch threads of every model's training and KL score (default 1, fastest
             for networks this small; ``None``: torch's own setting). ``n_threads`` is the experiment
             backend's workers, a separate setting. See :mod:`galilai_detect.torch_threads`.
+        device: the torch device every model trains and scores on (``"cpu"``, ``"cuda:0"``, a
+            :class:`torch.device`); the same seed gives the CPU's models there, to float32
+            roundoff. The experiments' rollouts stay on the CPU. See :mod:`galilai_detect.torch_device`.
+        stack_calibration: train a calibration's test models (one per probe env and seed) as one
+            stack of members (:func:`~galilai_detect.pnn.fit_ensembles`) instead of one after
+            another. Each member gets the updates it would alone, so the scores are the same
+            (bit for bit on one CPU thread). ``None`` (default): stacked on any device but the
+            CPU, where one model at a time is as fast or faster.
+        test_epochs: *A departure from the paper's method*: the epochs of every test model (the
+            probes' and the test envs'), ``None`` (default): ``epochs``, the paper's. Fewer make
+            each detection and calibration proportionally cheaper, and the test models less
+            converged.
+        warm_start: *A departure from the paper's method*: start every test model from the
+            training model (its weights, log-variance bounds and normalisation) instead of fresh
+            weights, then train it ``test_epochs`` epochs on the test env's data. Default False.
 
     With ``verdict="calibrated"`` the probes come from ``fit(dist)`` (drawn off the training grid),
     ``fit(..., probe_envs=envs)`` or :meth:`calibrate`; with a plain list of training envs and no
@@ -91,7 +114,9 @@ class PNNDetector(ActiveDetector):
                  threshold: float | None = None, backend: str | None = None, n_threads: int | None = None,
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
                  n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1,
-                 torch_threads: int | None = DEFAULT_TORCH_THREADS) -> None:
+                 torch_threads: int | None = DEFAULT_TORCH_THREADS, device: str | torch.device = "cpu",
+                 stack_calibration: bool | None = None, test_epochs: int | None = None,
+                 warm_start: bool = False) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
                          progress=progress, guarantee=guarantee, delta=delta)
@@ -104,6 +129,15 @@ class PNNDetector(ActiveDetector):
         check_int("calibration_envs", calibration_envs)
         hidden = check_hyperparameters(1, 1, ensemble_size, hidden_sizes, "silu", 0.5, -10.0, 0.0)
         check_fit_arguments(epochs, batch_size, lr, None)
+        if test_epochs is not None:
+            check_fit_arguments(test_epochs, batch_size, lr, None)
+        for name, flag, none_ok in (("stack_calibration", stack_calibration, True), ("warm_start", warm_start, False)):
+            if not (isinstance(flag, bool) or (none_ok and flag is None)):
+                raise ValueError(f"{name} must be True or False{' or None' if none_ok else ''}, got {flag!r}")
+        self.device = check_device(device)
+        self.stack_calibration = stack_calibration
+        self.test_epochs = None if test_epochs is None else int(test_epochs)
+        self.warm_start = bool(warm_start)
         self.search = search_config(search) or CEMConfig()
         self.model_params = {"ensemble_size": int(ensemble_size), "hidden_sizes": hidden}
         self.train_params = {"epochs": int(epochs), "batch_size": int(batch_size), "lr": float(lr)}
@@ -151,18 +185,40 @@ class PNNDetector(ActiveDetector):
         obs = np.concatenate([traj.initial[:, :, None], traj.obs], axis=2)
         return transitions_from_rollouts(obs, actions[:, None].astype(np.float32))
 
+    def _new_model(self, data: tuple[np.ndarray, np.ndarray, np.ndarray]) -> ProbabilisticEnsemble:
+        return ProbabilisticEnsemble(data[0].shape[1], data[1].shape[1], **self.model_params).to(self.device)
+
     def _fit_model(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> ProbabilisticEnsemble:
-        s, a, s_next = data
-        model = ProbabilisticEnsemble(s.shape[1], a.shape[1], **self.model_params)
+        """The training model: fresh weights, ``epochs`` epochs (the paper's)."""
+        model = self._new_model(data)
         with torch_threads(self.torch_threads):
-            model.fit(s, a, s_next, seed=seed, **self.train_params)
+            model.fit(*data, seed=seed, **self.train_params)
         return model
 
-    def _score(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> float:
+    @property
+    def stacks_calibration(self) -> bool:
+        """Whether a calibration's test models train as one stack (``stack_calibration``, or by
+        default whether the device is not the CPU)."""
+        return self.device.type != "cpu" if self.stack_calibration is None else self.stack_calibration
+
+    def _scores(self, data: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], seeds: Sequence[int],
+                stack: bool = False) -> list[float]:
+        """The KL score of a test model fitted on each of ``data`` with its seed (``stack``: all
+        trained as one stack; the same models either way)."""
         assert self.model is not None
-        test_model = self._fit_model(data, seed)
+        train = {**self.train_params, "epochs": self.test_epochs or self.train_params["epochs"]}
+        init = self.model if self.warm_start else None
+        models = [self._new_model(d) for d in data]
         with torch_threads(self.torch_threads):
-            return kl_score(test_model, self.model, data[0], data[1])
+            if stack and len(models) > 1:
+                fit_ensembles(models, data, seeds=list(seeds), inits=[init] * len(models), **train)
+            else:
+                for m, d, seed in zip(models, data, seeds, strict=True):
+                    m.fit(*d, seed=seed, init=init, **train)
+            return [kl_score(m, self.model, d[0], d[1]) for m, d in zip(models, data, strict=True)]
+
+    def _score(self, data: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int) -> float:
+        return self._scores([data], [seed])[0]
 
     # -- public API ------------------------------------------------------------------------------
     def fit(self, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None = None,
@@ -251,8 +307,12 @@ class PNNDetector(ActiveDetector):
             self._paper_threshold([copies[int(i)] for i in spread], [envs[int(i)] for i in spread], seeds)
             return
         data = self._probe_transitions(copies, envs)
-        scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, 0, j))
-                  for j, d in enumerate(tqdm(data, desc="PNN calibrate", leave=False, disable=not self.progress))]
+        seeds = [derive_seed(self._seed, Stream.CALIBRATE, 0, j) for j in range(len(data))]
+        if self.stacks_calibration:
+            scores = self._scores(data, seeds, stack=True)
+        else:
+            scores = [self._score(d, s) for d, s in zip(tqdm(data, desc="PNN calibrate", leave=False,
+                                                             disable=not self.progress), seeds, strict=True)]
         self._calibration = Calibration("kl", self.alpha, tuple(scores), source)
         self.calibration_scores = scores
 
@@ -263,8 +323,8 @@ class PNNDetector(ActiveDetector):
             raise ValueError("calibration needs at least one env and one seed")
         data = self._probe_transitions(copies, envs)
         # The calibration stream: never a detection's seed (see detect).
-        scores = [self._score(d, derive_seed(self._seed, Stream.CALIBRATE, k, j))
-                  for k in range(n) for j, d in enumerate(data)]
+        pairs = [(d, derive_seed(self._seed, Stream.CALIBRATE, k, j)) for k in range(n) for j, d in enumerate(data)]
+        scores = self._scores([d for d, _ in pairs], [s for _, s in pairs], stack=self.stacks_calibration)
         self.calibration_scores = scores
         self.threshold = float(np.mean(scores))
 
@@ -302,7 +362,9 @@ class PNNDetector(ActiveDetector):
                 "calibration_seeds": self.calibration_seeds, "calibration_envs": self.calibration_envs,
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
                 "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes,
-                "guarantee": self.guarantee, "delta": self.delta, "torch_threads": self.torch_threads}
+                "guarantee": self.guarantee, "delta": self.delta, "torch_threads": self.torch_threads,
+                "device": device_name(self.device), "stack_calibration": self.stack_calibration,
+                "test_epochs": self.test_epochs, "warm_start": self.warm_start}
 
     def get_state(self) -> DetectorState:
         """The fitted detector as plain data: the ensemble's tensors as arrays, no env copies."""
@@ -335,7 +397,7 @@ class PNNDetector(ActiveDetector):
         if hyper.get("ensemble_size") != det.model_params["ensemble_size"] or \
                 list(hyper.get("hidden_sizes", ())) != det.model_params["hidden_sizes"]:
             raise ValueError(f"the model's hyperparameters {hyper} disagree with the detector's {det.model_params}")
-        model = ensemble_from_state(model_meta, state.arrays, _MODEL)
+        model = ensemble_from_state(model_meta, state.arrays, _MODEL).to(det.device)
         expected = model.state_dict()
         search = det.search
         plans = state_array(state.arrays, "plans", (search.n_plans * search.n_iterations, search.n_actions,

@@ -217,6 +217,7 @@ class ProbabilisticEnsemble(torch.nn.Module):
         lr: float = 1e-3,
         seed: int | None = None,
         progress: bool = False,
+        init: "ProbabilisticEnsemble | None" = None,
     ) -> list[float]:
         """Initialise from ``seed`` and train all members on transitions ``(s, a) -> s'``.
 
@@ -247,27 +248,43 @@ class ProbabilisticEnsemble(torch.nn.Module):
             lr: Adam's learning rate (the paper: 1e-3).
             seed: Seed of the initial weights, bootstrap resamples and shuffles.
             progress: Show a progress bar over epochs.
+            init: A fitted ensemble of the same hyperparameters to start from instead of fresh
+                weights (a warm start: its weights, log-variance bounds and normalisation; the
+                seed still draws the bootstrap resamples and minibatch orders).
 
         Returns:
             Per epoch, the mean training NLL per transition (nats, summed over state dimensions,
             in standardised delta units, averaged over members; without the bound penalty).
         """
         return fit_ensembles([self], [(states, actions, next_states)], epochs=epochs,
-                             batch_size=batch_size, lr=lr, seeds=[seed], progress=progress)[0]
+                             batch_size=batch_size, lr=lr, seeds=[seed], progress=progress, inits=[init])[0]
 
-    def _prepare_fit(self, s: Tensor, a: Tensor, s2: Tensor,
-                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        """Set the normalisation from the data and draw the initial weights; the standardised data."""
+    def _prepare_fit(self, s: Tensor, a: Tensor, s2: Tensor, generator: torch.Generator,
+                     init: "ProbabilisticEnsemble | None" = None) -> tuple[Tensor, Tensor]:
+        """Set the normalisation from the data and draw the initial weights; the standardised data.
+
+        With ``init`` (a warm start), its weights, log-variance bounds and normalisation instead:
+        the model starts as the function ``init`` computes, in ``init``'s standardised units."""
         x_raw = torch.cat([s, a], dim=-1)
         delta = s2 - s
         with torch.no_grad():
+            if init is None:
+                stats = (*mean_std(x_raw), *mean_std(delta))
+            else:
+                stats = (init.input_mean, init.input_std, init.delta_mean, init.delta_std)
             for buf, value in zip((self.input_mean, self.input_std, self.delta_mean,
-                                   self.delta_std), (*mean_std(x_raw), *mean_std(delta)), strict=False):
+                                   self.delta_std), stats, strict=False):
                 buf.copy_(value)
             self.fitted.fill_(False)
         x = (x_raw - self.input_mean) / self.input_std
         y = (delta - self.delta_mean) / self.delta_std
-        self.reset_parameters(generator)
+        if init is None:
+            self.reset_parameters(generator)
+        else:
+            with torch.no_grad():
+                for target, source in zip([*self.weights, *self.biases, self.max_logvar, self.min_logvar],
+                                          [*init.weights, *init.biases, init.max_logvar, init.min_logvar], strict=True):
+                    target.copy_(source)
         return x, y
 
     # --------------------------------------------------------------------------------- predict
@@ -361,6 +378,7 @@ def fit_ensembles(
     lr: float = 1e-3,
     seeds: Sequence[int | None],
     progress: bool = False,
+    inits: Sequence["ProbabilisticEnsemble | None"] | None = None,
 ) -> list[list[float]]:
     """Fit several ensembles of one architecture, each on its own data with its own seed, together.
 
@@ -379,13 +397,18 @@ def fit_ensembles(
         lr: As for :meth:`ProbabilisticEnsemble.fit`.
         seeds: Per model, the seed of its fit (``None``: fresh entropy, recorded in ``fit_info``).
         progress: Show a progress bar over epochs.
+        inits: Per model, ``None`` (initial weights from its seed, normalisation from its data:
+            the default) or a fitted ensemble of the same hyperparameters to start from (a warm
+            start: its weights, log-variance bounds and normalisation; the seed still draws the
+            bootstrap resamples and minibatch orders). ``None``: no warm start for any.
 
     Returns:
         Per model, its per-epoch losses (what its ``fit`` returns).
 
     Raises:
-        ValueError: models of different hyperparameters or devices, ``data`` or ``seeds`` not one
-            per model, bad training data (naming the model) or bad arguments; nothing is changed.
+        ValueError: models of different hyperparameters or devices, ``data``, ``seeds`` or
+            ``inits`` not one per model, an init that is unfitted or of other hyperparameters,
+            bad training data (naming the model) or bad arguments; nothing is changed.
         RuntimeError: the training of some model diverged.
     """
     models = list(models)
@@ -404,6 +427,16 @@ def fit_ensembles(
                              f"{m.hyperparameters()} on {m._device} vs {spec} on {device}")
     if len({id(m) for m in models}) != len(models):
         raise ValueError("a model appears twice in fit_ensembles' models")
+    inits = [None] * len(models) if inits is None else list(inits)
+    if len(inits) != len(models):
+        raise ValueError(f"need one init (or None) per model: {len(models)} models, {len(inits)} inits")
+    for k, init in enumerate(inits):
+        if init is None:
+            continue
+        if not isinstance(init, ProbabilisticEnsemble) or init.hyperparameters() != spec or not init.is_fitted:
+            raise ValueError(f"init {k} must be a fitted ProbabilisticEnsemble of model {k}'s hyperparameters {spec}")
+        if any(init is m for m in models):
+            raise ValueError(f"init {k} is one of the models being fitted")
     check_fit_arguments(epochs, batch_size, lr, None)
     for seed in seeds:
         check_fit_arguments(epochs, batch_size, lr, seed)
@@ -423,7 +456,7 @@ def fit_ensembles(
         by_length.setdefault(len(s), []).append(k)
     for n, group in by_length.items():
         _fit_group([models[k] for k in group], [checked[k] for k in group], [seeds[k] for k in group], n,
-                   epochs, batch_size, float(lr), progress, [losses[k] for k in group])
+                   epochs, batch_size, float(lr), progress, [losses[k] for k in group], [inits[k] for k in group])
     for m, seed, (s, _, _), loss in zip(models, seeds, checked, losses, strict=False):
         with torch.no_grad():
             m.fitted.fill_(True)
@@ -434,10 +467,11 @@ def fit_ensembles(
 
 def _fit_group(models: list[ProbabilisticEnsemble], data: list[tuple[Tensor, Tensor, Tensor]],
                seeds: list[int], n: int, epochs: int, batch_size: int, lr: float, progress: bool,
-               losses: list[list[float]]) -> None:
+               losses: list[list[float]], inits: list["ProbabilisticEnsemble | None"]) -> None:
     """Train models whose data all have ``n`` rows as one stack; append their epoch losses."""
     generators = [torch.Generator().manual_seed(seed) for seed in seeds]
-    xs, ys = zip(*(m._prepare_fit(*d, g) for m, d, g in zip(models, data, generators, strict=False)), strict=False)
+    xs, ys = zip(*(m._prepare_fit(*d, g, init)
+                   for m, d, g, init in zip(models, data, generators, inits, strict=True)), strict=False)
     first, members = models[0], models[0].ensemble_size
     params = StackedParameters(
         [torch.cat([m.weights[i] for m in models]) for i in range(len(first.weights))],

@@ -64,8 +64,10 @@ def ensemble_kl(test_model: "ProbabilisticEnsemble", train_model: "Probabilistic
                          f"train {train_dims}")
     mu_p, var_p = test_model.predict(states, actions, delta=True)
     mu_q, var_q = train_model.predict(states, actions, delta=True)
-    # The train model may live on another device; compare on the test model's.
-    mu_q, var_q = mu_q.to(mu_p.device), var_q.to(mu_p.device)
+    # The train model may live on another device; compare on the test model's (on the CPU when
+    # that device has no float64, as Apple's MPS).
+    device = torch.device("cpu") if mu_p.device.type == "mps" else mu_p.device
+    mu_p, var_p, mu_q, var_q = (t.to(device) for t in (mu_p, var_p, mu_q, var_q))
     return gaussian_kl(mu_p.double(), var_p.double(), mu_q.double(), var_q.double())
 
 

@@ -99,6 +99,8 @@ def train_stacked(
     d = params.max_logvar.shape[-1]
     optimiser = make_adam(params.all(), lr)
     buffers: dict[int, tuple[Tensor, Tensor, list[Tensor], Tensor]] = {}
+    # the epoch's loss is summed in float64, on a device that has it (Apple's MPS has not)
+    sum_dtype = torch.float32 if x.device.type == "mps" else torch.float64
 
     def buffers_for(b: int, s: int) -> tuple[Tensor, Tensor, list[Tensor], Tensor]:
         # One set per minibatch length (two per epoch at most): allocated once, reused every step.
@@ -112,7 +114,7 @@ def train_stacked(
     with torch.no_grad():
         for order in orders:
             s, n = order.shape
-            total = torch.zeros(s, dtype=torch.float64, device=x.device)
+            total = torch.zeros(s, dtype=sum_dtype, device=x.device)
             for start in range(0, n, batch_size):
                 idx = order[:, start:start + batch_size].contiguous()
                 b = idx.shape[1]
@@ -132,7 +134,7 @@ def train_stacked(
                 inv_var = torch.exp(-logvar)
                 r = mean - yb
                 q = r.square().mul_(inv_var)
-                total += (0.5 * (q + logvar + LOG_2PI)).sum(-1).sum(-1, dtype=torch.float64)
+                total += (0.5 * (q + logvar + LOG_2PI)).sum(-1).sum(-1, dtype=sum_dtype)
 
                 # Backward of the mean over the minibatch of sum_d 0.5 (r^2 / var + logvar + log 2 pi).
                 torch.mul(r, inv_var, out=g_out[..., :d]).mul_(1.0 / b)
