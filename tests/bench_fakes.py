@@ -129,18 +129,19 @@ class VirtualClock:
 class BudgetFakeDetector(FakeDetector):
     """A FakeDetector whose seconds follow the PNN's cost form: a fit takes
     ``per_iteration * I + per_epoch * I * E`` (``I``: the search's iterations, ``E``: the epochs),
-    a detection ``detect_per_epoch * I * E``. It sleeps them, or advances :attr:`clock` by them
-    when a test sets one."""
+    a detection ``detect_per_epoch * I * E`` (``E``: ``test_epochs`` when given, as the PNN's test
+    models). It sleeps them, or advances :attr:`clock` by them when a test sets one."""
 
     clock: VirtualClock | None = None
 
     def __init__(self, search=None, epochs: int = 8, per_iteration: float = 0.02, per_epoch: float = 0.01,
-                 detect_per_epoch: float = 0.002, **kwargs) -> None:
+                 detect_per_epoch: float = 0.002, test_epochs: int | None = None, **kwargs) -> None:
         from galilai_detect import CEMConfig
 
         super().__init__(**kwargs)
         self.search = CEMConfig(**(search or {}))
         self.train_params = {"epochs": int(epochs)}
+        self.test_epochs = test_epochs
         self.per_iteration, self.per_epoch, self.detect_per_epoch = per_iteration, per_epoch, detect_per_epoch
 
     def full_fit_seconds(self) -> float:
@@ -158,7 +159,7 @@ class BudgetFakeDetector(FakeDetector):
         return super().fit(train_envs, seed)
 
     def detect(self, test_env, seed=None):
-        self._spend(self.detect_per_epoch * self.search.n_iterations * self.train_params["epochs"])
+        self._spend(self.detect_per_epoch * self.search.n_iterations * (self.test_epochs or self.train_params["epochs"]))
         return super().detect(test_env, seed)
 
 

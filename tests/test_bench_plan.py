@@ -66,6 +66,28 @@ def test_linear_budgets_are_extrapolated_from_reduced_probes(monkeypatch):
     assert clock.now - spent < plan_mod.PROBE_SHARE * d.core_seconds
 
 
+def test_the_pnns_cheaper_test_models_are_extrapolated_along_their_own_epochs(virtual, monkeypatch):
+    # test_epochs apart from the training model's epochs (the PNN's named departure): the cells
+    # cost what their own epochs make them, the fit what its epochs make it
+    monkeypatch.setitem(plan_mod.DESIGNS, BUDGET, plan_mod.DESIGNS["pnn"])
+    params = {"search": {"n_plans": 4, "n_iterations": 12}, "epochs": 12}
+    sweep = tiny_sweep(name="cheap", seeds=1, unseen=(0.0, 5.0), seen=(0.4,),
+                       detectors=[DetectorSpec(BUDGET, params, label="paper"),
+                                  DetectorSpec(BUDGET, {**params, "test_epochs": 8}, label="cheap")])
+    paper, cheap = plan_sweep(sweep, workers=1).detectors
+    full = BudgetFakeDetector(**params)
+    assert paper.seconds.cell == pytest.approx(full.detect_per_epoch * 12 * 12, rel=1e-6)
+    assert cheap.seconds.cell == pytest.approx(full.detect_per_epoch * 12 * 8, rel=1e-6)
+    assert cheap.seconds.fit == pytest.approx(paper.seconds.fit, rel=1e-6) == full.full_fit_seconds()
+    # and the real PNN's probes set test_epochs beside epochs (reduced, then extrapolated)
+    from galilai_detect import PNNDetector
+
+    design = plan_mod._pnn_design(PNNDetector(epochs=40, test_epochs=8, progress=False), 19)
+    assert [p[("epochs",)] for p in design.points] == [1, 1, 10]
+    assert [p[("test_epochs",)] for p in design.points] == [1, 1, 2]
+    assert design.warm_up[("test_epochs",)] == 1
+
+
 @pytest.fixture
 def virtual(monkeypatch):
     """Probes in this process on a virtual clock (the fakes' seconds pass on it, not the machine's)."""

@@ -247,32 +247,51 @@ def _galilai_design(det: Any, probes: int) -> _Design:
 
 def _pnn_design(det: Any, probes: int) -> _Design:
     # every phase costs a + b I + c I E: rollouts and KL grow with the search's iterations I (the
-    # experiments), training with I times the epochs E. Probes at (1, 1), (I', 1), (I', E') with
-    # I', E' a quarter of the full values solve for a, b, c; a search of up to 3 iterations is
-    # probed at its full size and only E extrapolated.
+    # experiments), training with I times the epochs E of the phase's models: the fit's training
+    # model ``epochs``, the calibration's and the cells' test models ``test_epochs`` when the
+    # detector sets them apart (else ``epochs`` too). Probes at (1, low), (I', low), (I', high)
+    # with I' and the high epochs a quarter of the full values solve for a, b, c; a search of up
+    # to 3 iterations, or epochs of up to 3, are probed at their full size.
     full_i, full_e = det.search.n_iterations, det.train_params["epochs"]
+    full_t = getattr(det, "test_epochs", None)
     i_lo, i_hi = _linear_points(full_i, 1)
-    e_lo, e_hi = _linear_points(full_e, 1)
-    if i_lo == i_hi or e_lo == e_hi:  # one budget at its full value: linear in the other
-        pts = [(i_lo, e_lo), (i_hi, e_hi)]
-    else:
-        pts = [(i_lo, e_lo), (i_hi, e_lo), (i_hi, e_hi)]
-    points = tuple({("search", "n_iterations"): i, ("epochs",): e} for i, e in dict.fromkeys(pts))
+    # per phase: (its epochs parameter, the epochs at the low and the high probe, the full value)
+    e_pts = (*_linear_points(full_e, 1), full_e)
+    t_pts = e_pts if full_t is None else (*_linear_points(full_t, 1), full_t)
+    flat = e_pts[0] == e_pts[1] and t_pts[0] == t_pts[1]  # no epochs budget to extrapolate
+    levels = [(i_lo, 0), (i_hi, 0), (i_hi, 1)]
+    if i_lo == i_hi:
+        levels = [(i_lo, 0), (i_hi, 1)]
+    if flat:
+        levels = [(i_lo, 0), (i_hi, 0)]
+    levels = list(dict.fromkeys(levels))
 
-    def at_full(*t: float) -> float:
+    def overrides(i: int, level: int) -> dict[tuple[str, ...], Any]:
+        out: dict[tuple[str, ...], Any] = {("search", "n_iterations"): i, ("epochs",): e_pts[level]}
+        if full_t is not None:
+            out[("test_epochs",)] = t_pts[level]
+        return out
+
+    points = tuple(overrides(i, level) for i, level in levels)
+
+    def at_full(epochs: tuple[int, int, int], t: tuple[float, ...]) -> float:
+        e_lo, e_hi, e_full = epochs
         if len(t) == 1:
             return t[0]
         if len(t) == 2:
-            if i_lo == i_hi:
-                return _extrapolate((e_lo, e_hi), (t[0], t[1]), full_e)
+            if i_lo == i_hi:  # the search at its full size: linear in the epochs
+                return _extrapolate((e_lo, e_hi), (t[0], t[1]), e_full)
             return _extrapolate((i_lo, i_hi), (t[0], t[1]), full_i)
+        if e_lo == e_hi:  # this phase's epochs at their full value in both (I', .) probes
+            return _extrapolate((i_lo, i_hi), (t[0], (t[1] + t[2]) / 2), full_i)
         c = (t[2] - t[1]) / (i_hi * (e_hi - e_lo))
         b = (t[1] - t[0]) / (i_hi - i_lo) - c * e_lo
         a = t[0] - b * i_lo - c * i_lo * e_lo
-        return max(t[2], a + b * full_i + c * full_i * full_e)
+        return max(t[2], a + b * full_i + c * full_i * e_full)
 
     def solve(m: list[PhaseSeconds]) -> PhaseSeconds:
-        return PhaseSeconds(*(at_full(*(getattr(x, f) for x in m)) for f in ("fit", "calibration", "cell")),
+        return PhaseSeconds(at_full(e_pts, tuple(x.fit for x in m)), at_full(t_pts, tuple(x.calibration for x in m)),
+                            at_full(t_pts, tuple(x.cell for x in m)),
                             source="measured, extrapolated" if len(m) > 1 else "measured")
 
     calibration = _per_probe_calibration(det, probes)
@@ -281,8 +300,10 @@ def _pnn_design(det: Any, probes: int) -> _Design:
         # there are: probe with as many as it scores, the cost is the sweep's
         k = min(probes, det.calibration_envs)
         calibration = _ProbeCalibration(k, {}, 1.0)
-    return _Design(points, solve, {("search", "n_iterations"): 1, ("search", "n_plans"): 2, ("epochs",): 1},
-                   calibration)
+    warm_up: dict[tuple[str, ...], Any] = {("search", "n_iterations"): 1, ("search", "n_plans"): 2, ("epochs",): 1}
+    if full_t is not None:
+        warm_up[("test_epochs",)] = 1
+    return _Design(points, solve, warm_up, calibration)
 
 
 #: A probe unit estimated to take at most this many seconds at full settings is run at them...
