@@ -13,6 +13,7 @@ from galilai_detect.passive import (
     GaussianDetector,
     KNNDetector,
     OODMonitorWrapper,
+    PEDMDetector,
     RandomPolicy,
     Raw,
     Transitions,
@@ -140,6 +141,35 @@ def test_the_same_seed_gives_the_same_scores(data):
     k1 = KNNDetector(max_train=100, seed=1).fit(small).score(data["fresh"])
     assert np.array_equal(k1, KNNDetector(max_train=100, seed=1).fit(small).score(data["fresh"]))
     assert not np.array_equal(k1, KNNDetector(max_train=100, seed=2).fit(small).score(data["fresh"]))
+
+
+def test_pedm_runs_on_the_given_device_and_loads_onto_one(data, tmp_path):
+    small = data["train"].select(slice(0, 200))
+    ref = make_passive_detector("pedm", TINY["pedm"], epochs=2, seed=4).fit(small)
+    want = ref.score(data["fresh"])
+    for device in ("cpu", torch.device("cpu")):
+        det = make_passive_detector("pedm", TINY["pedm"], epochs=2, seed=4, device=device).fit(small)
+        assert det.get_params()["device"] == "cpu" and det.model.max_logvar.device == torch.device("cpu")
+        np.testing.assert_array_equal(det.score(data["fresh"]), want)
+    ref.save(tmp_path / "pedm")
+    loaded = PEDMDetector.load(tmp_path / "pedm", device=torch.device("cpu"))
+    assert loaded.device == torch.device("cpu")
+    np.testing.assert_array_equal(loaded.score(data["fresh"]), want)
+    for bad, message in (("gpu0", "not a torch device"), (0, "device must be")):
+        with pytest.raises(ValueError, match=message):
+            make_passive_detector("pedm", TINY["pedm"], device=bad)
+        with pytest.raises(ValueError):
+            PEDMDetector.load(tmp_path / "pedm", device=bad)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="not available on this machine"):
+            make_passive_detector("pedm", TINY["pedm"], device="cuda")
+    else:  # the GPU's scores are the CPU's to float32 roundoff
+        gpu = make_passive_detector("pedm", TINY["pedm"], epochs=2, seed=4, device="cuda").fit(small)
+        np.testing.assert_allclose(gpu.score(data["fresh"]), want, rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="takes no device"):
+        fitted_knn = KNNDetector(max_train=50, seed=1).fit(small)
+        fitted_knn.save(tmp_path / "knn")
+        KNNDetector.load(tmp_path / "knn", device="cpu")
 
 
 @pytest.mark.parametrize("name", TINY)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -107,3 +109,110 @@ def test_bad_input(fitted, tmp_path, monkeypatch):
     assert d.is_ootd and d.score == float("inf") and d.info["unstable"]
     with pytest.raises(ValueError, match="calibration"):
         PNNDetector(calibration_seeds=0)
+
+
+# -- cost options and devices ------------------------------------------------------------------------
+TINY = {"search": CEMConfig(n_plans=6, n_iterations=2), "ensemble_size": 3, "hidden_sizes": (16, 16), "epochs": 2,
+        "progress": False, "alpha": 0.1}
+
+
+@pytest.fixture(scope="module")
+def tiny_envs():
+    return [hopper(mass=m) for m in (0.4, 1.0, 1.6)], [hopper(mass=float(m)) for m in np.linspace(0.45, 1.55, 9)]
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_envs) -> PNNDetector:
+    train, probes = tiny_envs
+    return PNNDetector(**TINY).fit(train, seed=0, probe_envs=probes)
+
+
+def test_a_stacked_calibration_gives_the_same_scores(tiny, tiny_envs):
+    # the calibration's test models trained as one stack: per member the same updates, so the same
+    # models and scores, bit for bit on one CPU thread
+    train, probes = tiny_envs
+    assert not tiny.stacks_calibration  # the CPU's default: one model after another
+    stacked = copy.deepcopy(tiny)
+    stacked.stack_calibration = True
+    assert stacked.stacks_calibration and stacked.calibrate(probes).calibration_scores == tiny.calibration_scores
+    paper = PNNDetector(**{**TINY, "verdict": "paper", "calibration_envs": 2}, threshold=1.0).fit(train, seed=1)
+    many = copy.deepcopy(paper)
+    many.stack_calibration = True
+    assert many.calibrate(probes, seeds=2).calibration_scores == paper.calibrate(probes, seeds=2).calibration_scores
+    assert len(many.calibration_scores) == 4 and many.threshold == paper.threshold
+    with pytest.raises(ValueError, match="stack_calibration"):
+        PNNDetector(stack_calibration="yes")
+
+
+def test_test_epochs_and_warm_start_are_named_departures(tiny, tiny_envs, monkeypatch, tmp_path):
+    from galilai_detect.pnn import ProbabilisticEnsemble
+
+    train, probes = tiny_envs
+    fits = []
+    original = ProbabilisticEnsemble.fit
+
+    def spy(self, *args, **kwargs):
+        fits.append((kwargs["epochs"], kwargs.get("init")))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(ProbabilisticEnsemble, "fit", spy)
+    det = PNNDetector(**{**TINY, "epochs": 3}, test_epochs=1, warm_start=True).fit(train, seed=0, probe_envs=probes)
+    d = det.detect(hopper(gravity=-19.6))
+    # the training model: 3 epochs from fresh weights; every test model (9 probes, 1 cell): 1 epoch from it
+    assert fits[0] == (3, None) and len(fits) == 11
+    assert all(epochs == 1 and init is det.model for epochs, init in fits[1:])
+    assert np.isfinite(d.score) and d.info["p_value"] == det.calibration.p_value(d.score)
+    params = det.get_params()
+    assert (params["test_epochs"], params["warm_start"]) == (1, True)
+    assert tiny.get_params()["test_epochs"] is None and tiny.get_params()["warm_start"] is False
+    det.save(tmp_path / "cheap")
+    loaded = PNNDetector.load(tmp_path / "cheap")
+    assert (loaded.test_epochs, loaded.warm_start) == (1, True)
+    assert loaded.detect(hopper(gravity=-19.6)).score == d.score
+    for bad in ({"test_epochs": 0}, {"warm_start": None}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            PNNDetector(**bad)
+
+
+def test_models_live_on_the_given_device(tiny, tiny_envs, tmp_path):
+    train, probes = tiny_envs
+    env = hopper(gravity=-19.6)
+    assert PNNDetector(device="cpu").device == torch.device("cpu")
+    det = PNNDetector(**TINY, device=torch.device("cpu")).fit(train, seed=0, probe_envs=probes)
+    assert det.device == torch.device("cpu") and det.get_params()["device"] == "cpu"
+    assert all(t.device.type == "cpu" for t in det.model.state_dict().values())
+    assert det.calibration_scores == tiny.calibration_scores and det.detect(env).score == tiny.detect(env).score
+    tiny.save(tmp_path / "pnn")
+    for device in (None, "cpu", torch.device("cpu")):
+        loaded = PNNDetector.load(tmp_path / "pnn", device=device)
+        assert loaded.device == torch.device("cpu") and loaded.detect(env).score == tiny.detect(env).score
+    with pytest.raises(ValueError, match="not a torch device"):
+        PNNDetector.load(tmp_path / "pnn", device="gpu0")
+    from galilai_detect.persistence import _device_param
+
+    with pytest.raises(ValueError, match="takes no device"):
+        _device_param(GalilAIDetector, "cpu")
+
+
+def test_a_bad_device_is_refused_before_anything_runs(tiny):
+    for bad, message in (("gpu0", "not a torch device"), (3, "device must be"), (None, "device must be")):
+        with pytest.raises(ValueError, match=message):
+            PNNDetector(device=bad)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="'cuda' is not available on this machine"):
+            PNNDetector(device="cuda")
+        # a state saved on a GPU: refused here unless loaded onto a device this machine has
+        state = tiny.get_state()
+        gpu = dataclasses.replace(state, params={**state.params, "device": "cuda"})
+        with pytest.raises(ValueError, match="not available"):
+            PNNDetector.from_state(gpu)
+        cpu = PNNDetector.from_state(dataclasses.replace(gpu, params={**gpu.params, "device": "cpu"}))
+        assert cpu.calibration_scores == tiny.calibration_scores
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_gpu_gives_the_cpus_scores_to_float_tolerance(tiny, tiny_envs):
+    train, probes = tiny_envs
+    gpu = PNNDetector(**TINY, device="cuda").fit(train, seed=0, probe_envs=probes)
+    assert gpu.stacks_calibration and gpu.model.max_logvar.device.type == "cuda"
+    np.testing.assert_allclose(gpu.calibration_scores, tiny.calibration_scores, rtol=1e-3)

@@ -260,6 +260,34 @@ def test_fit_ensembles_rejects_bad_input_and_leaves_the_models_alone(data):
         assert all(torch.equal(v, state[k]) for k, v in m.state_dict().items())
 
 
+def test_a_warm_start_begins_as_the_init_and_leaves_it_alone(data, fitted):
+    s, a, s2 = data
+    other = toy_dynamics(400, noise=0.1, seed=7)
+    before = {k: v.clone() for k, v in fitted.state_dict().items()}
+    warm = ProbabilisticEnsemble(2, 2, **SMALL)
+    warm.fit(*other, epochs=1, lr=1e-30, seed=3, init=fitted)  # an update too small to move a weight
+    # the init's function (weights, bounds and normalisation), not the new data's statistics
+    for k, v in fitted.state_dict().items():
+        assert torch.equal(warm.state_dict()[k], v), k
+    assert all(torch.equal(v, before[k]) for k, v in fitted.state_dict().items())
+    # trained on: it moves from the init; stacked warm starts equal the same fits alone
+    alone = ProbabilisticEnsemble(2, 2, **SMALL)
+    alone.fit(*other, epochs=2, seed=3, init=fitted)
+    assert not torch.equal(alone.weights[0], fitted.weights[0])
+    stacked = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in range(2)]
+    fit_ensembles(stacked, [other, data], epochs=2, seeds=[3, 4], inits=[fitted, None])
+    assert all(torch.equal(stacked[0].state_dict()[k], v) for k, v in alone.state_dict().items())
+    cold = ProbabilisticEnsemble(2, 2, **SMALL)
+    cold.fit(*data, epochs=2, seed=4)
+    assert all(torch.equal(stacked[1].state_dict()[k], v) for k, v in cold.state_dict().items())
+    model = ProbabilisticEnsemble(2, 2, **SMALL)
+    for inits, message in (([fitted, fitted], "one init"), ([ProbabilisticEnsemble(2, 2, **SMALL)], "init 0 must be"),
+                           ([ProbabilisticEnsemble(2, 2, ensemble_size=3)], "init 0 must be"), ([model], "is one of")):
+        with pytest.raises(ValueError, match=message):
+            fit_ensembles([model], [data], epochs=1, seeds=[0], inits=inits)
+    assert not model.is_fitted
+
+
 def test_bootstrap_gives_members_different_data(data):
     """Without bootstrap members differ by initial weights only; with it also by their data."""
     preds = {}

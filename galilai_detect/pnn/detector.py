@@ -129,8 +129,8 @@ class PNNDetector(ActiveDetector):
         check_int("calibration_envs", calibration_envs)
         hidden = check_hyperparameters(1, 1, ensemble_size, hidden_sizes, "silu", 0.5, -10.0, 0.0)
         check_fit_arguments(epochs, batch_size, lr, None)
-        if test_epochs is not None:
-            check_fit_arguments(test_epochs, batch_size, lr, None)
+        if test_epochs is not None and (not is_int(test_epochs) or test_epochs < 1):
+            raise ValueError(f"test_epochs must be a positive int or None (epochs, the paper's), got {test_epochs!r}")
         for name, flag, none_ok in (("stack_calibration", stack_calibration, True), ("warm_start", warm_start, False)):
             if not (isinstance(flag, bool) or (none_ok and flag is None)):
                 raise ValueError(f"{name} must be True or False{' or None' if none_ok else ''}, got {flag!r}")

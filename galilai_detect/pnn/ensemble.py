@@ -433,10 +433,10 @@ def fit_ensembles(
     for k, init in enumerate(inits):
         if init is None:
             continue
-        if not isinstance(init, ProbabilisticEnsemble) or init.hyperparameters() != spec or not init.is_fitted:
-            raise ValueError(f"init {k} must be a fitted ProbabilisticEnsemble of model {k}'s hyperparameters {spec}")
         if any(init is m for m in models):
             raise ValueError(f"init {k} is one of the models being fitted")
+        if not isinstance(init, ProbabilisticEnsemble) or init.hyperparameters() != spec or not init.is_fitted:
+            raise ValueError(f"init {k} must be a fitted ProbabilisticEnsemble of model {k}'s hyperparameters {spec}")
     check_fit_arguments(epochs, batch_size, lr, None)
     for seed in seeds:
         check_fit_arguments(epochs, batch_size, lr, seed)
