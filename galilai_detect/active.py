@@ -233,11 +233,15 @@ class ActiveDetector(Persistent, ABC):
         verdict before any calibration; ``ValueError`` for a ``seed`` other than ``None`` or a
         non-negative int, whether or not the verdict's statistic uses it)."""
         seed = check_detect_seed(seed)
+        self._ready_to_detect()
+        return self._detect(test_env, seed)
+
+    def _ready_to_detect(self) -> None:
+        """``RuntimeError`` before :meth:`fit`, or with the calibrated verdict before any calibration."""
         self._require_fitted()
         if self.verdict == "calibrated" and self._calibration is None:
             raise RuntimeError(f"the calibrated verdict needs in-distribution probes: call calibrate(envs) with at "
                                f"least {min_probes(self.alpha)} envs, fit a TaskDistribution, or use verdict='paper'")
-        return self._detect(test_env, seed)
 
     # -- what the public methods share ------------------------------------------------------------
     def _run_fit(self: D, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None,

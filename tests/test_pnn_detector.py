@@ -131,17 +131,17 @@ def test_a_stacked_calibration_gives_the_same_scores(tiny, tiny_envs):
     # the calibration's test models trained as one stack: per member the same updates, so the same
     # models and scores, bit for bit on one CPU thread
     train, probes = tiny_envs
-    assert not tiny.stacks_calibration  # the CPU's default: one model after another
+    assert not tiny.stacks  # the CPU's default: one model after another
     stacked = copy.deepcopy(tiny)
-    stacked.stack_calibration = True
-    assert stacked.stacks_calibration and stacked.calibrate(probes).calibration_scores == tiny.calibration_scores
+    stacked.stack = True
+    assert stacked.stacks and stacked.calibrate(probes).calibration_scores == tiny.calibration_scores
     paper = PNNDetector(**{**TINY, "verdict": "paper", "calibration_envs": 2}, threshold=1.0).fit(train, seed=1)
     many = copy.deepcopy(paper)
-    many.stack_calibration = True
+    many.stack = True
     assert many.calibrate(probes, seeds=2).calibration_scores == paper.calibrate(probes, seeds=2).calibration_scores
     assert len(many.calibration_scores) == 4 and many.threshold == paper.threshold
-    with pytest.raises(ValueError, match="stack_calibration"):
-        PNNDetector(stack_calibration="yes")
+    with pytest.raises(ValueError, match="stack"):
+        PNNDetector(stack="yes")
 
 
 def test_test_epochs_and_warm_start_are_named_departures(tiny, tiny_envs, monkeypatch, tmp_path):
@@ -214,5 +214,46 @@ def test_a_bad_device_is_refused_before_anything_runs(tiny):
 def test_a_gpu_gives_the_cpus_scores_to_float_tolerance(tiny, tiny_envs):
     train, probes = tiny_envs
     gpu = PNNDetector(**TINY, device="cuda").fit(train, seed=0, probe_envs=probes)
-    assert gpu.stacks_calibration and gpu.model.max_logvar.device.type == "cuda"
+    assert gpu.stacks and gpu.model.max_logvar.device.type == "cuda"
     np.testing.assert_allclose(gpu.calibration_scores, tiny.calibration_scores, rtol=1e-3)
+
+
+def test_detect_many_equals_detect_and_the_harness_batches_a_stacking_pnns_cells(tiny, monkeypatch):
+    from bench_fakes import tiny_sweep
+
+    from galilai_detect.bench import DetectorSpec
+    from galilai_detect.bench import work as work_mod
+    from galilai_detect.bench.protocols import protocol_of
+
+    envs = [hopper(gravity=-19.6), hopper(mass=1.2)]
+    one = [tiny.detect(e, seed=s) for e, s in zip(envs, (3, None), strict=True)]
+    stacked = copy.deepcopy(tiny)
+    stacked.stack = True
+    many = stacked.detect_many(envs, [3, None])
+    assert [(d.score, d.is_ootd, d.info) for d in many] == [(d.score, d.is_ootd, d.info) for d in one]
+    assert tiny.detect_many([]) == [] and not tiny.batches_detections and stacked.batches_detections
+    with pytest.raises(ValueError, match="one seed"):
+        tiny.detect_many(envs, [0])
+
+    params = {"search": {"n_plans": 6, "n_iterations": 2}, "ensemble_size": 3, "hidden_sizes": [16, 16], "epochs": 2,
+              "verdict": "paper", "threshold": 1.0}
+    sweep = tiny_sweep(name="stacked", seeds=1, detectors=[DetectorSpec("pnn", params, label="one"),
+                                                            DetectorSpec("pnn", {**params, "stack": True}, label="all")])
+    units = [protocol_of(sweep).unit(sweep, spec, 0, tuple(sweep.cells), sweep.identity(), k)
+             for k, spec in enumerate(sweep.detectors)]
+    batches = []
+    original = PNNDetector.detect_many
+
+    def spy(self, test_envs, seeds=None):
+        batches.append(len(test_envs))
+        return original(self, test_envs, seeds)
+
+    monkeypatch.setattr(PNNDetector, "detect_many", spy)
+    alone, together = ([(r.status.value, r.score, r.is_ootd) for r in work_mod.run_unit(u)] for u in units)
+    assert batches == [4] and together == alone and all(status == "ok" for status, _, _ in alone)
+
+    def broken(self, test_envs, seeds=None):
+        raise RuntimeError("a batch that fails")
+
+    monkeypatch.setattr(PNNDetector, "detect_many", broken)  # detected again cell by cell
+    assert [(r.status.value, r.score, r.is_ootd) for r in work_mod.run_unit(units[1])] == alone

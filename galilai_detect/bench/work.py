@@ -20,7 +20,13 @@ the same package versions). Every seed descends from the run seed by ``SeedSeque
   :func:`copy.deepcopy`; GalilAI's copy takes milliseconds), so nothing one detection changes
   can reach another, and with its own *cell seed*, a function of the run seed and the cell's two
   values alone (:func:`~galilai_detect.bench.seeds.cell_seed`): the test env is reset with it, the global generators are
-  seeded with it, and ``detect(test_env, seed=cell_seed)`` gets it.
+  seeded with it, and ``detect(test_env, seed=cell_seed)`` gets it;
+* a detector whose ``batches_detections`` is true (the PNN stacking its test models, on an
+  accelerator) detects :data:`BATCHED_CELLS` cells at a time with ``detect_many(test_envs,
+  seeds)``, on one deep copy, each env reset with its cell seed: the same detections as one
+  ``detect`` per cell (the detector's promise; the PNN's are the same to float roundoff), each
+  row's seconds its share of the batch's. A batch that raises is detected again cell by cell, so
+  a failure stays one cell's.
 
 Execution settings that do not change results (:data:`EXECUTION_DEFAULTS`: one thread per
 worker and one torch thread, since the workers are the parallelism, and no progress bars) go to the detectors whose
@@ -59,9 +65,12 @@ from galilai_detect.jsonable import to_jsonable
 from galilai_detect.registry import detector_params, make_detector, resolve_detector_class
 from galilai_envs import TaskDistribution
 
-__all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "cell_seed", "train_env_seed",
+__all__ = ["WorkUnit", "FittedUnit", "run_unit", "fit_unit", "detect_cell", "detect_cells", "BATCHED_CELLS", "cell_seed", "train_env_seed",
            "globals_seed", "seed_globals", "probe_values", "probe_env_seed", "probe_envs", "package_versions",
            "EXECUTION_DEFAULTS"]
+
+#: Cells a detector that ``batches_detections`` detects in one ``detect_many`` call.
+BATCHED_CELLS = 32
 
 #: Constructor arguments filled in when a sweep does not set them (results do not depend on them).
 EXECUTION_DEFAULTS: dict[str, Any] = {"n_threads": 1, "torch_threads": 1, "progress": False}
@@ -308,15 +317,57 @@ def detect_cell(fitted: FittedUnit, cell: Cell) -> ResultRow:
                                 wall_time=time.perf_counter() - t, started_at=started, finished_at=utc_now())
 
 
+def _batches(fitted: FittedUnit) -> bool:
+    detector = fitted.detector
+    return fitted.error is None and callable(getattr(detector, "detect_many", None)) and \
+        getattr(detector, "batches_detections", False) is True
+
+
+def detect_cells(fitted: FittedUnit, cells: Sequence[Cell]) -> list[ResultRow]:
+    """The rows of ``cells`` detected together by ``detect_many`` (see the module docstring); cell
+    by cell (:func:`detect_cell`) when the batch raises."""
+    unit = fitted.unit
+    t, started = time.perf_counter(), utc_now()
+    envs: list[gym.Env] = []
+    try:
+        seeds = [cell_seed(unit.seed, unseen, seen) for unseen, seen in cells]
+        for (unseen, seen), seed in zip(cells, seeds, strict=True):
+            env = gym.make(unit.env_id, do={unit.seen_factor: seen, unit.unseen_factor: unseen}, **unit.env_kwargs)
+            envs.append(env)
+            env.reset(seed=seed)
+        seed_globals(seeds[0])
+        detector = copy.deepcopy(fitted.detector)
+        t_detect = time.perf_counter()
+        detections = detector.detect_many(envs, seeds)
+        detect_time = (time.perf_counter() - t_detect) / len(cells)
+        if len(detections) != len(cells):
+            raise RuntimeError(f"detect_many returned {len(detections)} detections for {len(cells)} envs")
+    except Exception:
+        return [detect_cell(fitted, cell) for cell in cells]
+    finally:
+        _close(envs)
+    wall = (time.perf_counter() - t) / len(cells)
+    return [unit.cell_row(cell, status=RowStatus.OK, is_ootd=bool(d.is_ootd), score=float(d.score),
+                          info=to_jsonable(d.info, default=repr), detect_time=detect_time, fit_time=fitted.fit_time,
+                          calibration_time=fitted.calibration_time, params=fitted.params, versions=fitted.versions,
+                          worker=fitted.worker, wall_time=wall, started_at=started, finished_at=utc_now())
+            for cell, d in zip(cells, detections, strict=True)]
+
+
 def run_unit(unit: WorkUnit) -> Iterator[ResultRow]:
     """Fit once, then yield one row per cell, in the unit's order.
 
     Exceptions are caught per cell: a cell that raises, or a fit that raises (then every cell of
-    the unit), gives an ``error`` row with the traceback.
+    the unit), gives an ``error`` row with the traceback. A detector that ``batches_detections``
+    detects :data:`BATCHED_CELLS` cells at a time (:func:`detect_cells`).
     """
     fitted = fit_unit(unit)
     try:
-        for cell in unit.cells:
-            yield detect_cell(fitted, cell)
+        if _batches(fitted):
+            for start in range(0, len(unit.cells), BATCHED_CELLS):
+                yield from detect_cells(fitted, unit.cells[start:start + BATCHED_CELLS])
+        else:
+            for cell in unit.cells:
+                yield detect_cell(fitted, cell)
     finally:
         fitted.close()

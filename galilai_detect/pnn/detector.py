@@ -8,8 +8,9 @@ ensemble is fitted on the training transitions, one on the test env's; the score
 
 Cost: a test model per probe and per test env, each trained as the training model is (the
 paper's method). ``test_epochs`` and ``warm_start`` are named departures from it that make the test
-models cheaper; ``stack_calibration`` trains a calibration's test models as one stack (the same
-models, per member the same updates: what an accelerator needs to be busy). ``device`` puts every
+models cheaper; ``stack`` trains several test models as one stack (a calibration's, and those of
+:meth:`PNNDetector.detect_many`: the same models, per member the same updates, what an accelerator
+needs to be busy). ``device`` puts every
 model on a torch device.
 
 Two verdicts. ``"calibrated"`` (default), as GalilAI's: the conformal p-value of the score among
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from galilai_detect.active import ActiveDetector
+from galilai_detect.active import ActiveDetector, check_detect_seed
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_int, is_real
@@ -89,11 +90,13 @@ class PNNDetector(ActiveDetector):
         device: the torch device every model trains and scores on (``"cpu"``, ``"cuda:0"``, a
             :class:`torch.device`); the same seed gives the CPU's models there, to float32
             roundoff. The experiments' rollouts stay on the CPU. See :mod:`galilai_detect.torch_device`.
-        stack_calibration: train a calibration's test models (one per probe env and seed) as one
-            stack of members (:func:`~galilai_detect.pnn.fit_ensembles`) instead of one after
-            another. Each member gets the updates it would alone, so the scores are the same
-            (bit for bit on one CPU thread). ``None`` (default): stacked on any device but the
-            CPU, where one model at a time is as fast or faster.
+        stack: train several test models as one stack of members
+            (:func:`~galilai_detect.pnn.fit_ensembles`) instead of one after another: a
+            calibration's (one per probe env and seed) and :meth:`detect_many`'s (one per test
+            env; the benchmark harness then detects a unit's cells together). Each member gets
+            the updates it would alone, so the scores are the same (bit for bit on one CPU
+            thread). ``None`` (default): stacked on any device but the CPU, where one model at a
+            time is as fast or faster.
         test_epochs: *A departure from the paper's method*: the epochs of every test model (the
             probes' and the test envs'), ``None`` (default): ``epochs``, the paper's. Fewer make
             each detection and calibration proportionally cheaper, and the test models less
@@ -115,7 +118,7 @@ class PNNDetector(ActiveDetector):
                  progress: bool = True, verdict: str = "calibrated", alpha: float = 0.05,
                  n_probes: int | None = None, guarantee: str = "marginal", delta: float = 0.1,
                  torch_threads: int | None = DEFAULT_TORCH_THREADS, device: str | torch.device = "cpu",
-                 stack_calibration: bool | None = None, test_epochs: int | None = None,
+                 stack: bool | None = None, test_epochs: int | None = None,
                  warm_start: bool = False) -> None:
         # Every argument checked here, before the search a fit starts with (which takes minutes).
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
@@ -131,11 +134,11 @@ class PNNDetector(ActiveDetector):
         check_fit_arguments(epochs, batch_size, lr, None)
         if test_epochs is not None and (not is_int(test_epochs) or test_epochs < 1):
             raise ValueError(f"test_epochs must be a positive int or None (epochs, the paper's), got {test_epochs!r}")
-        for name, flag, none_ok in (("stack_calibration", stack_calibration, True), ("warm_start", warm_start, False)):
+        for name, flag, none_ok in (("stack", stack, True), ("warm_start", warm_start, False)):
             if not (isinstance(flag, bool) or (none_ok and flag is None)):
                 raise ValueError(f"{name} must be True or False{' or None' if none_ok else ''}, got {flag!r}")
         self.device = check_device(device)
-        self.stack_calibration = stack_calibration
+        self.stack = stack
         self.test_epochs = None if test_epochs is None else int(test_epochs)
         self.warm_start = bool(warm_start)
         self.search = search_config(search) or CEMConfig()
@@ -196,10 +199,10 @@ class PNNDetector(ActiveDetector):
         return model
 
     @property
-    def stacks_calibration(self) -> bool:
-        """Whether a calibration's test models train as one stack (``stack_calibration``, or by
-        default whether the device is not the CPU)."""
-        return self.device.type != "cpu" if self.stack_calibration is None else self.stack_calibration
+    def stacks(self) -> bool:
+        """Whether several test models train as one stack (``stack``, or by default whether
+        the device is not the CPU)."""
+        return self.device.type != "cpu" if self.stack is None else self.stack
 
     def _scores(self, data: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], seeds: Sequence[int],
                 stack: bool = False) -> list[float]:
@@ -308,7 +311,7 @@ class PNNDetector(ActiveDetector):
             return
         data = self._probe_transitions(copies, envs)
         seeds = [derive_seed(self._seed, Stream.CALIBRATE, 0, j) for j in range(len(data))]
-        if self.stacks_calibration:
+        if self.stacks:
             scores = self._scores(data, seeds, stack=True)
         else:
             scores = [self._score(d, s) for d, s in zip(tqdm(data, desc="PNN calibrate", leave=False,
@@ -324,7 +327,7 @@ class PNNDetector(ActiveDetector):
         data = self._probe_transitions(copies, envs)
         # The calibration stream: never a detection's seed (see detect).
         pairs = [(d, derive_seed(self._seed, Stream.CALIBRATE, k, j)) for k in range(n) for j, d in enumerate(data)]
-        scores = self._scores([d for d, _ in pairs], [s for _, s in pairs], stack=self.stacks_calibration)
+        scores = self._scores([d for d, _ in pairs], [s for _, s in pairs], stack=self.stacks)
         self.calibration_scores = scores
         self.threshold = float(np.mean(scores))
 
@@ -338,22 +341,60 @@ class PNNDetector(ActiveDetector):
         """
         return super().detect(test_env, seed)
 
+    def detect_many(self, test_envs: Sequence[gym.Env], seeds: Sequence[int | None] | None = None) -> list[Detection]:
+        """``[detect(env, seed) for env, seed in zip(test_envs, seeds)]``: the same detections, with
+        the test models of the envs trained as one stack when :attr:`stacks` (on an accelerator,
+        what keeps it busy). ``seeds``: one per env (default ``None`` for all).
+
+        Raises:
+            ValueError: ``seeds`` not one per env or not seeds, or an env of another kind (before
+                any rollout); as :meth:`detect` otherwise.
+        """
+        envs = list(test_envs)
+        given = [None] * len(envs) if seeds is None else list(seeds)
+        if len(given) != len(envs):
+            raise ValueError(f"need one seed (or None) per test env: {len(envs)} envs, {len(given)} seeds")
+        checked = [check_detect_seed(s) for s in given]
+        if envs:
+            self._ready_to_detect()
+        return self._detect_many(envs, checked)
+
     def _detect(self, test_env: gym.Env, seed: int | None) -> Detection:
-        traj = self._rollout([self._test_copy(test_env)])
+        return self._detect_many([test_env], [seed])[0]
+
+    def _detect_many(self, test_envs: list[gym.Env], seeds: list[int | None]) -> list[Detection]:
+        copies = [self._test_copy(env) for env in test_envs]  # every env checked before any rollout
+        trajectories = [self._rollout([c]) for c in copies]
         info: dict[str, Any] = {"verdict": self.verdict, "calibration_scores": list(self.calibration_scores),
                                 **({"alpha": self.alpha} if self.verdict == "calibrated" else {"threshold": self.threshold})}
         calibration = self._calibration
-        if not traj.valid.all():
-            p = calibration.p_value(float("inf")) if calibration is not None else None
-            return unstable_detection("kl", p, n_transitions=0, **info)
-        data = self._to_transitions(traj)
-        score = self._score(data, derive_seed(self._seed if seed is None else seed, Stream.DETECT))
-        info.update(statistic="kl", n_transitions=int(len(data[0])), unstable=False)
-        if self.verdict == "calibrated":
-            assert calibration is not None
-            return Detection(calibration.is_ootd(score), score, {**info, "p_value": calibration.p_value(score)})
-        assert self.threshold is not None
-        return Detection(bool(score > self.threshold), score, {**info, "p_value": None})
+        out: list[Detection | None] = [None] * len(test_envs)
+        stable = []
+        for i, traj in enumerate(trajectories):
+            if traj.valid.all():
+                stable.append(i)
+            else:
+                p = calibration.p_value(float("inf")) if calibration is not None else None
+                out[i] = unstable_detection("kl", p, n_transitions=0, **info)
+        data = [self._to_transitions(trajectories[i]) for i in stable]
+        model_seeds = [derive_seed(self._seed if seeds[i] is None else seeds[i], Stream.DETECT) for i in stable]
+        scores = self._scores(data, model_seeds, stack=self.stacks)
+        for i, d, score in zip(stable, data, scores, strict=True):
+            cell = {**info, "statistic": "kl", "n_transitions": int(len(d[0])), "unstable": False}
+            if self.verdict == "calibrated":
+                assert calibration is not None
+                out[i] = Detection(calibration.is_ootd(score), score, {**cell, "p_value": calibration.p_value(score)})
+            else:
+                assert self.threshold is not None
+                out[i] = Detection(bool(score > self.threshold), score, {**cell, "p_value": None})
+        return [d for d in out if d is not None]
+
+    @property
+    def batches_detections(self) -> bool:
+        """Whether :meth:`detect_many` is cheaper than one :meth:`detect` after another (the
+        test models stacked, :attr:`stacks`): the benchmark harness then detects a unit's
+        cells with it."""
+        return self.stacks
 
     # -- state and persistence (no pickle: JSON and .npz, as for GalilAI) -------------------------
     def get_params(self) -> dict[str, Any]:
@@ -363,7 +404,7 @@ class PNNDetector(ActiveDetector):
                 "threshold": self.threshold, "backend": self.backend, "n_threads": self.n_threads,
                 "progress": self.progress, "verdict": self.verdict, "alpha": self.alpha, "n_probes": self.n_probes,
                 "guarantee": self.guarantee, "delta": self.delta, "torch_threads": self.torch_threads,
-                "device": device_name(self.device), "stack_calibration": self.stack_calibration,
+                "device": device_name(self.device), "stack": self.stack,
                 "test_epochs": self.test_epochs, "warm_start": self.warm_start}
 
     def get_state(self) -> DetectorState:
