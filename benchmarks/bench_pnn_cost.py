@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import load_average  # noqa: E402
-from profile_pnn import QUICK, profile_unit, pnn_unit  # noqa: E402
+from profile_pnn import QUICK, pnn_unit, profile_unit, warm_up  # noqa: E402
 
 from galilai_detect.bench.active_sweep import is_nominal  # noqa: E402
 from galilai_detect.bench.metrics import auroc  # noqa: E402
@@ -100,6 +100,7 @@ def main() -> None:
     print(f"{args.sweep}: {len(chosen)} of its {full_cells} cells per unit, {sweep.probes} probes, seeds {seeds}; "
           f"shared params {json.dumps(base)}; {load_average()}")
 
+    warm_up(args.sweep)
     results: dict[str, list[dict[str, Any]]] = {v: [] for v in args.variants}
     for seed in seeds:
         for v in args.variants:  # alternating, so the load falls on every variant alike

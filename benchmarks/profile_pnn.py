@@ -194,6 +194,15 @@ def profile_unit(unit: Any) -> UnitProfile:
     return UnitProfile(wall, clock, rows, len(unit.cells))
 
 
+def warm_up(sweep_name: str) -> None:
+    """One tiny unit first: thread pools, allocator and kernel dispatch pay their first-use costs
+    here, not in the first measured fit."""
+    torch.set_num_threads(1)
+    unit, _ = pnn_unit(sweep_name, 0, {**QUICK, "verdict": "paper", "threshold": 1.0}, 1, 0)
+    for _ in work_mod.run_unit(unit):
+        pass
+
+
 # -- limits ----------------------------------------------------------------------------------------
 def flop_per_sample_member(sizes: list[int]) -> tuple[int, int]:
     """Matmul FLOPs of one member on one sample: (forward, forward + backward)."""
@@ -310,6 +319,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, 1 torch thread, os.cpu_count() = {os.cpu_count()}; {load_average()}")
     print(f"{args.sweep}, seed {args.seed}, PNN params {json.dumps(params)}: {len(unit.cells)} cells, "
           f"{unit.probes} probes, {len(unit.train_values)} training envs")
+    warm_up(args.sweep)
     profile = profile_unit(unit)
     report(profile, len(unit.cells) if args.quick else full_cells)
     print(f"load average at the end: {load_average()}")
