@@ -7,11 +7,10 @@ ensemble is fitted on the training transitions, one on the test env's; the score
 ``KL(f_test || f_train)`` averaged over the test transitions' inputs.
 
 Cost: a test model per probe and per test env, each trained as the training model is (the
-paper's method). ``test_epochs`` and ``warm_start`` are named departures from it that make the test
-models cheaper; ``stack`` trains several test models as one stack (a calibration's, and those of
-:meth:`PNNDetector.detect_many`: the same models, per member the same updates, what an accelerator
-needs to be busy). ``device`` puts every
-model on a torch device.
+paper's method). ``test_epochs`` and ``warm_start`` are named departures from it that make the
+test models cheaper; ``stack`` trains several test models as one stack (a calibration's, and those
+of :meth:`PNNDetector.detect_many`: the same models, per member the same updates, what an
+accelerator needs to be busy); ``device`` puts every model on a torch device.
 
 Two verdicts. ``"calibrated"`` (default), as GalilAI's: the conformal p-value of the score among
 held-out in-distribution probe envs, flagged at most ``alpha``. ``"paper"``: flagged above a
