@@ -7,7 +7,8 @@ instrumented as ``profile_pnn.py`` is). Variants (``--variants``, any of):
 * ``paper``: ``PNNDetector()``, the current code path and the paper's method (every test model
   from fresh weights, 40 epochs, one after another): the reference;
 * ``stacked``: ``stack=True``, the calibration's 19 test models trained as one stack
-  (the same models: its scores must equal ``paper``'s, and the script checks they do);
+  (the same models: its scores must equal ``paper``'s to float roundoff; the script prints the
+  largest difference);
 * ``warm-E``: ``warm_start=True, test_epochs=E`` (a departure from the paper's method: every
   test model starts from the training model and trains E epochs);
 * ``cold-E``: ``test_epochs=E`` (a departure: fresh weights, E epochs).
@@ -147,10 +148,12 @@ def main() -> None:
               f"AUROC shifted vs probes per seed: {', '.join(f'{a:.2f}' for a in aucs)}")
     for v in args.variants:
         if v == "stacked" and "paper" in results:  # the same models: the same scores
-            diff = max((abs(a - b) for x, y in zip(results["paper"], results[v], strict=True)
+            diff = max((abs(a - b) / max(abs(a), abs(b), 1e-300) if a != b else 0.0
+                        for x, y in zip(results["paper"], results[v], strict=True)
                         for a, b in zip(x["probes"] + [s for _, s, _ in x["cells"]],
                                         y["probes"] + [s for _, s, _ in y["cells"]], strict=True)), default=0.0)
-            print(f"\nstacked vs paper: largest score difference {diff:.3g} (exact per member: expect 0 on one CPU thread)")
+            print(f"\nstacked vs paper: largest relative score difference {diff:.3g} (the same arithmetic per "
+                  "member: expect float roundoff, ~1e-7)")
     print(f"load average at the end: {load_average()}")
 
 

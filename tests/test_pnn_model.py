@@ -276,10 +276,11 @@ def test_a_warm_start_begins_as_the_init_and_leaves_it_alone(data, fitted):
     assert not torch.equal(alone.weights[0], fitted.weights[0])
     stacked = [ProbabilisticEnsemble(2, 2, **SMALL) for _ in range(2)]
     fit_ensembles(stacked, [other, data], epochs=2, seeds=[3, 4], inits=[fitted, None])
-    assert all(torch.equal(stacked[0].state_dict()[k], v) for k, v in alone.state_dict().items())
     cold = ProbabilisticEnsemble(2, 2, **SMALL)
     cold.fit(*data, epochs=2, seed=4)
-    assert all(torch.equal(stacked[1].state_dict()[k], v) for k, v in cold.state_dict().items())
+    for one, other in ((stacked[0], alone), (stacked[1], cold)):
+        for k, v in other.state_dict().items():
+            torch.testing.assert_close(one.state_dict()[k], v, rtol=1e-4, atol=1e-6)
     model = ProbabilisticEnsemble(2, 2, **SMALL)
     for inits, message in (([fitted, fitted], "one init"), ([ProbabilisticEnsemble(2, 2, **SMALL)], "init 0 must be"),
                            ([ProbabilisticEnsemble(2, 2, ensemble_size=3)], "init 0 must be"), ([model], "is one of")):

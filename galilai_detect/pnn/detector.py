@@ -93,9 +93,10 @@ class PNNDetector(ActiveDetector):
             (:func:`~galilai_detect.pnn.fit_ensembles`) instead of one after another: a
             calibration's (one per probe env and seed) and :meth:`detect_many`'s (one per test
             env; the benchmark harness then detects a unit's cells together). Each member gets
-            the updates it would alone, so the scores are the same (bit for bit on one CPU
-            thread). ``None`` (default): stacked on any device but the CPU, where one model at a
-            time is as fast or faster.
+            the updates it would alone, so the scores are the same to float roundoff (an
+            elementwise kernel may round a row differently where it falls in a larger tensor:
+            relative differences of about 1e-7 measured). ``None`` (default): stacked on any
+            device but the CPU, where one model at a time is as fast or faster.
         test_epochs: *A departure from the paper's method*: the epochs of every test model (the
             probes' and the test envs'), ``None`` (default): ``epochs``, the paper's. Fewer make
             each detection and calibration proportionally cheaper, and the test models less
