@@ -51,6 +51,7 @@ VARIANTS = {
     "local17": (17, "even", "local_views"),
     "local-outcome17": (17, "outcome", "local_views"),
     "local-outcome25": (25, "outcome", "local_views"),
+    "iqm-outcome25": (25, "outcome", "local_views_iqm"),
     "active9": (9, "even", "active"),
     "active17": (17, "even", "active"),
 }
