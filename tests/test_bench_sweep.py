@@ -22,6 +22,7 @@ from galilai_detect.bench.sweep import (
 from galilai_detect.bench.work import EXECUTION_DEFAULTS, cell_seed, globals_seed, train_env_seed
 from galilai_detect.registry import make_detector
 from galilai_detect.seeding import Stream, derive_seed, float_key
+from galilai_envs.robots import ROBOTS
 
 #: cell_seed(0, 0.0, 0.4), train_env_seed(0, 0), globals_seed(0).
 PINNED_SEEDS = (1266533925, 2377455350, 2078861726)
@@ -128,7 +129,12 @@ def test_shipped_sweeps_load_and_validate():
     panes += ["trifinger-damping-block_mass", "trifinger-block_mass-block_size", "trifinger-perception_frequency-block_mass"]
     trifinger = [p for p in panes if p.startswith("trifinger")]
     mujoco_engine = {p.replace("trifinger-", "trifinger-mujoco-") + suffix for p in trifinger for suffix in ("", "-quick")}
-    assert set(sweeps) == set(panes) | {p + "-quick" for p in panes} | mujoco_engine
+    # a quick pane per robot of galilai_envs.robots: an unseen factor it has vs its mass
+    robots = {"ant-gravity-mass-quick", "humanoid-gravity-mass-quick", "humanoidstandup-gravity-mass-quick",
+              "swimmer-gravity_x-mass-quick", "reacher-damping-mass-quick", "pusher-object_mass-mass-quick",
+              "invertedpendulum-gravity-mass-quick", "inverteddoublependulum-gravity-mass-quick"}
+    assert set(sweeps) == set(panes) | {p + "-quick" for p in panes} | mujoco_engine | robots
+    assert {sweeps[n].env_id for n in robots} == {r.env_id for r in ROBOTS.values()}  # one per robot
     for name in mujoco_engine:  # the same panes on the other engine, for the results page
         twin = sweeps[name.replace("trifinger-mujoco-", "trifinger-")]
         assert sweeps[name].env_kwargs == {"engine": "mujoco"}
@@ -151,7 +157,7 @@ def test_shipped_sweeps_load_and_validate():
             continue
         check_against_env(sweep, specs)
         checked += 1
-    assert checked >= 18
+    assert checked >= 18 + len(robots)
 
 
 def test_toml_is_plain_and_refuses_null(tmp_path):
