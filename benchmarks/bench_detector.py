@@ -2,13 +2,15 @@
 
 1. Backend throughput: env steps/s of ``MujocoBackend.rollout`` against a bare ``mujoco.rollout``
    call on the same models, initial states and controls (one CEM iteration of the paper:
-   20 plans x 10 envs x 60 frames).
+   20 plans x 10 envs x 60 frames), on Hopper or on every env ``--env`` names (``--env all``:
+   every GalilAI MuJoCo robot), ten masses 0.2-2.0 of each.
 2. One full paper-protocol fit and detection (9 training masses, 20 x 20 plans per search, the
    default belief set) on the MuJoCo backend against the same protocol on the Gymnasium step
    loop, the way the authors' code runs its experiments.
 3. The share of the detection's wall time spent outside the physics (outside ``mujoco.rollout``).
 
     python benchmarks/bench_detector.py [--repeats 5] [--skip-step-loop]
+    python benchmarks/bench_detector.py --env GalilAI/Humanoid-v0 --throughput-only --repeats 10
 """
 
 from __future__ import annotations
@@ -25,16 +27,30 @@ from mujoco import rollout as mj_rollout
 import galilai_envs  # noqa: F401
 from galilai_detect import GalilAIDetector
 from galilai_detect.backends import MujocoBackend
+from galilai_envs.robots import ROBOTS
+
+HOPPER = "GalilAI/Hopper-v0"
+#: every GalilAI MuJoCo robot (``--env all``)
+ALL_ENVS = [HOPPER, "GalilAI/Walker2d-v0", "GalilAI/HalfCheetah-v0", *(r.env_id for r in ROBOTS.values())]
+
+
+def make(env_id: str, **do: float) -> gym.Env:
+    # No early termination where the env has it: both backends then simulate every frame of every experiment.
+    try:
+        return gym.make(env_id, do=do, terminate_when_unhealthy=False)
+    except TypeError:  # a robot that never terminates early (HalfCheetah, Swimmer, ...) has no such argument
+        return gym.make(env_id, do=do)
 
 
 def hopper(**do: float) -> gym.Env:
-    # No early termination: both backends then simulate every frame of every experiment.
-    return gym.make("GalilAI/Hopper-v0", do=do, terminate_when_unhealthy=False)
+    return make(HOPPER, **do)
 
 
-def backend_throughput(repeats: int) -> None:
-    envs = [hopper(mass=float(m)) for m in np.linspace(0.2, 2.0, 10)]
-    actions = np.random.default_rng(0).uniform(-1, 1, (20, 60, 3))
+def backend_throughput(repeats: int, env_id: str = HOPPER) -> float:
+    """Prints and returns the backend's rate as a share of bare ``mujoco.rollout``'s on ``env_id``."""
+    envs = [make(env_id, mass=float(m)) for m in np.linspace(0.2, 2.0, 10)]
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    actions = np.random.default_rng(0).uniform(low, high, (20, 60, len(low)))
     backend = MujocoBackend([MujocoBackend.copy_env(e) for e in envs])
     models, initial, control = backend.rollout_inputs(actions)
     nthread = os.cpu_count() or 1
@@ -52,9 +68,11 @@ def backend_throughput(repeats: int) -> None:
     pool.close()
     backend.close()
     b, o = min(bare), min(ours)
-    print(f"1. backend, one paper CEM iteration ({env_steps} env steps, {nthread} threads, best of {repeats})")
+    print(f"1. backend on {env_id}, one paper CEM iteration ({env_steps} env steps, {nthread} threads, "
+          f"best of {repeats}; {load_average()})")
     print(f"   bare mujoco.rollout   {b * 1e3:8.1f} ms  {env_steps / b:10,.0f} env steps/s")
     print(f"   MujocoBackend.rollout {o * 1e3:8.1f} ms  {env_steps / o:10,.0f} env steps/s   ratio {b / o:.3f}x of bare")
+    return b / o
 
 
 def protocol(backend: str, train: list[gym.Env], test: gym.Env) -> tuple[float, float, float, object]:
@@ -82,10 +100,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--skip-step-loop", action="store_true", help="skip the slow step-loop protocol run")
+    parser.add_argument("--env", nargs="+", default=[HOPPER], help="env ids of part 1, or 'all' (default: Hopper)")
+    parser.add_argument("--throughput-only", action="store_true", help="only part 1 (parts 2-3 are Hopper's)")
     args = parser.parse_args()
     print(f"[{load_average()}]")
-    backend_throughput(args.repeats)
-    full_protocol(args.skip_step_loop)
+    for env_id in ALL_ENVS if args.env == ["all"] else args.env:
+        backend_throughput(args.repeats, env_id)
+    if not args.throughput_only:
+        full_protocol(args.skip_step_loop)
     print(f"[{load_average()}]")
 
 
