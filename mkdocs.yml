@@ -78,6 +78,7 @@ nav:
       - TriFinger push: environments/trifinger-push.md
       - Fetch push: environments/fetch-push.md
       - Your own robot: environments/your-robot.md
+      - Detection on every robot: environments/detection.md
   - Detectors:
       - GalilAI: detectors/galilai.md
       - "GalilAI: which experiments detect": detectors/galilai-ablation.md
