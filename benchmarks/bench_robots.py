@@ -188,6 +188,29 @@ def tallies(rows: list[dict]) -> dict[str, tuple[int, int]]:
     return out
 
 
+#: pane -> its shipped quick sweep (none: a measurement beside it)
+QUICK = {"Ant": "ant-gravity-mass-quick", "Humanoid": "humanoid-gravity-mass-quick",
+         "HumanoidStandup": "humanoidstandup-gravity-mass-quick", "Swimmer": "swimmer-gravity_x-mass-quick",
+         "Reacher": "reacher-damping-mass-quick", "Pusher": "pusher-object_mass-mass-quick",
+         "InvertedPendulum": "invertedpendulum-gravity-mass-quick",
+         "InvertedDoublePendulum": "inverteddoublependulum-gravity-mass-quick"}
+
+
+def markdown(paths: list[Path]) -> None:
+    """One Markdown table row per pane: robot, quick pane, seeds, false positives, 25% and 50% detection."""
+    rows = [json.loads(line) for p in paths for line in p.read_text().splitlines()]
+    done = {tuple(r["group"]) for r in rows if r.get("done")}
+    for pane in [p for p in PANES if any(g[0] == p for g in done)]:
+        groups = {g for g in done if g[0] == pane}
+        tests = [r for r in rows if tuple(r["group"]) in groups and r.get("kind") in ("id", "shift")]
+        meta = [r for r in rows if tuple(r["group"]) in groups and r.get("kind") == "probes"]
+        t = tallies(tests)
+        seen, _, unseen = PANES[pane]
+        name = f"`{QUICK[pane]}`" if pane in QUICK else f"({next(iter(unseen))} vs {seen}, no shipped pane)"
+        print(f"| {pane.split('/')[0]} | {name} | {len(groups)} | " + " | ".join(_rate(*t[k]) for k in ("fp", "25%", "50%"))
+              + f" | {np.mean([m['fit_time'] for m in meta]):.0f} |")
+
+
 def report(paths: list[Path]) -> None:
     rows = [json.loads(line) for p in paths for line in p.read_text().splitlines()]
     done = {tuple(r["group"]) for r in rows if r.get("done")}
@@ -232,10 +255,11 @@ if __name__ == "__main__":
     parser.add_argument("--probes", type=int, default=59, help="calibration probes per fit")
     parser.add_argument("--out", default="docs/results/robots/robots.jsonl")
     parser.add_argument("--report", nargs="+", default=None, help="only print the report of JSON-lines files")
+    parser.add_argument("--markdown", action="store_true", help="with --report: the docs page's table rows")
     parser.add_argument("--motion", action="store_true", help="only fit and print how far the experiments move")
     a = parser.parse_args()
     if a.report:
-        report([Path(p) for p in a.report])
+        (markdown if a.markdown else report)([Path(p) for p in a.report])
     elif a.motion:
         motion_only(a.robots, a.seeds, a.probes)
     else:
