@@ -96,7 +96,7 @@ def detection(seed: int, gif: str | None) -> None:
             print(f"    (experiment in the belief set and the test env written to {render_detection(paper, test_env, paper.detect(test_env), gif)})")
     print(f"\n  score: the {cal.statistic} statistic (higher = more OOTD): under each of 40 experiments, how far the "
           "test env's\n  trajectory lies from its two nearest training masses', over how well those interpolate each "
-          "other;\n  OOTD when it exceeds the threshold the probes set (p-value at most "
+          "other,\n  averaged over the middle half of the 40; OOTD when it exceeds the threshold the probes set (p-value at most "
           f"{cal.level:.3f}, the conditional guarantee's level for alpha = {detector.alpha}).\n  paper rule: the "
           "paper's verdict, OOTD when its second search leaves the test env alone in its cluster\n  "
           "(GalilAIDetector(verdict='paper'), no stated false-alarm rate).")
