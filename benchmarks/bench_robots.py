@@ -1,7 +1,7 @@
 """The calibrated default's false positives and power on the eight robots of ``galilai_envs.robots``.
 
-Per robot and seed: ``GalilAIDetector()`` with its defaults (the ``local_views`` statistic, 17
-training values placed by outcome, the conditional guarantee) but ``--probes`` calibration probes
+Per robot and seed: ``GalilAIDetector()`` with its defaults (its statistic, its training values
+placed by outcome, the conditional guarantee) but ``--probes`` calibration probes
 and no held-out check, fitted by ``fit(dist)`` on a ``TaskDistribution`` of the robot's seen factor
 over its pane's range; then its verdict on test envs drawn per fifth of that range, as
 ``bench_power.py`` draws them (its ``cases``): ``--n-id`` in-distribution envs per fifth and
