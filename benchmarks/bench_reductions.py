@@ -68,10 +68,10 @@ def perception_cases(n_id: int, repeats: int, seed: int) -> list[dict]:
 
 def pane_setup(pane: str, n_id: int, repeats: int, seed: int) -> tuple[str, tuple[float, float], list[dict]]:
     if pane == "perception":
-        seen, rng_, _ = PERCEPTION
-        return seen, rng_, perception_cases(n_id, repeats, seed)
-    seen, rng_, _ = PANES[pane]
-    return seen, rng_, cases(pane, n_id, repeats, seed)
+        seen, span, _ = PERCEPTION
+        return seen, span, perception_cases(n_id, repeats, seed)
+    seen, span, _ = PANES[pane]
+    return seen, span, cases(pane, n_id, repeats, seed)
 
 
 def run(args: argparse.Namespace) -> None:

@@ -30,7 +30,7 @@ import bench_power  # benchmarks/, the script's own directory
 import gymnasium as gym
 import mujoco
 import numpy as np
-from bench_power import FIFTHS, cases
+from bench_power import FIFTHS, _done, cases
 from bench_verdict import clopper_pearson
 
 import galilai_envs  # noqa: F401
@@ -111,12 +111,6 @@ def motion(det: GalilAIDetector, robot: str) -> dict:
     out["at_limit_share"] = {model.joint(j).name: float(at_limit[i] / plans.shape[0] / plans.shape[1])
                              for i, j in enumerate(limited)}
     return out
-
-
-def _done(path: Path) -> set[tuple]:
-    if not path.exists():
-        return set()
-    return {tuple(r["group"]) for r in map(json.loads, path.read_text().splitlines()) if r.get("done")}
 
 
 def run(args: argparse.Namespace) -> None:

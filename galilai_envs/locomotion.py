@@ -88,6 +88,21 @@ def check_nominals(writer: MujocoFactorWriter, model: mujoco.MjModel, specs: Map
                              f"give it a FactorSpec with nominal {read[name]:g} (dataclasses.replace(spec, nominal=...))")
 
 
+def refusals_and_arguments(base: str) -> str:
+    """The docstring sections every causal MuJoCo env shares: what it refuses, and its arguments
+    (the base env ``base``'s own passed through)."""
+    return f"""Unknown factors or option keys, values out of bounds, NaN or infinity and wrong types raise
+`ValueError` and leave the env as it was.
+
+## Arguments
+
+| argument | default | meaning |
+|---|---|---|
+| `do` | `None` | factor values set at construction |
+| `randomize` | `None` | factor name -> `(low, high)` range drawn at every reset |
+| `**kwargs` | | passed to `{base}` |"""
+
+
 def _docstring(name: str, base: str, summary: str) -> str:
     return f"""## Description
 
@@ -116,16 +131,7 @@ experiments called wind.
 
 {intervention_table(f"GalilAI/{name}-v0", '"gravity": -19.6', '"mass": 1.5', '"mass": (0.2, 2.0)')}
 
-Unknown factors or option keys, values out of bounds, NaN or infinity and wrong types raise
-`ValueError` and leave the env as it was.
-
-## Arguments
-
-| argument | default | meaning |
-|---|---|---|
-| `do` | `None` | factor values set at construction |
-| `randomize` | `None` | factor name -> `(low, high)` range drawn at every reset |
-| `**kwargs` | | passed to `{base}` |
+{refusals_and_arguments(base)}
 
 ## Version history
 

@@ -26,7 +26,7 @@ from gymnasium.envs.mujoco.reacher_v5 import ReacherEnv
 from gymnasium.envs.mujoco.swimmer_v5 import SwimmerEnv
 
 from galilai_envs.factors import FactorSpec, factor_table, intervention_table, specs_by_name
-from galilai_envs.locomotion import CausalMujocoMixin
+from galilai_envs.locomotion import CausalMujocoMixin, refusals_and_arguments
 from galilai_envs.mujoco_factors import FLUID_FACTORS, LOCOMOTION_FACTORS, FactorTarget
 
 __all__ = ["Robot", "ROBOTS", "robot_docstring", "CausalAntEnv", "CausalHumanoidEnv", "CausalHumanoidStandupEnv",
@@ -216,16 +216,7 @@ Left out:
 {intervention_table(robot.env_id, f'"{example}": {value}', f'"{example}": {value}',
                     f'"{example}": ({spec.nominal:g}, {value})')}
 
-Unknown factors or option keys, values out of bounds, NaN or infinity and wrong types raise
-`ValueError` and leave the env as it was.
-
-## Arguments
-
-| argument | default | meaning |
-|---|---|---|
-| `do` | `None` | factor values set at construction |
-| `randomize` | `None` | factor name -> `(low, high)` range drawn at every reset |
-| `**kwargs` | | passed to `{base}` |
+{refusals_and_arguments(base)}
 
 ## Version history
 
