@@ -26,6 +26,7 @@ seed on the same versions gives the same policy bit for bit.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -68,8 +69,20 @@ DEPARTURES: dict[str, tuple[dict[str, Any], str]] = {
 }
 
 
-def hyperparameters(robot: str) -> tuple[dict[str, Any], str]:
+#: SB3's PPO defaults (the PPO paper's MuJoCo settings: 2048-step rollouts, 64-64 tanh MLPs).
+SB3_PPO: dict[str, Any] = dict(n_steps=2048, batch_size=64, gamma=0.99, learning_rate=3e-4, ent_coef=0.0,
+                               clip_range=0.2, n_epochs=10, gae_lambda=0.95, max_grad_norm=0.5, vf_coef=0.5,
+                               policy=dict())
+
+
+def hyperparameters(robot: str, which: str = "shipped") -> tuple[dict[str, Any], str]:
     """The PPO settings a robot is trained with, and where they come from."""
+    if which == "zoo":
+        return dict(ZOO_PPO[robot]), "rl-zoo3 2.9.2 ppo.yml"
+    if which == "sb3":
+        return dict(SB3_PPO), "SB3 PPO defaults"
+    if which != "shipped":
+        raise SystemExit(f"unknown --hyperparameters {which!r}; known: shipped, zoo, sb3")
     if robot in DEPARTURES:
         hp, why = DEPARTURES[robot]
         return dict(hp), f"SB3 PPO defaults: {why}"
@@ -91,6 +104,11 @@ class Args:
     out: str = str(DATA)  # where the policy directories go
     figures: str = str(FIGURES)
     shrink_only: bool = False  # only re-save existing policies without optimizer state (no training)
+    hyperparameters: str = "shipped"  # "shipped" (the table below), "zoo" (RL Zoo's) or "sb3" (SB3's PPO defaults)
+    lr_schedule: str = "constant"  # "constant" or "linear" (annealed to zero over the run, as PPO's MuJoCo runs)
+    select: str = "final"  # "final" (the last weights) or "best" (the evaluation with the highest mean return
+    #                        over the training range; its observation statistics with it)
+    range_points: int = 10  # masses evenly spaced over the training range at each evaluation
 
 
 def parse_args() -> Args:
@@ -136,6 +154,18 @@ def evaluate(model: Any, obs_mean: np.ndarray, obs_var: np.ndarray, env_id: str,
     return returns
 
 
+def range_returns(model: Any, obs_mean: np.ndarray, obs_var: np.ndarray, envs: list[Any], seed: int,
+                  clip: float = 10.0, eps: float = 1e-8) -> np.ndarray:
+    """One deterministic episode in each env (masses spread over the training range), in lockstep."""
+    from galilai_detect.harm import episode_returns
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        x = np.clip((obs - obs_mean) / np.sqrt(obs_var + eps), -clip, clip).astype(np.float32)
+        return model.predict(x, deterministic=True)[0]
+
+    return episode_returns(act, envs, 1, seed=seed)[:, 0]
+
+
 def train(robot: str, args: Args) -> dict[str, Any]:
     """Train one robot's policy; write its files; return its training record."""
     import stable_baselines3
@@ -149,13 +179,22 @@ def train(robot: str, args: Args) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     env_id = ENV_IDS[robot]
-    hp, source = hyperparameters(robot)
-    used = dict(hp)
+    hp, source = hyperparameters(robot, args.hyperparameters)
+    used = dict(hp, lr_schedule=args.lr_schedule)
     pk = policy_kwargs(hp.pop("policy"))
+    if args.lr_schedule == "linear":
+        lr0 = hp["learning_rate"]
+        hp["learning_rate"] = lambda remaining: lr0 * remaining  # SB3 passes the share of training left
+    elif args.lr_schedule != "constant":
+        raise SystemExit(f"unknown --lr-schedule {args.lr_schedule!r}; known: constant, linear")
+    if args.select not in ("final", "best"):
+        raise SystemExit(f"unknown --select {args.select!r}; known: final, best")
     dist = TaskDistribution(env_id, {"mass": (args.mass_low, args.mass_high)})
+    range_envs = dist.grid_envs(args.range_points)  # the training range, evenly: what "best" is judged on
     venv = VecNormalize(dist.make_vec_env(n_envs=1, seed=args.seed), gamma=hp["gamma"])
     model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, policy_kwargs=pk, **hp)
     curve: list[dict[str, float]] = []
+    best: dict[str, Any] = {"range_mean": -np.inf}
     start = time.perf_counter()
 
     class Curve(BaseCallback):
@@ -178,17 +217,32 @@ def train(robot: str, args: Args) -> dict[str, Any]:
         def _evaluate(self) -> None:
             rms = venv.obs_rms
             r = evaluate(model, rms.mean, rms.var, env_id, args.eval_episodes, seed=10_000)
+            over_range = range_returns(model, rms.mean, rms.var, range_envs, seed=20_000)
             recent = [x for _, x in self.train_returns[-20:]]
             curve.append({"step": self.num_timesteps, "eval_mean": float(np.mean(r)), "eval_std": float(np.std(r)),
+                          "range_mean": float(np.mean(over_range)), "range_returns": over_range.round(2).tolist(),
                           "train_mean": float(np.mean(recent)) if recent else float("nan"),
                           "wall_s": time.perf_counter() - start})
+            if args.select == "best" and curve[-1]["range_mean"] > best["range_mean"]:
+                best.update(range_mean=curve[-1]["range_mean"], step=self.num_timesteps, obs_rms=copy.deepcopy(rms),
+                            weights=copy.deepcopy(model.policy.state_dict()))
             print(f"{robot} {self.num_timesteps:>8d} steps  nominal return {np.mean(r):8.1f} +- {np.std(r):6.1f}  "
-                  f"training episodes {curve[-1]['train_mean']:8.1f}  {curve[-1]['wall_s']:7.0f} s", flush=True)
+                  f"over the range {curve[-1]['range_mean']:8.1f}  training episodes {curve[-1]['train_mean']:8.1f}  "
+                  f"{curve[-1]['wall_s']:7.0f} s", flush=True)
 
     callback = Curve()
     model.learn(total_timesteps=args.timesteps, callback=callback)
-    callback._evaluate()
+    if curve[-1]["step"] != callback.num_timesteps:
+        callback._evaluate()
     wall = time.perf_counter() - start
+    selected = args.timesteps
+    if args.select == "best" and best["step"] != callback.num_timesteps:
+        # ship the best evaluation's weights and the observation statistics they were trained with
+        selected = best["step"]
+        model.policy.load_state_dict(best["weights"])
+        venv.obs_rms = best["obs_rms"]
+        callback._evaluate()  # the shipped policy's own row closes the curve (the tests check it)
+        curve[-1]["step"], curve[-1]["selected"] = selected, True
 
     out = Path(args.out) / robot
     out.mkdir(parents=True, exist_ok=True)
@@ -198,6 +252,7 @@ def train(robot: str, args: Args) -> dict[str, Any]:
     (out / "distribution.json").write_text(dist.to_json() + "\n")
     record = {"robot": robot, "env_id": env_id, "algorithm": "PPO", "timesteps": args.timesteps, "seed": args.seed,
               "hyperparameters": used, "hyperparameters_source": source, "rl_zoo_hyperparameters": ZOO_PPO[robot],
+              "select": args.select, "selected_step": selected,
               "wall_time_s": round(wall, 1), "load_average": os.getloadavg(),
               "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                            "python": platform.python_version()},
