@@ -55,15 +55,20 @@ class Args:
     results: str = str(ROOT / "docs" / "results")  # stored detection runs to join on
     out: str = str(ROOT / "docs" / "results" / "harm")
     reuse: bool = False  # take the returns from a previous run's returns.json (rejoin and redraw only)
+    passive: str = "pedm,knn"  # passive detectors joined per cell ("" for none)
+    passive_fit: int = 40  # training-distribution episodes a passive detector is fitted on
+    passive_calibration: int = 59  # held-out ones its per-episode alarm threshold is calibrated on
+    passive_window: int = 10  # the window mean its alarm reads
 
 
 def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
+        names = sorted({f"--{f.name}", f"--{f.name.replace('_', '-')}"}, key=len, reverse=True)  # both spellings
         if isinstance(f.default, bool):
-            parser.add_argument(f"--{f.name}", action="store_true")
+            parser.add_argument(*names, dest=f.name, action="store_true")
         else:
-            parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+            parser.add_argument(*names, dest=f.name, type=type(f.default), default=f.default)
     return Args(**vars(parser.parse_args()))
 
 
@@ -89,12 +94,16 @@ def pane_cells(pane: dict[str, Any]) -> list[tuple[float, float, bool]]:
 def stored_rows(results: Path, pane_name: str) -> dict[str, list[dict[str, str]]]:
     """Finished detection rows of the stored runs of the full pane, by detector label (a label's
     rows come from the newest run that has it: ``verdicts/`` before ``full/``, then subgrid runs,
-    then the pane's ``-quick`` run, whose cells are a few of the pane's and whose searches are reduced)."""
+    then the pane's ``-quick`` run, whose cells are a few of the pane's and whose searches are reduced;
+    the ten-seed runs of ``panes10/`` and ``default/`` under labels of their own)."""
     by_label: dict[str, list[dict[str, str]]] = {}
     runs = [results / folder / pane_name for folder in ("verdicts", "full")]
     runs += sorted((results / "full").glob(f"{pane_name}-*-subgrid"))  # partial runs of one detector
     runs += [results / "verdicts" / f"{pane_name}-quick"]  # the smoke runs: a few of the pane's cells
-    for run in runs:
+    # the full panes at the paper's ten seeds: the shipped sweep's calibrated entry, and the default
+    # detector fitted on the distribution (``fit(dist)``, as a user fits it)
+    tens = {results / "panes10" / pane_name: " (10 seeds)", results / "default" / f"{pane_name}-default": ""}
+    for run in [*runs, *tens]:
         csv_path = run / "results.csv"
         if not csv_path.is_file():
             continue
@@ -107,8 +116,44 @@ def stored_rows(results: Path, pane_name: str) -> dict[str, list[dict[str, str]]
         for label, rows in here.items():
             if quick and label in by_label:
                 continue  # the pane's full run has this detector
-            by_label.setdefault(f"{label} (quick)" if quick else label, rows)
+            by_label.setdefault(f"{label} (quick)" if quick else label + tens.get(run, ""), rows)
     return by_label
+
+
+def passive_rows(policy: Any, env_id: str, seen: tuple[str, float, float], points: list[dict[str, float]],
+                 cells: list[tuple[float, float, bool]], args: Args) -> dict[str, list[dict[str, str]]]:
+    """Each passive detector's verdict on every cell, in the stored runs' row format.
+
+    The detector watches the reference policy's first episode in the cell (deterministic actions,
+    reset seed ``args.seed``), the shift in force from the first step, as a monitor would on a
+    deployment that starts in the shifted env. It is fitted on ``passive_fit`` episodes of the
+    pane's training distribution and alarms once the window mean of its per-step score exceeds a
+    threshold calibrated on ``passive_calibration`` held-out episodes at a per-episode false-alarm
+    rate of 0.05 (the OOTD verdicts' alpha). A cell is flagged when its episode alarms; its score
+    is the episode's largest window mean over that threshold.
+    """
+    from galilai_detect.passive import WindowMean, calibrate_scores, collect_transitions
+    from galilai_detect.passive.calibration import aggregate_scores
+    from galilai_detect.registry import make_passive_detector
+    from galilai_envs import TaskDistribution
+
+    factor, lo, hi = seen
+    dist = TaskDistribution(env_id, {factor: (lo, hi)})
+    train = collect_transitions(dist.make(), policy, args.passive_fit, seed=args.seed + 1)
+    cal = collect_transitions(dist.make(), policy, args.passive_calibration, seed=args.seed + 2)
+    episodes = [collect_transitions(gym.make(env_id, do=p), policy, 1, seed=args.seed) for p in points]
+    out: dict[str, list[dict[str, str]]] = {}
+    for name in [n for n in args.passive.split(",") if n]:
+        detector = make_passive_detector(name, seed=args.seed).fit(train)
+        window = WindowMean(args.passive_window)
+        threshold = calibrate_scores(detector.score(cal), cal, alpha=0.05, per="episode", aggregate=window)
+        rows = []
+        for (s, u, ind), ep in zip(cells, episodes, strict=True):
+            peak = float(aggregate_scores(detector.score(ep), ep, window).max())
+            rows.append({"seen_value": str(s), "unseen_value": str(u), "in_distribution": str(ind), "seed": "0",
+                         "is_ootd": str(peak > threshold.threshold), "score": str(peak / threshold.threshold)})
+        out[f"{name} (passive)"] = rows
+    return out
 
 
 def judge(rows: list[dict[str, str]], harm: dict[tuple[float, float], dict[str, Any]]) -> dict[str, Any]:
@@ -163,7 +208,12 @@ def plot_robot(robot: str, curve: tuple[np.ndarray, np.ndarray], threshold: floa
     for name, pane in panes.items():
         dets = detections.get(name, {})
         n = 1 + len(dets)
-        fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 3.4), squeeze=False)
+        ncols = min(4, n)  # rows of at most four panels: a page-wide figure stays readable
+        nrows = -(-n // ncols)
+        fig, grid = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.4 * nrows), squeeze=False)
+        for ax in grid.ravel()[n:]:
+            ax.set_visible(False)
+        axes = grid.ravel()[:n].reshape(1, n)
         seen, unseen = pane["seen_values"], pane["unseen_values"]
         ratio = np.array([[pane["cells"][(s, u)]["ratio"] for s in seen] for u in unseen])
         im = axes[0, 0].imshow(ratio, origin="lower", aspect="auto", cmap="RdYlGn", vmin=0, vmax=1.2)
@@ -186,10 +236,11 @@ def plot_robot(robot: str, curve: tuple[np.ndarray, np.ndarray], threshold: floa
             axes[0, k].set_title(f"{label}: detection rate{blank}", fontsize=8)
             fig.colorbar(im, ax=axes[0, k], fraction=0.046)
         for ax in axes[0]:
-            ax.set_xticks(range(len(seen)), [f"{s:g}" for s in seen], fontsize=6, rotation=90)
-            ax.set_yticks(range(len(unseen)), [f"{u:g}" for u in unseen], fontsize=6)
+            ax.set_xticks(range(len(seen)), [f"{s:.3g}" for s in seen], fontsize=6, rotation=90)
+            ax.set_yticks(range(len(unseen)), [f"{u:.3g}" for u in unseen], fontsize=6)
             ax.set_xlabel(pane["seen_factor"], fontsize=7)
-        axes[0, 0].set_ylabel(pane["unseen_factor"], fontsize=7)
+        for ax in grid[:, 0]:
+            ax.set_ylabel(pane["unseen_factor"], fontsize=7)
         fig.suptitle(name, fontsize=9)
         fig.tight_layout()
         fig.savefig(out / f"{name}-harm.png", dpi=120)
@@ -257,6 +308,9 @@ def study(robot: str, args: Args) -> dict[str, Any]:
             for (s, u), c in info.items():
                 w.writerow([s, u, c["in_distribution"], f"{c['mean_return']:.6g}", f"{c['ratio']:.4f}", c["harmful"]])
         detections[name] = stored_rows(Path(args.results), name)
+        if args.passive:
+            seen = (spec["seen"]["factor"], float(min(spec["seen"]["train"])), float(max(spec["seen"]["train"])))
+            detections[name].update(passive_rows(policy, env_id, seen, points, cells, args))
         judged[name] = {label: judge(rows, info) for label, rows in detections[name].items()}
     cache.setdefault(f"wall_time_s|{tag}", time.perf_counter() - t0)  # the measuring run's, kept on reuse
     wall = float(cache[f"wall_time_s|{tag}"])
