@@ -292,19 +292,26 @@ def plot_curve(record: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     steps = np.array([s for s, _ in record["train_returns"]])
     rets = np.array([r for _, r in record["train_returns"]])
-    c = record["learning_curve"]
-    fig, ax = plt.subplots(figsize=(3.4, 2.4), dpi=150, constrained_layout=True)
+    c = [x for x in record["learning_curve"] if not x.get("selected")]  # the shipped row repeats an evaluation
+    fig, ax = plt.subplots(figsize=(3.4, 2.6), dpi=150, constrained_layout=True)
     if len(rets):
         k = min(20, len(rets))
         smooth = np.convolve(rets, np.ones(k) / k, mode="valid")
-        ax.plot(steps[k - 1:] / 1e6, smooth, lw=0.8, color="0.6", label="training (mass 0.2-2.0x)")
+        ax.plot(steps[k - 1:] / 1e6, smooth, lw=0.8, color="0.6", label="training episodes (mass 0.2-2.0x)")
     ax.errorbar([x["step"] / 1e6 for x in c], [x["eval_mean"] for x in c], yerr=[x["eval_std"] for x in c],
-                lw=1.0, ms=2, marker="o", capsize=1.5, label="nominal mass, deterministic")
+                lw=1.0, ms=2, marker="o", capsize=1.5, label="nominal mass (deterministic)")
+    if all("range_mean" in x for x in c):
+        ax.plot([x["step"] / 1e6 for x in c], [x["range_mean"] for x in c], lw=1.0, ms=2, marker="s",
+                label="10 masses over the range")
+    if record.get("select") == "best":
+        ax.axvline(record["selected_step"] / 1e6, color="k", lw=0.6, ls=":", label="shipped weights")
     ax.set_xlabel("environment steps (millions)", fontsize=8)
     ax.set_ylabel("episode return", fontsize=8)
     ax.set_title(f"PPO on {record['env_id']}", fontsize=8)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=6, frameon=False)
+    low, high = ax.get_ylim()
+    ax.set_ylim(low, high + 0.55 * (high - low))  # headroom: the legend sits above the curves, hiding none
+    ax.legend(fontsize=5.5, frameon=False, loc="upper left")
     fig.savefig(path)
     plt.close(fig)
 
