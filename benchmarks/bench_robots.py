@@ -1,8 +1,8 @@
 """The calibrated default's false positives and power on the eight robots of ``galilai_envs.robots``.
 
 Per robot and seed: ``GalilAIDetector()`` with its defaults (its statistic, its training values
-placed by outcome, the conditional guarantee) but ``--probes`` calibration probes
-and no held-out check, fitted by ``fit(dist)`` on a ``TaskDistribution`` of the robot's seen factor
+placed by outcome, the conditional guarantee) with ``--probes`` calibration probes (default: the
+detector's own 158) and no held-out check, fitted by ``fit(dist)`` on a ``TaskDistribution`` of the robot's seen factor
 over its pane's range; then its verdict on test envs drawn per fifth of that range, as
 ``bench_power.py`` draws them (its ``cases``): ``--n-id`` in-distribution envs per fifth and
 ``--repeats`` envs per fifth for the unseen factor shifted by -50%, -25%, +25% and +50% of its
@@ -14,8 +14,8 @@ group is never run again), with how far the experiments move the robot (``motion
 displacement of the bodies named in ``MOTION_BODIES`` over the learned experiment's plans on the
 nominal env, and the share of plans after which a Humanoid's torso is below 1 m, fallen).
 
-    python benchmarks/bench_robots.py --out docs/results/robots/robots.jsonl --seeds 0 1
-    python benchmarks/bench_robots.py --report docs/results/robots/robots.jsonl
+    python benchmarks/bench_robots.py --out docs/results/robots/robots-25.jsonl --seeds 0 1
+    python benchmarks/bench_robots.py --report docs/results/robots/robots-25.jsonl
 """
 
 from __future__ import annotations
@@ -246,7 +246,9 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--n-id", type=int, default=4, help="in-distribution test envs per fifth")
     parser.add_argument("--repeats", type=int, default=1, help="envs per fifth per shift")
-    parser.add_argument("--probes", type=int, default=59, help="calibration probes per fit")
+    parser.add_argument("--probes", type=int, default=158,
+                        help="calibration probes per fit (the default detector's count at alpha 0.05; under the "
+                             "conditional guarantee 59 makes the largest probe statistic the threshold)")
     parser.add_argument("--out", default="docs/results/robots/robots.jsonl")
     parser.add_argument("--report", nargs="+", default=None, help="only print the report of JSON-lines files")
     parser.add_argument("--markdown", action="store_true", help="with --report: the docs page's table rows")

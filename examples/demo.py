@@ -2,7 +2,7 @@
 
 Part 1 replays the same open-loop actions under gravity and wind interventions: every difference
 in the trajectory is the factor's effect. Part 2 fits the default GalilAI detector on Hoppers of
-varied mass (the training distribution of a transfer policy): 17 training masses placed where the
+varied mass (the training distribution of a transfer policy): 25 training masses placed where the
 outcome moves fast, its verdict calibrated on 158 fresh Hoppers of that distribution so that, with
 probability 0.9, this fit's false-positive rate is at most 5%, and that rate measured on 100 more.
 It then asks about test envs: some of a mass it never saw (in distribution) and some with a factor

@@ -45,7 +45,7 @@ __all__ = ["GalilAIDetector"]
 #: The calibrated verdict's default test statistic (see :mod:`galilai_detect.galilai.statistics`).
 DEFAULT_STATISTIC = "local_views_iqm"
 #: Training envs per seen factor a views statistic's fit of a distribution takes by default.
-VIEWS_GRID = 17
+VIEWS_GRID = 25
 
 
 class GalilAIDetector(ActiveDetector):
@@ -90,11 +90,10 @@ class GalilAIDetector(ActiveDetector):
             ``"marginal"``: at most ``alpha`` on average over fits (the threshold one probe lower, and
             19 probes enough for 0.05).
         delta: the conditional guarantee's ``delta``, in (0, 1).
-        grid_size: training envs per seen factor when ``fit`` gets a distribution. Default: 17 for
+        grid_size: training envs per seen factor when ``fit`` gets a distribution. Default: 25 for
             a statistic of the views alone (its fit costs two search iterations, and a denser grid
-            is what evens its power over the seen range: see the docs' measurements; 25 reaches
-            further on Walker2d's lightest fifth but breaks a robot whose seen factor barely acts);
-            the paper's 9 otherwise.
+            is what evens its power over the seen range: Walker2d's lightest fifth needs 25, see
+            the docs' measurements); the paper's 9 otherwise.
         placement: where: ``"even"`` (the paper's evenly spaced values) or ``"outcome"`` (closer
             where the outcome moves fast: :mod:`~galilai_detect.galilai.placement`). Default:
             ``"outcome"`` for a statistic of the views alone, ``"even"`` otherwise.
@@ -116,7 +115,7 @@ class GalilAIDetector(ActiveDetector):
     Example::
 
         dist = TaskDistribution("GalilAI/Hopper-v0", {"mass": (0.2, 2.0)})
-        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 17 training envs, 158 probes
+        detector = GalilAIDetector(alpha=0.05).fit(dist, seed=0)   # 25 training envs, 158 probes
         print(detector.calibration.held_out)                      # this fit's rate on 100 held-out envs
         detection = detector.detect(test_env)
         detection.is_ootd, detection.score, detection.info["p_value"]
