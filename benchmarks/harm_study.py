@@ -380,16 +380,22 @@ def training_table() -> str:
     from galilai_detect import policies
 
     zoo = {"hopper": 2410, "walker2d": 3479, "halfcheetah": 5819}  # RL Zoo's PPO benchmark, v3 envs, 1M steps
-    rows = ["| robot | hyperparameters | steps | wall time | nominal return (5 episodes) | RL Zoo PPO | ratio |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| robot | hyperparameters | steps (shipped weights at) | wall time | nominal return (5 episodes) | "
+            "mean over the training range | RL Zoo PPO | ratio |",
+            "|---|---|---|---|---|---|---|---|"]
     for robot, env_id in ROBOTS.items():
         if env_id not in policies.available():
-            rows.append(f"| {robot} | not shipped | | | | {zoo[robot]} | |")
+            rows.append(f"| {robot} | not shipped | | | | | {zoo[robot]} | |")
             continue
         t = policies.load(env_id).training
         last = t["learning_curve"][-1]
-        rows.append(f"| {robot} | {t['hyperparameters_source'].split(':')[0]} | {t['timesteps']:,} | "
-                    f"{t['wall_time_s'] / 60:.0f} min | {last['eval_mean']:.0f} +- {last['eval_std']:.0f} | "
+        source = t["hyperparameters_source"].split(":")[0]
+        if t["hyperparameters"].get("lr_schedule", "constant") != "constant":
+            source += f", {t['hyperparameters']['lr_schedule']} learning rate"
+        at = f" ({t['selected_step']:,})" if t.get("selected_step", t["timesteps"]) != t["timesteps"] else ""
+        over = f"{last['range_mean']:.0f}" if "range_mean" in last else "-"
+        rows.append(f"| {robot} | {source} | {t['timesteps']:,}{at} | "
+                    f"{t['wall_time_s'] / 60:.0f} min | {last['eval_mean']:.0f} +- {last['eval_std']:.0f} | {over} | "
                     f"{zoo[robot]} | {last['eval_mean'] / zoo[robot]:.2f} |")
     return "\n".join(rows) + "\n"
 
