@@ -1,8 +1,10 @@
 """Reference transfer policies: one trained Stable-Baselines3 policy per locomotion robot.
 
-Each policy was trained with ``benchmarks/train_reference_policies.py`` (PPO, RL Zoo's tuned
-hyperparameters, 1M steps, seed 0) on the randomised training distribution of the shipped panes:
-body masses drawn uniformly in 0.2-2.0 x nominal at every reset. The files ship in the package
+Each policy was trained with ``benchmarks/train_reference_policies.py`` (PPO, 1M steps; HalfCheetah
+with RL Zoo's tuned hyperparameters, Hopper and Walker2d with SB3's PPO defaults, a linearly
+annealed learning rate and the weights of their best evaluation over the training range; the
+record of each is ``policy.training``) on the randomised training distribution of the shipped
+panes: body masses drawn uniformly in 0.2-2.0 x nominal at every reset. The files ship in the package
 (``galilai_detect/policies/data/<robot>/``), so loading needs no download::
 
     from galilai_detect import policies
