@@ -133,41 +133,24 @@ def policy_kwargs(spec: dict[str, Any]) -> dict[str, Any]:
     return kw
 
 
-def evaluate(model: Any, obs_mean: np.ndarray, obs_var: np.ndarray, env_id: str, episodes: int,
-             seed: int, clip: float = 10.0, eps: float = 1e-8) -> list[float]:
-    """Deterministic returns at nominal factors, observations normalised with frozen statistics."""
-    import gymnasium as gym
+def frozen(model: Any, venv: Any, dist: Any) -> Any:
+    """The model behind its normaliser's current statistics, frozen, as ``policies.load`` ships it."""
+    from galilai_detect.policies import ReferencePolicy
 
-    env = gym.make(env_id)
-    returns = []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        total, done = 0.0, False
-        while not done:
-            x = np.clip((obs - obs_mean) / np.sqrt(obs_var + eps), -clip, clip)
-            action, _ = model.predict(x.astype(np.float32), deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    env.close()
-    return returns
+    rms = venv.obs_rms
+    return ReferencePolicy(model, dist, rms.mean.copy(), rms.var.copy(), float(venv.clip_obs), float(venv.epsilon), {})
 
 
-def range_returns(model: Any, obs_mean: np.ndarray, obs_var: np.ndarray, envs: list[Any], seed: int,
-                  clip: float = 10.0, eps: float = 1e-8) -> np.ndarray:
-    """One deterministic episode in each env (masses spread over the training range), in lockstep."""
+def evaluate(policy: Any, envs: list[Any], episodes: int, seed: int) -> np.ndarray:
+    """Deterministic returns, ``(len(envs), episodes)``: episode ``e`` of every env from ``reset(seed=seed + e)``."""
     from galilai_detect.harm import episode_returns
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        x = np.clip((obs - obs_mean) / np.sqrt(obs_var + eps), -clip, clip).astype(np.float32)
-        return model.predict(x, deterministic=True)[0]
-
-    return episode_returns(act, envs, 1, seed=seed)[:, 0]
+    return episode_returns(policy, envs, episodes, seed=seed)
 
 
 def train(robot: str, args: Args) -> dict[str, Any]:
     """Train one robot's policy; write its files; return its training record."""
+    import gymnasium as gym
     import stable_baselines3
     import torch
     from stable_baselines3 import PPO
@@ -191,6 +174,7 @@ def train(robot: str, args: Args) -> dict[str, Any]:
         raise SystemExit(f"unknown --select {args.select!r}; known: final, best")
     dist = TaskDistribution(env_id, {"mass": (args.mass_low, args.mass_high)})
     range_envs = dist.grid_envs(args.range_points)  # the training range, evenly: what "best" is judged on
+    nominal_env = [gym.make(env_id)]
     venv = VecNormalize(dist.make_vec_env(n_envs=1, seed=args.seed), gamma=hp["gamma"])
     model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, policy_kwargs=pk, **hp)
     curve: list[dict[str, float]] = []
@@ -215,16 +199,16 @@ def train(robot: str, args: Args) -> dict[str, Any]:
             return True
 
         def _evaluate(self) -> None:
-            rms = venv.obs_rms
-            r = evaluate(model, rms.mean, rms.var, env_id, args.eval_episodes, seed=10_000)
-            over_range = range_returns(model, rms.mean, rms.var, range_envs, seed=20_000)
+            policy = frozen(model, venv, dist)
+            r = evaluate(policy, nominal_env, args.eval_episodes, seed=10_000)[0]
+            over_range = evaluate(policy, range_envs, 1, seed=20_000)[:, 0]
             recent = [x for _, x in self.train_returns[-20:]]
             curve.append({"step": self.num_timesteps, "eval_mean": float(np.mean(r)), "eval_std": float(np.std(r)),
                           "range_mean": float(np.mean(over_range)), "range_returns": over_range.round(2).tolist(),
                           "train_mean": float(np.mean(recent)) if recent else float("nan"),
                           "wall_s": time.perf_counter() - start})
             if args.select == "best" and curve[-1]["range_mean"] > best["range_mean"]:
-                best.update(range_mean=curve[-1]["range_mean"], step=self.num_timesteps, obs_rms=copy.deepcopy(rms),
+                best.update(range_mean=curve[-1]["range_mean"], step=self.num_timesteps, obs_rms=copy.deepcopy(venv.obs_rms),
                             weights=copy.deepcopy(model.policy.state_dict()))
             print(f"{robot} {self.num_timesteps:>8d} steps  nominal return {np.mean(r):8.1f} +- {np.std(r):6.1f}  "
                   f"over the range {curve[-1]['range_mean']:8.1f}  training episodes {curve[-1]['train_mean']:8.1f}  "
