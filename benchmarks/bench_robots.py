@@ -249,7 +249,7 @@ if __name__ == "__main__":
     parser.add_argument("--probes", type=int, default=158,
                         help="calibration probes per fit (the default detector's count at alpha 0.05; under the "
                              "conditional guarantee 59 makes the largest probe statistic the threshold)")
-    parser.add_argument("--out", default="docs/results/robots/robots.jsonl")
+    parser.add_argument("--out", default="docs/results/robots/robots-25.jsonl")  # a report pools a file's groups
     parser.add_argument("--report", nargs="+", default=None, help="only print the report of JSON-lines files")
     parser.add_argument("--markdown", action="store_true", help="with --report: the docs page's table rows")
     parser.add_argument("--motion", action="store_true", help="only fit and print how far the experiments move")

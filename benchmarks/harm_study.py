@@ -150,7 +150,7 @@ def passive_rows(policy: Any, env_id: str, seen: tuple[str, float, float], point
         rows = []
         for (s, u, ind), ep in zip(cells, episodes, strict=True):
             peak = float(aggregate_scores(detector.score(ep), ep, window).max())
-            rows.append({"seen_value": str(s), "unseen_value": str(u), "in_distribution": str(ind), "seed": "0",
+            rows.append({"seen_value": str(s), "unseen_value": str(u), "in_distribution": str(ind), "seed": str(args.seed),
                          "is_ootd": str(peak > threshold.threshold), "score": str(peak / threshold.threshold)})
         out[f"{name} (passive)"] = rows
     return out
