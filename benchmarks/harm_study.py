@@ -208,9 +208,9 @@ def plot_robot(robot: str, curve: tuple[np.ndarray, np.ndarray], threshold: floa
     for name, pane in panes.items():
         dets = detections.get(name, {})
         n = 1 + len(dets)
-        ncols = min(4, n)  # rows of at most four panels: a page-wide figure stays readable
+        ncols = min(2, n)  # two panels a row: 7 in wide, so the ticks stay legible on a printed page
         nrows = -(-n // ncols)
-        fig, grid = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.4 * nrows), squeeze=False)
+        fig, grid = plt.subplots(nrows, ncols, figsize=(3.5 * ncols, 2.9 * nrows), squeeze=False)
         for ax in grid.ravel()[n:]:
             ax.set_visible(False)
         axes = grid.ravel()[:n].reshape(1, n)
@@ -236,14 +236,14 @@ def plot_robot(robot: str, curve: tuple[np.ndarray, np.ndarray], threshold: floa
             axes[0, k].set_title(f"{label}: detection rate{blank}", fontsize=8)
             fig.colorbar(im, ax=axes[0, k], fraction=0.046)
         for ax in axes[0]:
-            ax.set_xticks(range(len(seen)), [f"{s:.3g}" for s in seen], fontsize=6, rotation=90)
-            ax.set_yticks(range(len(unseen)), [f"{u:.3g}" for u in unseen], fontsize=6)
+            ax.set_xticks(range(len(seen)), [f"{s:.3g}" for s in seen], fontsize=7, rotation=90)
+            ax.set_yticks(range(len(unseen)), [f"{u:.3g}" for u in unseen], fontsize=7)
             ax.set_xlabel(pane["seen_factor"], fontsize=7)
         for ax in grid[:, 0]:
             ax.set_ylabel(pane["unseen_factor"], fontsize=7)
         fig.suptitle(name, fontsize=9)
         fig.tight_layout()
-        fig.savefig(out / f"{name}-harm.png", dpi=120)
+        fig.savefig(out / f"{name}-harm.png", dpi=150)
         plt.close(fig)
 
 

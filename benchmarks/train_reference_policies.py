@@ -109,6 +109,9 @@ class Args:
     select: str = "final"  # "final" (the last weights) or "best" (the evaluation with the highest mean return
     #                        over the training range; its observation statistics with it)
     range_points: int = 10  # masses evenly spaced over the training range at each evaluation
+    finalists: int = 1  # with --select best: keep the K evaluations with the highest range mean (one episode
+    #                     per mass, a noisy ranking) and ship the one best over finalist_episodes per mass
+    finalist_episodes: int = 5
 
 
 def parse_args() -> Args:
@@ -172,13 +175,15 @@ def train(robot: str, args: Args) -> dict[str, Any]:
         raise SystemExit(f"unknown --lr-schedule {args.lr_schedule!r}; known: constant, linear")
     if args.select not in ("final", "best"):
         raise SystemExit(f"unknown --select {args.select!r}; known: final, best")
+    if args.finalists < 1 or args.finalist_episodes < 1:
+        raise SystemExit("--finalists and --finalist-episodes must be at least 1")
     dist = TaskDistribution(env_id, {"mass": (args.mass_low, args.mass_high)})
     range_envs = dist.grid_envs(args.range_points)  # the training range, evenly: what "best" is judged on
     nominal_env = [gym.make(env_id)]
     venv = VecNormalize(dist.make_vec_env(n_envs=1, seed=args.seed), gamma=hp["gamma"])
     model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, policy_kwargs=pk, **hp)
     curve: list[dict[str, float]] = []
-    best: dict[str, Any] = {"range_mean": -np.inf}
+    kept: list[dict[str, Any]] = []  # the best evaluations so far (--select best), highest range mean first
     start = time.perf_counter()
 
     class Curve(BaseCallback):
@@ -207,9 +212,11 @@ def train(robot: str, args: Args) -> dict[str, Any]:
                           "range_mean": float(np.mean(over_range)), "range_returns": over_range.round(2).tolist(),
                           "train_mean": float(np.mean(recent)) if recent else float("nan"),
                           "wall_s": time.perf_counter() - start})
-            if args.select == "best" and curve[-1]["range_mean"] > best["range_mean"]:
-                best.update(range_mean=curve[-1]["range_mean"], step=self.num_timesteps, obs_rms=copy.deepcopy(venv.obs_rms),
-                            weights=copy.deepcopy(model.policy.state_dict()))
+            if args.select == "best" and not any(k["step"] == self.num_timesteps for k in kept):
+                kept.append(dict(range_mean=curve[-1]["range_mean"], step=self.num_timesteps,
+                                 obs_rms=copy.deepcopy(venv.obs_rms), weights=copy.deepcopy(model.policy.state_dict())))
+                kept.sort(key=lambda k: -k["range_mean"])  # stable: the earlier of two equal evaluations first
+                del kept[args.finalists:]
             print(f"{robot} {self.num_timesteps:>8d} steps  nominal return {np.mean(r):8.1f} +- {np.std(r):6.1f}  "
                   f"over the range {curve[-1]['range_mean']:8.1f}  training episodes {curve[-1]['train_mean']:8.1f}  "
                   f"{curve[-1]['wall_s']:7.0f} s", flush=True)
@@ -220,7 +227,19 @@ def train(robot: str, args: Args) -> dict[str, Any]:
         callback._evaluate()
     wall = time.perf_counter() - start
     selected = args.timesteps
-    if args.select == "best" and best["step"] != callback.num_timesteps:
+    finalists: list[dict[str, float]] = []
+    if args.select == "best" and args.finalists > 1:
+        # re-rank the kept evaluations on more episodes per mass, at seeds no evaluation used
+        for k in kept:
+            model.policy.load_state_dict(k["weights"])
+            venv.obs_rms = k["obs_rms"]
+            r = evaluate(frozen(model, venv, dist), range_envs, args.finalist_episodes, seed=30_000)
+            k["final_mean"] = float(r.mean())
+            finalists.append({"step": k["step"], "range_mean": round(k["range_mean"], 2), "final_mean": round(k["final_mean"], 2)})
+            print(f"{robot} finalist at {k['step']:>8d} steps: {k['final_mean']:8.1f} over {r.size} episodes", flush=True)
+        kept.sort(key=lambda k: -k["final_mean"])
+    best = kept[0] if kept else {}
+    if args.select == "best" and (best["step"] != callback.num_timesteps or finalists):
         # ship the best evaluation's weights and the observation statistics they were trained with
         selected = best["step"]
         model.policy.load_state_dict(best["weights"])
@@ -237,6 +256,7 @@ def train(robot: str, args: Args) -> dict[str, Any]:
     record = {"robot": robot, "env_id": env_id, "algorithm": "PPO", "timesteps": args.timesteps, "seed": args.seed,
               "hyperparameters": used, "hyperparameters_source": source, "rl_zoo_hyperparameters": ZOO_PPO[robot],
               "select": args.select, "selected_step": selected,
+              "finalists": finalists, "finalist_episodes": args.finalist_episodes if finalists else None,
               "wall_time_s": round(wall, 1), "load_average": os.getloadavg(),
               "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                            "python": platform.python_version()},

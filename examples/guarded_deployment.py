@@ -156,6 +156,7 @@ def main() -> None:
                           max_steps=args.steps)
     print(f"fit and harm calibration: {time.perf_counter() - t0:.0f} s; harm threshold (5th percentile of "
           f"in-distribution returns): {harm.threshold:.0f}")
+    print(f"the detector's own false positives on held-out in-distribution envs: {detector.calibration.held_out}")
 
     rows = []
     for label, do in TEST_ENVS.items():

@@ -34,6 +34,7 @@ from galilai_detect.backends import BACKENDS, backend_for, check_backend_name
 from galilai_detect.checks import check_bool, check_optional_int
 from galilai_detect.conformal import Calibration, RateEstimate, check_alpha, check_delta, fewest_probes, min_probes
 from galilai_detect.detection import Detection
+from galilai_detect.fit_cache import fit_cache
 from galilai_detect.persistence import DetectorState, Persistent
 from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
 from galilai_detect.galilai.planner import CEMConfig
@@ -217,7 +218,9 @@ class ActiveDetector(Persistent, ABC):
         """Learn from ``train_envs`` (a list, or a :class:`~galilai_envs.TaskDistribution`: its
         grid, and with the calibrated verdict probes drawn off it), then calibrate; return ``self``.
 
-        A fit that raises leaves the detector as it was (fitted as before, or unfitted).
+        A fit that raises leaves the detector as it was (fitted as before, or unfitted). With the
+        environment variable ``GALILAI_FIT_CACHE`` set to a folder, a fit of a distribution with a
+        given seed is saved there and the same fit asked for again is loaded (:mod:`galilai_detect.fit_cache`).
         """
         return self._run_fit(train_envs, seed, probe_envs)
 
@@ -246,8 +249,12 @@ class ActiveDetector(Persistent, ABC):
     # -- what the public methods share ------------------------------------------------------------
     def _run_fit(self: D, train_envs: Sequence[gym.Env] | TaskDistribution, seed: int | None,
                  probe_envs: Sequence[gym.Env] | None, **options: Any) -> D:
+        # a fit watched by a callback (on_rollout) must roll out: not cached
+        cache = None if any(v is not None for v in options.values()) else fit_cache(self, train_envs, seed, probe_envs)
         seed = resolve_seed(seed)
         with self._unchanged_on_failure():
+            if cache is not None and cache.load_into(self):
+                return self
             envs, probes, source = self._grid_and_probes(train_envs, probe_envs, seed)
             self._fit(envs, probes, source, seed, **options)
             self._condition_calibration()
@@ -255,6 +262,8 @@ class ActiveDetector(Persistent, ABC):
                 held_out = self.check(train_envs.probe_envs(self.check_count, seed=derive_seed(seed, Stream.CHECK),
                                                             axes=self.grid_axes))
                 self._calibration = replace(self._calibration, held_out=held_out)
+            if cache is not None:
+                cache.store(self)
         return self
 
     def _run_calibrate(self: D, envs: Sequence[gym.Env], **options: Any) -> D:

@@ -12,6 +12,8 @@ Convention for every page under docs/ (follow it when you write one):
   there, with small arguments); any other example must have small arguments in EXAMPLE_ARGS
   below and is run as a script; any other file is executed in place of the block.
 * Other fences (bash, toml, text, ...) are not executed: use them for shell commands and output.
+* The pages share one ``GALILAI_FIT_CACHE``: the same ``fit(dist, seed=...)`` on two pages is
+  fitted once (the other page loads it, as a user's rerun would).
 
 Tracebacks name the page and the line of the Markdown file.
 """
@@ -136,15 +138,23 @@ def _check(result: subprocess.CompletedProcess, what: str) -> None:
 PYTHON_PAGES = [p for p in PAGES if any(lang in PYTHON for lang, _, _ in fenced_blocks(p.read_text()))]
 
 
+@pytest.fixture(scope="module")
+def fit_cache(tmp_path_factory) -> str:
+    """One fit cache for every page: four pages fit the same default detector (Hopper, mass
+    0.2-2.0, seed 0), a minute each; the first page to get there fits it, the others load it."""
+    return str(tmp_path_factory.mktemp("fit-cache"))
+
+
 @pytest.mark.parametrize("page", PYTHON_PAGES, ids=[str(p.relative_to(DOCS)) for p in PYTHON_PAGES])
-def test_python_blocks_run(page, tmp_path):
+def test_python_blocks_run(page, tmp_path, fit_cache):
     if str(page.relative_to(DOCS)) in MANIPULATION_PAGES and not HAVE_MANIPULATION:
         pytest.skip("the manipulation extra is not installed")
     blocks, scripts = page_work(page)
     if blocks:
         spec = tmp_path / "blocks.json"
         spec.write_text(json.dumps(blocks))
-        result = subprocess.run([sys.executable, "-c", RUNNER, str(spec)], cwd=tmp_path, env=_env(),
+        result = subprocess.run([sys.executable, "-c", RUNNER, str(spec)], cwd=tmp_path,
+                                env=dict(_env(), GALILAI_FIT_CACHE=fit_cache),
                                 capture_output=True, text=True, timeout=600)
         _check(result, f"the python blocks of {page.relative_to(ROOT)}")
     for path, args in scripts:

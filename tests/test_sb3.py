@@ -27,8 +27,9 @@ def policy() -> PPO:
 @pytest.fixture(scope="module")
 def detector() -> GalilAIDetector:
     # This reduced search flagged gravity -19.6 for 7 of 8 fit seeds and no in-distribution env
-    # (measured); seed 1 is one of the seven. The full protocol runs in benchmarks/.
-    return GalilAIDetector(search=CEMConfig(n_plans=10, n_iterations=4), progress=False).fit(DIST, seed=1)
+    # (measured); seed 1 is one of the seven. The full protocol runs in benchmarks/. No held-out
+    # check (n_check=0): no test here reads it, and it is a third of the fit.
+    return GalilAIDetector(search=CEMConfig(n_plans=10, n_iterations=4), progress=False, n_check=0).fit(DIST, seed=1)
 
 
 def first_draws(vec_env_cls) -> list[dict]:
