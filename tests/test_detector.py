@@ -268,7 +268,8 @@ def test_the_active_verification_searches_in_the_test_env_and_its_probes_search_
 
 
 def test_a_second_search_statistic_reports_the_papers_verdict_too():
-    det = GalilAIDetector(search=SMALL, progress=False, statistic="isolation_margin", alpha=0.1)
+    # the marginal guarantee's 9 probes, each with a second search (the conditional one would need 22)
+    det = GalilAIDetector(search=SMALL, progress=False, statistic="isolation_margin", alpha=0.1, guarantee="marginal")
     det.fit(HOPPER_MASS, seed=0)
     d = det.detect(hopper(gravity_x=10.0))
     assert isinstance(d.info["paper_verdict"], bool) and d.score == d.info["statistics"]["isolation_margin"]
