@@ -170,8 +170,9 @@ class PassiveSection(ReportSection):
         from galilai_detect.bench.plots import passive_figure, passive_traces_figure, save_figure
 
         n = len(sweep.seeds)
-        title = (f"{sweep.env_id.split('/')[-1]}: passive detection of mid-episode shifts, {sweep.policy.name} policy, "
-                 f"{n} seed{'s' if n != 1 else ''}")
+        done = len({r["seed"] for r in rows if r["status"] == "ok"})  # a partial run says so
+        seeds = f"{n} seed{'s' if n != 1 else ''}" if done >= n else f"{done} of {n} seeds"
+        title = f"{sweep.env_id.split('/')[-1]}: passive detection of mid-episode shifts, {sweep.policy.name} policy, {seeds}"
         fig = passive_figure(rows, title=title, target_false_alarm_rate=sweep.alarm.false_alarm_rate,
                              width=self.style.width)
         files = save_figure(fig, directory / f"{stem}-passive", self.style)
