@@ -35,7 +35,7 @@ from galilai_detect.checks import check_bool, check_optional_int
 from galilai_detect.conformal import Calibration, RateEstimate, check_alpha, check_delta, fewest_probes, min_probes
 from galilai_detect.detection import Detection
 from galilai_detect.fit_cache import fit_cache
-from galilai_detect.persistence import DetectorState, Persistent
+from galilai_detect.persistence import DetectorState, Persistent, check_number
 from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
 from galilai_detect.galilai.planner import CEMConfig
 from galilai_detect.galilai.search import experiment_hold
@@ -43,7 +43,7 @@ from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["ActiveDetector", "VERDICTS", "GUARANTEES", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
-           "check_threads", "check_detect_seed"]
+           "check_threads", "check_detect_seed", "grid_axes_from_meta"]
 
 #: ``verdict=`` values: a conformal test at a false-positive rate ``alpha``, or the paper's rule.
 VERDICTS = ("calibrated", "paper")
@@ -74,6 +74,26 @@ def check_threads(n_threads: Any) -> int | None:
                          f"{THREADS_PER_CORE} per core, at least {MIN_MAX_THREADS}); each worker holds a copy of "
                          "the simulator: pass fewer, or None for one per core")
     return n_threads
+
+
+def grid_axes_from_meta(meta: Any, n_train: int | None = None) -> dict[str, list[float]] | None:
+    """The training values per seen factor stored in a state's ``meta`` (``None``: the fit was on a
+    list of envs, or the save predates them); ``ValueError`` unless they are a mapping of factor
+    names to at least two finite values each, whose grid has ``n_train`` envs where that is given."""
+    axes = meta.get("grid_axes") if isinstance(meta, dict) else None
+    if axes is None:
+        return None
+    if not isinstance(axes, dict) or not axes:
+        raise ValueError(f"grid_axes must map seen factors to their training values, got {axes!r}")
+    checked = {}
+    for name, values in axes.items():
+        if not isinstance(values, list) or len(values) < 2:
+            raise ValueError(f"grid_axes[{name!r}] must be a list of at least two values, got {values!r}")
+        checked[name] = [check_number(v, f"grid_axes[{name!r}]") for v in values]
+    size = int(np.prod([len(v) for v in checked.values()]))
+    if n_train is not None and size != n_train:
+        raise ValueError(f"grid_axes make a grid of {size} training envs, the state has {n_train}")
+    return checked
 
 
 def check_detect_seed(seed: Any, call: str = "detect") -> int | None:
@@ -327,6 +347,11 @@ class ActiveDetector(Persistent, ABC):
     def _require_fitted(self) -> None:
         if not self._is_fitted():
             raise RuntimeError(f"call fit(train_envs) first: the {type(self).__name__} is not fitted")
+
+    def _grid_axes_meta(self) -> dict[str, Any]:
+        """The state's entry of the last ``fit(dist)``'s training values (``get_state`` adds it to its
+        meta, ``from_state`` reads it back with :func:`grid_axes_from_meta`)."""
+        return {"grid_axes": self.grid_axes}
 
     @classmethod
     def _from_params(cls: type[D], state: DetectorState) -> D:

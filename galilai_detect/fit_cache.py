@@ -59,37 +59,31 @@ def _code_digest() -> str:
 
 
 class FitCache:
-    """One cache entry: the folder a fit is saved in, and the fit's extra attributes beside it."""
+    """One cache entry: the folder a fit is saved in (its training values are part of the save)."""
 
     def __init__(self, folder: Path, key: str) -> None:
         self.path = folder / key
-        self.extra = folder / f"{key}.fit.json"
 
     def load_into(self, detector: Any) -> bool:
         """Load the entry into ``detector`` (whose arguments it was keyed on); False if it does not load."""
-        if not (self.path.is_dir() and self.extra.is_file()):
+        if not self.path.is_dir():
             return False
         try:
             loaded = type(detector).load(self.path)  # checks the files' digests and replays the experiment
-            extra = json.loads(self.extra.read_text())
         except (OSError, ValueError, KeyError, TypeError):
+            return False
+        if loaded.grid_axes is None:  # every fit the cache keeps is of a distribution: not one it wrote
             return False
         progress = detector.progress
         vars(detector).update(vars(loaded))
         detector.progress = progress  # the only argument the key leaves out
-        detector.grid_axes = extra["grid_axes"]
         return True
 
     def store(self, detector: Any) -> None:
-        """Save the fitted ``detector`` as this entry (atomically: a reader sees the old entry or the
-        new). A cache that cannot be written warns; the fit stands."""
+        """Save the fitted ``detector`` as this entry (a save replaces the folder at once: a reader sees
+        the old entry or the new). A cache that cannot be written warns; the fit stands."""
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.extra.unlink(missing_ok=True)  # no entry is complete while its folder is replaced
             detector.save(self.path)
-            tmp = self.extra.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"grid_axes": detector.grid_axes}))
-            tmp.replace(self.extra)
         except (OSError, ValueError) as exc:
             warnings.warn(f"{CACHE_VARIABLE}: could not store the fit in {self.path} ({exc})", stacklevel=3)
 

@@ -120,6 +120,17 @@ def test_save_and_load_without_pickle_give_the_same_detection(fitted, tmp_path):
     assert (a.is_ootd, a.score, a.info["p_value"], a.info["statistics"]) == (b.is_ootd, b.score, b.info["p_value"],
                                                                              b.info["statistics"])
     assert loaded.calibration == det.calibration and loaded.calibration is not None  # kept, as JSON
+    assert det.grid_axes is not None and loaded.grid_axes == det.grid_axes  # the fit(dist)'s training values
+
+
+def test_a_state_whose_training_values_disagree_with_its_copies_is_refused(fitted):
+    state = fitted[0].get_state()
+    assert state.meta["grid_axes"]["mass"] == pytest.approx(TRAIN_MASSES, abs=1e-12)
+    for axes in ({"mass": [0.2, 2.0]}, {"mass": [0.2]}, {"mass": [0.2, float("nan")]}, ["mass"]):
+        with pytest.raises(ValueError, match="grid_axes"):
+            GalilAIDetector.from_state(replace(state, meta={**state.meta, "grid_axes": axes}))
+    older = GalilAIDetector.from_state(replace(state, meta={k: v for k, v in state.meta.items() if k != "grid_axes"}))
+    assert older.grid_axes is None  # a save from before the training values were stored: none known
 
 
 def test_belief_rules(fitted):

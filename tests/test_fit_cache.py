@@ -20,7 +20,7 @@ def small(**kw) -> GalilAIDetector:
 
 
 def entries(folder) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if not p.name.endswith(".fit.json"))
+    return sorted(p.name for p in folder.iterdir())
 
 
 def test_a_repeated_fit_is_loaded_and_equals_the_fresh_one(tmp_path, monkeypatch):

@@ -72,6 +72,12 @@ def test_saves_and_loads_like_galilai_without_pickle(fitted, tmp_path):
         assert loaded.detect(env).score == det.detect(env).score and loaded.threshold == det.threshold
     with pytest.raises(ValueError, match="not a GalilAIDetector"):
         GalilAIDetector.load(tmp_path / "pnn")
+    assert det.grid_axes is None and PNNDetector.load(tmp_path / "pnn").grid_axes is None  # fitted on a list
+    state = det.get_state()
+    axes = {"mass": [0.2, 1.1, 2.0]}  # what a fit(dist) records, kept by a save
+    assert PNNDetector.from_state(dataclasses.replace(state, meta={**state.meta, "grid_axes": axes})).grid_axes == axes
+    with pytest.raises(ValueError, match="grid_axes"):
+        PNNDetector.from_state(dataclasses.replace(state, meta={**state.meta, "grid_axes": {"mass": [0.2]}}))
 
 
 def test_both_detectors_share_the_interface_and_are_nameable():

@@ -22,7 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed
+from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed, grid_axes_from_meta
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
 from galilai_detect.conformal import check_probe_count, probes_for_top_rank
@@ -362,7 +362,9 @@ class GalilAIDetector(ActiveDetector):
         fitted = self.fitted
         if not isinstance(self.distance, str):
             raise ValueError("a detector with a custom distance callable has no plain state; use a named distance")
-        return galilai_state(fitted, self._calibration, self.get_params())
+        state = galilai_state(fitted, self._calibration, self.get_params())
+        state.meta.update(self._grid_axes_meta())
+        return state
 
     @classmethod
     def from_state(cls, state: DetectorState) -> "GalilAIDetector":
@@ -380,6 +382,7 @@ class GalilAIDetector(ActiveDetector):
             detector.guarantee = "marginal"
         detector._fitted = fitted_from_state(state, detector.search, detector.n_threads)
         detector._calibration = calibration_from_state(state, detector.alpha)
+        detector.grid_axes = grid_axes_from_meta(state.meta, len(state.copies))
         return detector
 
     def check_copies(self) -> None:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from galilai_detect.active import ActiveDetector, check_detect_seed
+from galilai_detect.active import ActiveDetector, check_detect_seed, grid_axes_from_meta
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
 from galilai_detect.backends.base import copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_int, is_real
@@ -415,7 +415,7 @@ class PNNDetector(ActiveDetector):
         meta = {"seed": self._seed, "hold": self.hold, "signature": list(self._signature or ()),
                 "calibration": self._calibration.to_dict() if self._calibration is not None else None,
                 "calibration_scores": self.calibration_scores, "calibration_size": len(self.calibration_scores),
-                "model": model_meta}
+                "model": model_meta, **self._grid_axes_meta()}
         return DetectorState("pnn", self.get_params(), meta, {"plans": self.plans, **model}, self._backend_cls.name)
 
     @classmethod
@@ -473,6 +473,7 @@ class PNNDetector(ActiveDetector):
         det._signature = tuple(tuple(x) if isinstance(x, list) else x for x in signature)
         det.calibration_scores = scores
         det._calibration = calibration
+        det.grid_axes = grid_axes_from_meta(m)
         return det
 
     def __repr__(self) -> str:
