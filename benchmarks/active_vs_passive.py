@@ -12,7 +12,8 @@ Both kinds get the same training distribution and the same test shifts:
   env (active: from the start) or per test episode (passive: injected at a random step by
   :class:`~galilai_envs.ScheduledIntervention`).
 * **False alarms at the same level**, ``alpha`` = 5%: GalilAI's conformal verdict per test env;
-  the passive alarm's threshold per episode (calibrated on held-out in-distribution episodes).
+  the passive alarm's threshold per episode, calibrated on held-out in-distribution episodes
+  with the training-conditional guarantee of GalilAI's default (``delta`` = 0.1).
   Each false-alarm rate is measured on fresh in-distribution envs / episodes.
 * **Cost.** GalilAI: simulator steps in copies (rollout frames x frame skip, counted from the
   rollouts it asks for) and wall time, once for the fit and per detection, all before the policy
@@ -50,6 +51,7 @@ from galilai_detect import CEMConfig, GalilAIDetector
 from galilai_detect.backends import MujocoBackend, ProcessPoolBackend, StepLoopBackend
 from galilai_detect.bench.passive_work import cell_metrics
 from galilai_detect.bench.sweep import resolve_sweep
+from galilai_detect.conformal import fewest_probes
 from galilai_detect.passive import (
     CUSUM,
     OODMonitorWrapper,
@@ -90,6 +92,9 @@ class Config:
         steps: Steps per passive episode.
         shift_step: The passive shift's step, drawn uniformly in this inclusive range.
         alpha: The false-alarm level of both kinds (per test env / per episode).
+        delta: The passive threshold's training-conditional guarantee (as GalilAI's default): with
+            probability ``1 - delta`` over the calibration episodes its rate is at most ``alpha``
+            (``None``: on average over them). Needs >= 45 calibration episodes at 5%.
         detector_params: Passive detector keyword arguments on top of :data:`PASSIVE_DETECTOR`'s.
         window: The window of the passive window-mean aggregate.
         overhead_steps: Steps per round of the monitor-overhead measurement (0: skip it).
@@ -113,6 +118,7 @@ class Config:
     steps: int = 300
     shift_step: tuple[int, int] = (30, 200)
     alpha: float = 0.05
+    delta: float | None = 0.1
     detector_params: Mapping[str, Any] = field(default_factory=dict)
     window: int = 10
     overhead_steps: int = 500
@@ -128,13 +134,17 @@ class Config:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must be in (0, 1), got {self.alpha!r}")
+        if self.delta is not None and self.calibration < fewest_probes(self.alpha, self.delta):
+            raise ValueError(f"calibration: the passive threshold at alpha={self.alpha} with delta={self.delta} needs "
+                             f">= {fewest_probes(self.alpha, self.delta)} episodes, got {self.calibration} "
+                             "(or delta=None: the rate on average over calibration draws)")
         low, high = self.shift_step
         if not 1 <= low <= high < self.steps:
             raise ValueError(f"shift_step {self.shift_step} must satisfy 1 <= low <= high < steps ({self.steps})")
 
 
 #: ``--quick``: a reduced search (8 plans x 3 iterations) and fewer, shorter episodes.
-QUICK = Config(n_plans=8, n_iterations=3, n_test_envs=10, n_null_envs=20, train=30, calibration=39, drift=5,
+QUICK = Config(n_plans=8, n_iterations=3, n_test_envs=10, n_null_envs=20, train=30, calibration=45, drift=5,
                test=20, null=20, steps=200, shift_step=(30, 150), overhead_steps=300)
 #: The full run: the paper's 20 x 20 search.
 FULL = Config()
@@ -324,7 +334,8 @@ def passive_side(robot: str, config: Config, seed: int = 0) -> dict[str, Any]:
     cal_scores = np.asarray(detector.score(cal), dtype=np.float64)
     drift = float(np.quantile(detector.score(drift_set), 0.9))
     aggregates = {"raw": Raw(), f"window {config.window}": WindowMean(config.window), "CUSUM": CUSUM(drift)}
-    calibrations = {a: calibrate_scores(cal_scores, cal, alpha=config.alpha, per="episode", aggregate=agg)
+    calibrations = {a: calibrate_scores(cal_scores, cal, alpha=config.alpha, per="episode", aggregate=agg,
+                                     delta=config.delta)
                     for a, agg in aggregates.items()}
     null_scores = detector.score(null)
     null_rates = {a: float((first_alarms(null_scores, null, c) >= 0).mean()) for a, c in calibrations.items()}

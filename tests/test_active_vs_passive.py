@@ -31,7 +31,7 @@ def load_script():
 avp = load_script()
 
 TINY = avp.Config(n_plans=4, n_iterations=2, n_test_envs=3, n_null_envs=4, train=3, calibration=19, drift=2, test=3,
-                  null=4, steps=60, shift_step=(20, 40), overhead_steps=20, n_probes=19, guarantee="marginal",
+                  null=4, steps=60, shift_step=(20, 40), overhead_steps=20, n_probes=19, guarantee="marginal", delta=None,
                   detector_params={"ensemble_size": 2, "hidden_sizes": (16, 16), "epochs": 2})
 
 
@@ -63,6 +63,9 @@ def test_config_refuses_bad_sizes():
         avp.Config(train=0)
     with pytest.raises(ValueError, match="alpha"):
         avp.Config(alpha=1.0)
+    with pytest.raises(ValueError, match="needs >= 45 episodes"):
+        avp.Config(calibration=39)  # the passive threshold's conditional guarantee (delta=0.1) at 5%
+    assert avp.Config(calibration=39, delta=None).calibration == 39
 
 
 def test_both_kinds_take_the_shipped_passive_shifts():

@@ -276,6 +276,32 @@ def test_per_episode_calibration_thresholds_each_episodes_maximum(fitted, data):
         calibrate_scores(scores, data["held_out"], per="run")
 
 
+def test_a_training_conditional_threshold_holds_its_rate_for_nine_draws_in_ten():
+    """delta: the rate holds for this calibration's threshold with probability 1 - delta, where the
+    marginal threshold's holds only on average (one draw's rate is often above alpha)."""
+    n_episodes, steps, alpha, delta = 199, 3, 0.05, 0.1
+    ids = np.repeat(np.arange(n_episodes), steps)
+    z = np.zeros((len(ids), 1))
+    episodes = Transitions(z, z, z, ids, np.tile(np.arange(steps), n_episodes))
+    rng = np.random.default_rng(0)
+    above = {None: 0, delta: 0}
+    for _ in range(400):
+        scores = rng.random(len(ids))  # an episode's maximum of 3 uniforms: its rate above t is 1 - t**3
+        for d in above:
+            cal = calibrate_scores(scores, episodes, alpha=alpha, delta=d)
+            above[d] += 1 - cal.threshold**3 > alpha
+    assert above[delta] / 400 <= delta + 0.03  # exactly: P(rate > alpha) = 0.064 at rank 194 of 199
+    assert above[None] / 400 > 0.35  # the marginal one: P = 0.46 (its rate is alpha on average)
+    maxima = np.sort(scores.reshape(n_episodes, steps).max(axis=1))
+    cal = calibrate_scores(scores, episodes, alpha=alpha, delta=delta)
+    assert cal.delta == delta and cal.threshold == maxima[193]  # conditional_threshold_rank(199, 0.05, 0.1) = 194
+    assert calibrate_scores(scores, episodes, alpha=alpha).threshold == maxima[189]  # ceil(200 * 0.95) = 190
+    with pytest.raises(ValueError, match="at least 45"):
+        calibrate_scores(scores[: 40 * steps], episodes.select(slice(0, 40 * steps)), alpha=alpha, delta=delta)
+    with pytest.raises(ValueError, match="delta"):
+        calibrate_scores(scores, episodes, alpha=alpha, delta=1.5)
+
+
 def test_auroc_matches_the_pairwise_definition():
     assert auroc([0.1, 0.4, 0.35, 0.8], np.array([False, False, True, True])) == 0.75
     assert auroc([1.0, 1.0], np.array([False, True])) == 0.5  # ties count one half

@@ -3,7 +3,12 @@
 The threshold is the split-conformal test of :mod:`galilai_detect.conformal` written as a bound
 (:func:`galilai_detect.conformal.threshold`): a new in-distribution statistic exceeds it with
 probability at most ``alpha``, exactly when its conformal p-value among the calibration values
-would be at most ``alpha``.
+would be at most ``alpha``. That rate holds on average over calibration draws; one draw's rate
+may be above it (with 199 episodes at ``alpha = 0.05``, above 0.07 for about one draw in ten).
+With ``delta`` the threshold is instead a higher calibration value
+(:func:`galilai_detect.conformal.conditional_threshold_rank`), so that with probability at least
+``1 - delta`` over the draw *this* threshold's rate is at most ``alpha``: the guarantee GalilAI's
+default verdict gives, at the price of later alarms.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ class AlarmThreshold:
         per: ``"step"`` or ``"episode"``.
         aggregate: The aggregate the statistic is computed with (:mod:`.aggregates`).
         n: In-distribution steps or episodes the threshold was computed from.
+        delta: ``None``: the rate holds on average over calibration draws; a number: it holds for
+            this threshold with probability at least ``1 - delta``.
     """
 
     threshold: float
@@ -39,6 +46,7 @@ class AlarmThreshold:
     per: Literal["step", "episode"]
     aggregate: Any
     n: int
+    delta: float | None = None
 
 
 def aggregate_scores(scores: Any, transitions: Transitions | None, aggregate: Aggregate) -> np.ndarray:
@@ -60,9 +68,12 @@ def aggregate_scores(scores: Any, transitions: Transitions | None, aggregate: Ag
 
 
 def calibrate_scores(scores: Any, transitions: Transitions, *, alpha: float = 0.01,
-                     per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> AlarmThreshold:
+                     per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None,
+                     delta: float | None = None) -> AlarmThreshold:
     """:func:`calibrate` from scores already computed on ``transitions``."""
     alpha = conformal.check_alpha(alpha)
+    if delta is not None:
+        delta = conformal.check_delta(delta)
     if per not in ("step", "episode"):
         raise ValueError(f"per must be 'step' or 'episode', got {per!r}")
     aggregate = Raw() if aggregate is None else aggregate
@@ -75,11 +86,23 @@ def calibrate_scores(scores: Any, transitions: Transitions, *, alpha: float = 0.
         raise ValueError("no in-distribution transitions to calibrate on")
     values = stats if per == "step" else np.array([stats[s].max() for s in transitions.episode_slices()])
     what = "in-distribution steps" if per == "step" else "in-distribution episodes"
-    return AlarmThreshold(conformal.threshold(as_scores(values), alpha, what), alpha, per, aggregate, len(values))
+    values = as_scores(values)
+    if delta is None:
+        bound = conformal.threshold(values, alpha, what)
+    else:
+        if np.isnan(values).any():
+            raise ValueError(f"the {what} hold NaN")
+        try:
+            rank = conformal.conditional_threshold_rank(len(values), alpha, delta)
+        except ValueError as exc:
+            raise ValueError(f"{what}: {exc}") from None
+        bound = float(np.sort(values)[rank - 1])
+    return AlarmThreshold(bound, alpha, per, aggregate, len(values), delta)
 
 
 def calibrate(detector: PassiveDetector, transitions: Transitions, *, alpha: float = 0.01,
-              per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None) -> AlarmThreshold:
+              per: Literal["step", "episode"] = "episode", aggregate: Aggregate | None = None,
+              delta: float | None = None) -> AlarmThreshold:
     """The threshold at which ``detector`` alarms at a rate ``alpha`` on in-distribution data.
 
     ``transitions`` must be held-out in-distribution episodes, not the ones the detector was fitted
@@ -100,10 +123,18 @@ def calibrate(detector: PassiveDetector, transitions: Transitions, *, alpha: flo
             episodes (:func:`galilai_detect.conformal.min_probes`), per step as many rows.
         per: ``"episode"`` or ``"step"``.
         aggregate: :class:`Raw` (default), :class:`WindowMean` or :class:`CUSUM`.
+        delta: ``None`` (default): the rate ``alpha`` holds on average over calibration draws. A
+            number in (0, 1): with probability at least ``1 - delta`` over the draw it holds for
+            this threshold (per episode; per step only approximately, the steps being
+            correlated); it needs more episodes (``alpha = 0.05, delta = 0.1``: 45;
+            :func:`galilai_detect.conformal.min_probes_conditional`).
     """
     if per == "episode" and transitions.episode is None:  # fail before scoring
         raise ValueError("per-episode calibration needs transitions with episode ids")
-    return calibrate_scores(detector.score(transitions), transitions, alpha=alpha, per=per, aggregate=aggregate)
+    if delta is not None:  # fail before scoring
+        conformal.check_delta(delta)
+    return calibrate_scores(detector.score(transitions), transitions, alpha=alpha, per=per, aggregate=aggregate,
+                            delta=delta)
 
 
 def first_alarms(scores: Any, transitions: Transitions, threshold: AlarmThreshold) -> np.ndarray:
