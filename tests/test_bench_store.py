@@ -44,6 +44,20 @@ def test_run_resume_and_row_contents(tmp_path):
         assert store._conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
+def test_rows_computed_under_another_default_are_not_resumed(tmp_path):
+    """A row's id hashes the params the sweep names; a library default that changed since must not
+    let a rerun mix old rows with new ones in one pane."""
+    sweep = tiny_sweep(seeds=1)
+    run_sweep(sweep, tmp_path, executor="inline", progress=False)
+    with ResultStore(tmp_path / DB_NAME) as store:  # as if the rows were computed when sleep defaulted to 0.5
+        store._conn.execute("""UPDATE results SET params = json_set(params, '$.sleep', 0.5)""")
+    with pytest.raises(ValueError, match=r"other parameters than its entry gives now \(sleep: 0.5 -> 0.0\)"):
+        run_sweep(sweep.select(n_seeds=2), tmp_path, executor="inline", progress=False)
+    assert len(_rows(tmp_path, sweep.select(n_seeds=2))) == 4  # nothing was added
+    elsewhere = run_sweep(sweep, tmp_path / "new", executor="inline", progress=False)
+    assert elsewhere.ok == 4
+
+
 def test_errors_recorded_retried_or_kept(tmp_path):
     failing = tiny_sweep(detectors=[DetectorSpec(FAKE, {"fail_at": 1.4})])
     summary = run_sweep(failing, tmp_path, executor="inline", progress=False)

@@ -44,7 +44,8 @@ from galilai_detect.bench.provenance import package_versions
 from galilai_detect.bench.row import Row, RowStatus, utc_now
 from galilai_detect.bench.store import DB_NAME, ResultStore, RowKey
 from galilai_detect.bench.sweep import AnySweep, DetectorSpec, canonical_json
-from galilai_detect.registry import DetectorImportError
+from galilai_detect.jsonable import to_jsonable
+from galilai_detect.registry import DetectorImportError, detector_params
 
 __all__ = ["RunSummary", "plan_units", "run_sweep", "DB_NAME", "LOST_RETRIES", "check_detector_params",
            "check_workers", "check_out_dir"]
@@ -113,6 +114,37 @@ def check_detector_params(sweep: AnySweep, spec: DetectorSpec) -> None:
                          f"{_one_line(e)}") from None
     except Exception:  # not a parameter problem: every cell will record it
         pass
+
+
+#: Parameters that say how a row was computed, not what: runs may differ in them.
+_EXECUTION_PARAMS = frozenset({"n_threads", "torch_threads", "progress", "device", "seed"})
+
+
+def check_resumable(sweep: AnySweep, store: ResultStore, specs: Sequence[DetectorSpec]) -> None:
+    """``ValueError`` when a detector's finished rows in ``store`` were computed with other resolved
+    parameters than its entry builds here: a library default changed since (a row's id hashes
+    only the parameters the sweep names). Resuming would mix rows of two detectors in one pane."""
+    protocol = protocol_of(sweep)
+    for spec in specs:
+        stored = store.stored_params(sweep, spec)
+        if not isinstance(stored, dict) or not stored or stored == to_jsonable(spec.params, default=repr):
+            continue  # no rows yet, or rows that record nothing resolved (only what the entry names) to compare
+        try:
+            detector = protocol.build_detector(sweep, spec)
+        except Exception:  # check_detector_params has spoken; the cells record the rest
+            continue
+        now = to_jsonable(detector_params(detector, spec.params), default=repr)
+        if not isinstance(now, dict):
+            continue
+        changed = sorted(k for k in set(stored) | set(now)
+                         if k not in _EXECUTION_PARAMS and stored.get(k, "(absent)") != now.get(k, "(absent)"))
+        if changed:
+            diff = "; ".join(f"{k}: {canonical_json(stored.get(k, '(absent)'))} -> {canonical_json(now.get(k, '(absent)'))}"
+                             for k in changed)
+            raise ValueError(f"sweep {sweep.name!r}: detector {spec.key!r}: the rows in {store.path} were computed with "
+                             f"other parameters than its entry gives now ({diff}): a default changed since. Run into "
+                             "a new --out directory (naming the old values in the entry's params makes another "
+                             "configuration, computed afresh, not these rows)")
 
 
 def _available(sweep: AnySweep, chosen: Sequence[str] | None,
@@ -291,6 +323,7 @@ def run_sweep(sweep: AnySweep, out: str | Path, *, detectors: Sequence[str] | No
         else:
             n_workers = 1 if executor == "inline" else max(1, workers or os.cpu_count() or 1)
         store = owned.enter_context(ResultStore(out / DB_NAME, journal_mode))
+        check_resumable(sweep, store, specs)
         sweep_id = store.register_sweep(sweep)
         summary = RunSummary(sweep, sweep_id, store.path, skipped_detectors=skipped)
         # the error rows this run retries, as they are now: one retried or written since (by

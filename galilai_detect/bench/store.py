@@ -466,6 +466,16 @@ class ResultStore:
         fields = _table_of(sweep).key_fields
         return {tuple(r[k] for k in fields): r["attempts"] for r in self._rows_of(sweep, (RowStatus.ERROR,))}
 
+    def stored_params(self, sweep: AnySweep, spec: Any) -> Any:
+        """The resolved parameters (``params`` field) of one finished row of ``spec`` (a
+        :class:`~galilai_detect.bench.sweep_base.DetectorSpec`) in ``sweep``, or ``None`` if it has none."""
+        table = _table_of(sweep)
+        row = self._conn.execute(
+            f"SELECT params FROM {table.name} WHERE task_id = ? AND detector = ? AND detector_config = ? "
+            "AND status = ? ORDER BY id LIMIT 1",
+            (sweep.task_identity(), spec.key, spec.config_id(), RowStatus.OK.value)).fetchone()
+        return None if row is None or row["params"] is None else json.loads(row["params"])
+
     def done_keys(self, sweep: AnySweep, include_errors: bool = False) -> set[tuple[Any, ...]]:
         """``(detector label, seed, *cell)`` of the sweep's rows that a run skips: those with status
         ``ok`` (and ``error`` ones too if ``include_errors``). An active cell is ``(unseen value,
