@@ -72,21 +72,30 @@ def p_value(statistic: float, probe_statistics: Sequence[float] | np.ndarray) ->
     return float((1 + np.count_nonzero(probes >= statistic)) / (probes.size + 1))
 
 
-def threshold(values: Sequence[float] | np.ndarray, alpha: float, what: str = "in-distribution values") -> float:
+def threshold(values: Sequence[float] | np.ndarray, alpha: float, what: str = "in-distribution values",
+              delta: float | None = None) -> float:
     """The conformal test of :func:`p_value` as a bound: a new value is flagged (``p <= alpha``)
     exactly when it exceeds the returned one.
 
     With ``n`` values sorted, that is the ``n + 1 - m``-th smallest, ``m`` the number of counts
     ``c = 0..n`` of values at or above a new one for which ``(1 + c) / (n + 1) <= alpha`` (so
     ``ceil((n + 1)(1 - alpha))`` in exact arithmetic): a new value drawn like them exceeds it
-    with probability at most ``alpha``. ``ValueError`` (naming ``what``) for fewer than
-    :func:`min_probes` values, NaN among them, or ``alpha`` outside (0, 1).
+    with probability at most ``alpha``. With ``delta``, the training-conditional bound instead:
+    the :func:`conditional_threshold_rank`-th smallest, so that with probability at least
+    ``1 - delta`` over the values drawn the rate is at most ``alpha``. ``ValueError`` (naming
+    ``what``) for fewer values than the guarantee needs, NaN among them, or ``alpha`` or
+    ``delta`` outside (0, 1).
     """
     alpha = check_alpha(alpha)
     v = np.sort(np.asarray(values, dtype=np.float64).ravel())
     if np.isnan(v).any():
         raise ValueError(f"the {what} hold NaN")
     n = len(v)
+    if delta is not None:
+        try:
+            return float(v[conditional_threshold_rank(n, alpha, delta) - 1])
+        except ValueError as exc:
+            raise ValueError(f"{what}: {exc}") from None
     check_probe_count(n, alpha, what)
     # The same division and comparison p_value makes, so the bound and the p-value never disagree.
     allowed = int(np.count_nonzero((1 + np.arange(n + 1)) / (n + 1) <= alpha))
@@ -286,10 +295,7 @@ class Calibration:
         ``statistic > threshold``), in the statistic's own units: for the marginal guarantee
         :func:`threshold` at ``alpha``, for the training-conditional one the
         :func:`conditional_threshold_rank`-th smallest probe statistic."""
-        if self.delta is None:
-            return threshold(self.probe_statistics, self.alpha, "probe statistics")
-        j = conditional_threshold_rank(len(self.probe_statistics), self.alpha, self.delta)
-        return sorted(self.probe_statistics)[j - 1]
+        return threshold(self.probe_statistics, self.alpha, "probe statistics", self.delta)
 
     def p_value(self, statistic: float) -> float:
         """The test env's conformal p-value: the share of the ``n + 1`` statistics (the probes' and

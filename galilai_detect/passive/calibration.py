@@ -86,17 +86,7 @@ def calibrate_scores(scores: Any, transitions: Transitions, *, alpha: float = 0.
         raise ValueError("no in-distribution transitions to calibrate on")
     values = stats if per == "step" else np.array([stats[s].max() for s in transitions.episode_slices()])
     what = "in-distribution steps" if per == "step" else "in-distribution episodes"
-    values = as_scores(values)
-    if delta is None:
-        bound = conformal.threshold(values, alpha, what)
-    else:
-        if np.isnan(values).any():
-            raise ValueError(f"the {what} hold NaN")
-        try:
-            rank = conformal.conditional_threshold_rank(len(values), alpha, delta)
-        except ValueError as exc:
-            raise ValueError(f"{what}: {exc}") from None
-        bound = float(np.sort(values)[rank - 1])
+    bound = conformal.threshold(as_scores(values), alpha, what, delta)
     return AlarmThreshold(bound, alpha, per, aggregate, len(values), delta)
 
 
