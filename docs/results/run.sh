@@ -82,3 +82,15 @@ galilai bench run trifinger-mujoco-perception_frequency-block_mass \
 galilai bench run trifinger-block_mass-block_size --out "$RUNS/panes10/trifinger-block_mass-block_size" \
   --detector galilai --seeds 2 --workers 1
 # collect with: python docs/results/collect.py RUNS --groups default panes10
+
+# 9. The current default (25 outcome-placed training values, the interquartile mean of the views'
+#    departures, 158 probes under the conditional guarantee, 100 held-out checks), 10 seeds, on the
+#    nine MuJoCo panes (docs/results/sweeps/iqm25/). GALILAI_FIT_CACHE lets the horizontal-gravity
+#    panes load the fits of the gravity panes (the same distribution and seeds) instead of redoing them.
+export GALILAI_FIT_CACHE="$RUNS/fitcache"
+for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
+            hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
+            hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
+  galilai bench run "$HERE/sweeps/iqm25/$pane-iqm25.toml" --out "$RUNS/iqm25/$pane-iqm25" --workers 2
+done
+# collect with: python docs/results/collect.py RUNS --groups iqm25
