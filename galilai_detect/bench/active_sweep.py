@@ -112,7 +112,6 @@ class Sweep(SweepBase):
     protocol = "active"
 
     def __post_init__(self) -> None:
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         self._check_shared_fields()
         check_pane(self)
         if isinstance(self.probes, bool) or not isinstance(self.probes, int) or self.probes < 0:
