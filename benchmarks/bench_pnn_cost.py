@@ -23,7 +23,7 @@ of shifted cells against the probes. The load average is printed with the timing
 machine they are loaded, compare ratios from one run.
 
     python benchmarks/bench_pnn_cost.py [--sweep hopper-gravity-mass] [--seeds 0 1 2] [--cells 6]
-                                        [--variants paper stacked warm-4] [--quick]
+                                        [--variants paper stacked warm-4] [--stages] [--quick]
 
 At the paper's settings each ``paper`` unit takes about half an hour here (the fit's training
 model, 19 probe models, the cells' models); ``--quick`` runs tiny models to check the script.
@@ -43,7 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import load_average  # noqa: E402
-from profile_pnn import QUICK, pnn_unit, profile_unit, warm_up  # noqa: E402
+from profile_pnn import QUICK, pnn_unit, profile_unit, report, warm_up  # noqa: E402
 
 from galilai_detect.bench.active_sweep import is_nominal  # noqa: E402
 from galilai_detect.bench.metrics import auroc  # noqa: E402
@@ -89,6 +89,9 @@ def main() -> None:
     parser.add_argument("--variants", type=str, nargs="*", default=["paper", "stacked", "warm-4"])
     parser.add_argument("--params", type=json.loads, default={}, help="params every variant shares, JSON")
     parser.add_argument("--quick", action="store_true", help="tiny models, 2 seeds, 2 cells: check the script")
+    parser.add_argument("--stages", action="store_true",
+                        help="print each unit's split into data generation, training, KL and overhead, against "
+                             "each stage's limit (profile_pnn.py's table)")
     args = parser.parse_args()
     for v in args.variants:
         variant_params(v)
@@ -117,6 +120,8 @@ def main() -> None:
             print(f"  seed {seed} {v:10s} fit {profile.wall['fit']:8.1f} s  calibration "
                   f"{profile.wall['calibration']:8.1f} s  {len(rows)} cells {profile.wall['cells']:8.1f} s  "
                   f"-> {per_cell:7.2f} worker-s per cell at {full_cells} cells; {load_average()}", flush=True)
+            if args.stages:
+                report(profile, full_cells, say=lambda line: print("    " + line.lstrip("\n"), flush=True))
 
     def per_cell(v: str) -> float:
         return float(np.mean([(r["wall"]["fit"] + r["wall"]["calibration"]) / full_cells
