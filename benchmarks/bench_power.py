@@ -41,8 +41,9 @@ from galilai_detect import CEMConfig, GalilAIDetector
 from galilai_detect.conformal import conditional_threshold_rank
 from galilai_envs import TaskDistribution
 
-#: variant -> (training values per seen factor, their placement, statistic); the fit's search runs the
-#: 2 iterations the views statistics read (the first 40 plans, as the paper's 20-iteration one starts)
+#: variant -> (training values per seen factor, their placement, statistic[, backend]); the fit's search
+#: runs the 2 iterations the views statistics read (the first 40 plans, as the paper's 20-iteration one
+#: starts); a backend, if named, is how the experiments run (``mujoco-push``: TriFinger's closed-loop pushes)
 VARIANTS = {
     "views9": (9, "even", "multi_experiment"),
     "views17": (17, "even", "multi_experiment"),
@@ -52,6 +53,7 @@ VARIANTS = {
     "local-outcome17": (17, "outcome", "local_views"),
     "local-outcome25": (25, "outcome", "local_views"),
     "iqm-outcome25": (25, "outcome", "local_views_iqm"),
+    "push-iqm-outcome25": (25, "outcome", "local_views_iqm", "mujoco-push"),
     "active9": (9, "even", "active"),
     "active17": (17, "even", "active"),
 }
@@ -79,7 +81,7 @@ def cases(pane: str, n_id: int, repeats: int, seed: int) -> list[dict]:
     (drawn off the densest grid a variant uses, so off every variant's grid)."""
     seen, (lo, hi), unseen = PANES[pane]
     rng = np.random.default_rng([seed, 23, len(pane)])
-    grids = [np.linspace(lo, hi, n) for n in sorted({g for g, _, _ in VARIANTS.values()})]  # even ones; an
+    grids = [np.linspace(lo, hi, n) for n in sorted({v[0] for v in VARIANTS.values()})]  # even ones; an
     # outcome placement's values are bisection points of the 17-value even grid's, so off it too
     out = []
     for fifth in range(FIFTHS):
@@ -117,13 +119,14 @@ def run(args: argparse.Namespace) -> None:
                     group = (robot, seed, pane, variant)
                     if group in done:
                         continue
-                    n_grid, placement, statistic = VARIANTS[variant]
+                    n_grid, placement, statistic, *backend = VARIANTS[variant]
                     env_id, env_kwargs = ROBOTS[robot]
                     dist = TaskDistribution(env_id, {seen: (lo, hi)}, env_kwargs)
                     # marginal and unchecked: the report applies each guarantee's rule to the stored probes
                     det = GalilAIDetector(search=CEMConfig(n_iterations=2), statistic=statistic, alpha=args.alpha,
                                           grid_size=n_grid, placement=placement, n_probes=args.probes,
-                                          guarantee="marginal", n_check=0, progress=False)
+                                          guarantee="marginal", n_check=0, progress=False,
+                                          backend=backend[0] if backend else None)
                     t0 = time.perf_counter()
                     det.fit(dist, seed=seed)  # placement, search, views, and calibration on probes off the grid
                     fit_time = time.perf_counter() - t0

@@ -6,13 +6,14 @@ chance, and how often depends steeply on its size (``trifinger_mass_study.py``).
 experiments of other kinds on the MuJoCo engine, beside the open-loop ones, on the same envs
 (``--kinds``):
 
-* ``push``: force-controlled pushes (:class:`ForcePush`). A plan is ``--pushes`` pushes, each a
-  direction, a force (``--force``, N) and a height; the finger behind the cube goes behind its
+* ``push``: force-controlled pushes (:class:`~galilai_envs.trifinger_pushes.TriFingerPushes`, run
+  by the MuJoCo backend's ``rollout_closed_loop``). A plan is ``--pushes`` pushes, each a
+  direction, a force (0.2-1.2 N) and a height; the finger behind the cube goes behind its
   *observed* centre, comes down, then pushes with the set force through a damper: once it meets
   the cube, both slide at the speed where ``force - kd v`` equals the cube's friction
   ``mu m g``, whatever the cube's size.
 * ``closed``: every fingertip driven to random targets around the cube's observed centre
-  (``--reach``) by a spring-damper (:class:`PushController`): closed loop, but not a push.
+  (``--reach``) by a spring-damper (:class:`RandomTargets`): closed loop, but not a push.
 * ``open``: the detector's experiments today (random piecewise-constant torques, 6 x 33 steps).
 
 Both controllers compute joint torques through the Jacobian of a *nominal* copy of the robot fed
@@ -41,11 +42,13 @@ import mujoco
 import numpy as np
 
 import galilai_envs  # noqa: F401
+from galilai_detect.backends import MujocoBackend
+from galilai_detect.galilai.planner import expand_plan
 from galilai_detect.galilai.statistics import interquartile_mean
 from galilai_detect.galilai.verification import departure
-from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.trifinger_factors import MAX_TORQUE
-from galilai_envs.trifinger_mujoco import CUBE, build_trifinger_model
+from galilai_envs.trifinger_mujoco import CUBE
+from galilai_envs.trifinger_pushes import PUSH_HIGH, PUSH_LOW, TriFingerPushes
 
 TRAIN_SIZES = (0.047, 0.052, 0.057, 0.062, 0.067, 0.072, 0.077, 0.082, 0.087)
 TEST_MASSES = (0.3, 0.4, 0.6, 0.7, 0.9)
@@ -54,143 +57,57 @@ CUBE_XY = slice(9, 11)  # the cube's position in the recorded state (qpos, then 
 N_JOINTS = 9
 
 
-class PushController:
-    """Joint torques (as motor fractions) that drive each fingertip to a target near the cube.
-
-    Built on a nominal model of the robot: it reads the observed joint angles, velocities and cube
-    position only, never the env's model, so a copy's factors reach it only through what it sees.
-    """
+class RandomTargets:
+    """The ``closed`` kind: every fingertip driven to a target around the cube's observed centre
+    (``[-1, 1]^3`` scaled by ``reach``) by a spring-damper, through the nominal robot's Jacobians
+    (:class:`~galilai_envs.trifinger_pushes.TriFingerPushes`'s), clipped to the motors."""
 
     def __init__(self, reach: np.ndarray, kp: float, kd: float) -> None:
-        self.model = build_trifinger_model()
-        self.data = mujoco.MjData(self.model)
-        self.reach, self.kp, self.kd = reach, kp, kd
-        # the fingertips: the small end geom of each lower link (the URDF's tip link, fused into it)
-        lower = [self.model.body(f"finger_lower_link_{a}").id for a in (0, 120, 240)]
-        self.tips = [min((g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == b),
-                         key=lambda g: self.model.geom_pos[g, 2]) for b in lower]  # lowest: the tip
-        self.cube = int(self.model.joint(CUBE).qposadr[0])
-        self._jac = np.zeros((3, self.model.nv))
+        self.nominal = TriFingerPushes(kp, kd)
+        self.reach = reach
 
-    def __call__(self, qpos: np.ndarray, qvel: np.ndarray, action: np.ndarray) -> np.ndarray:
-        d, m = self.data, self.model
-        d.qpos[:N_JOINTS], d.qvel[:N_JOINTS] = qpos[:N_JOINTS], qvel[:N_JOINTS]
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        cube = qpos[self.cube:self.cube + 3]
-        torque = np.zeros(N_JOINTS)
-        for i, g in enumerate(self.tips):
-            tip = d.geom_xpos[g]
-            mujoco.mj_jacGeom(m, d, self._jac, None, g)
-            jac = self._jac[:, :N_JOINTS]
-            target = cube + self.reach * action[3 * i:3 * i + 3]
-            force = self.kp * (target - tip) - self.kd * (jac @ qvel[:N_JOINTS])
-            torque += jac.T @ force
-        return np.clip(torque / MAX_TORQUE, -1.0, 1.0)
+    def policy(self, nq: int, cube_q: int):  # noqa: ANN201 - a ClosedLoopPolicy
+        p = self.nominal
+        m, d = p.model, p.data
+
+        def act(frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
+            out = np.empty((len(frames), N_JOINTS))
+            for r, (f, a) in enumerate(zip(frames, params, strict=True)):
+                d.qpos[:N_JOINTS] = f[:N_JOINTS]
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+                torque = np.zeros(N_JOINTS)
+                for i, g in enumerate(p.tips):
+                    mujoco.mj_jacGeom(m, d, p._jac, None, g)
+                    jac = p._jac[:, :N_JOINTS]
+                    target = f[cube_q:cube_q + 3] + self.reach * a[3 * i:3 * i + 3]
+                    torque += jac.T @ (p.kp * (target - d.geom_xpos[g]) - p.kd * (jac @ f[nq:nq + N_JOINTS]))
+                out[r] = np.clip(torque / MAX_TORQUE, -1.0, 1.0)
+            return out
+
+        return act
 
 
-class ForcePush(PushController):
-    """A force-controlled push: one finger moves behind the cube (its observed centre), comes down
-    to a height, then pushes along a direction with a set force; the other fingers hold still.
-
-    Along the push the fingertip feels ``force - kd v``: once it meets the cube, the two slide at
-    the speed where that equals the cube's friction ``mu m g`` (a steady speed of
-    ``(force - mu m g) / kd``), whatever the cube's size. Across the push and in height, a spring
-    keeps the fingertip on the line through the cube's centre. A plan is ``(pushes, 3)``: the
-    direction (rad), the force (N), the height above the table (m); each push lasts ``steps``
-    control steps: a quarter to get behind the cube, a quarter to come down, half to push.
-    """
-
-    #: the fingertips' angles about the arena centre at rest (0, 120, 240 degree fingers)
-    REST_ANGLE = np.radians([33.0, -87.0, 153.0])
-    BEHIND = 0.075  # m from the cube's centre: clear of the largest cube (43.5 mm half-edge + tip)
-
-    def __init__(self, kp: float, kd: float) -> None:
-        super().__init__(np.zeros(3), kp, kd)
-        mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key(EXPERIMENT_KEYFRAME).id)
-        mujoco.mj_forward(self.model, self.data)
-        self.rest = np.array([self.data.geom_xpos[g] for g in self.tips])
-        self._bias = np.zeros(self.model.nv)
-
-    def torque(self, qpos: np.ndarray, qvel: np.ndarray, push: np.ndarray, phase: float) -> np.ndarray:
-        d, m = self.data, self.model
-        d.qpos[:N_JOINTS], d.qvel[:N_JOINTS] = qpos[:N_JOINTS], qvel[:N_JOINTS]
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        cube = qpos[self.cube:self.cube + 3]
-        angle, force, height = push
-        u = np.array([np.cos(angle), np.sin(angle), 0.0])
-        pusher = int(np.argmin(np.abs(np.angle(np.exp(1j * (self.REST_ANGLE - angle - np.pi))))))
-        torque = np.zeros(N_JOINTS)
-        for i, g in enumerate(self.tips):
-            tip = d.geom_xpos[g]
-            mujoco.mj_jacGeom(m, d, self._jac, None, g)
-            jac = self._jac[:, :N_JOINTS]
-            velocity = jac @ qvel[:N_JOINTS]
-            if i != pusher:
-                f = self.kp * (self.rest[i] - tip) - self.kd * velocity
+def rollouts(kind: str, plans: np.ndarray, hold: int, specs: list[tuple[float, float]], args: argparse.Namespace) -> np.ndarray:
+    """``(plans, envs, frames, nq + nv)`` of one kind's experiments, NaN where a rollout diverged."""
+    envs = [gym.make("GalilAI/TriFingerPush-v0", engine="mujoco", do={"block_mass": m, "block_size": s})
+            for m, s in specs]
+    copies = [MujocoBackend.copy_env(env) for env in envs]
+    model = copies[0].model
+    cube_q = int(model.joint(CUBE).qposadr[0])
+    out = []
+    with MujocoBackend(copies, args.workers) as backend:
+        for i in range(0, len(plans), 10):
+            batch = expand_plan(plans[i:i + 10], hold)
+            if kind == "open":
+                traj = backend.rollout(batch)
+            elif kind == "push":
+                traj = backend.rollout_closed_loop(TriFingerPushes(args.kp, args.kd).mujoco_policy(model, hold), batch)
             else:
-                behind = cube - self.BEHIND * u
-                if phase < 0.25:
-                    target = np.array([behind[0], behind[1], self.rest[i, 2]])
-                elif phase < 0.5:
-                    target = np.array([behind[0], behind[1], height])
-                else:
-                    target = None
-                if target is not None:
-                    f = self.kp * (target - tip) - self.kd * velocity
-                else:
-                    off = tip - cube
-                    off[2] = tip[2] - height
-                    across = off - (off @ u) * u  # the error off the push line, and in height
-                    f = force * u - self.kp * across - self.kd * velocity
-            torque += jac.T @ f
-        # the fingers' own weight at nominal gravity (from the observed angles, at rest): without it,
-        # the arm's load adds to the push a force that depends on where the finger stands
-        d.qvel[:] = 0.0
-        mujoco.mj_rne(m, d, 0, self._bias)
-        return np.clip((torque + self._bias[:N_JOINTS]) / MAX_TORQUE, -1.0, 1.0)
-
-
-def run_push(model: mujoco.MjModel, plan: np.ndarray, steps: int, frame_skip: int, controller: ForcePush) -> np.ndarray:
-    """One push experiment (``plan``: ``(pushes, 3)``) from the keyframe: ``(pushes * steps, nq + nv)``."""
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, model.key(EXPERIMENT_KEYFRAME).id)
-    mujoco.mj_forward(model, data)
-    out = np.empty((len(plan) * steps, model.nq + model.nv))
-    k = 0
-    for push in plan:
-        for t in range(steps):
-            data.ctrl[:] = controller.torque(data.qpos, data.qvel, push, t / steps)
-            mujoco.mj_step(model, data, nstep=frame_skip)
-            out[k] = np.concatenate([data.qpos, data.qvel])
-            k += 1
-    return out
-
-
-def make_models(specs: list[tuple[float, float]]) -> list[mujoco.MjModel]:
-    models = []
-    for m, s in specs:
-        env = gym.make("GalilAI/TriFingerPush-v0", engine="mujoco", do={"block_mass": m, "block_size": s})
-        models.append(env.unwrapped.model)
-    return models
-
-
-def run(model: mujoco.MjModel, plan: np.ndarray, hold: int, frame_skip: int,
-        controller: PushController | None) -> np.ndarray:
-    """One experiment in one env from its keyframe: ``(frames, nq + nv)`` states after each step."""
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, model.key(EXPERIMENT_KEYFRAME).id)
-    mujoco.mj_forward(model, data)
-    out = np.empty((len(plan) * hold, model.nq + model.nv))
-    k = 0
-    for action in plan:
-        for _ in range(hold):
-            data.ctrl[:] = action if controller is None else controller(data.qpos, data.qvel, action)
-            mujoco.mj_step(model, data, nstep=frame_skip)
-            out[k] = np.concatenate([data.qpos, data.qvel])
-            k += 1
-    return out
+                traj = backend.rollout_closed_loop(
+                    RandomTargets(np.asarray(args.reach), args.kp, args.kd).policy(model.nq, cube_q), batch)
+            out.append(np.where(traj.valid[..., None, None], traj.obs, np.nan))
+    return np.concatenate(out)
 
 
 def report(kind: str, obs: np.ndarray, tests: list[tuple[float, float]], n_train: int, n_probe: int,
@@ -243,7 +160,7 @@ def main() -> None:
     parser.add_argument("--kp", type=float, default=300.0, help="fingertip stiffness (N/m)")
     parser.add_argument("--kd", type=float, default=5.0, help="fingertip damping (N s/m)")
     parser.add_argument("--kinds", nargs="+", default=["push", "open"], choices=["push", "closed", "open"])
-    parser.add_argument("--force", type=float, nargs=2, default=(0.2, 1.2), help="push force range (N)")
+    parser.add_argument("--workers", type=int, default=2, help="mujoco.rollout threads")
     parser.add_argument("--pushes", type=int, default=2, help="pushes per push plan")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--save", default=None, help="also save each kind's departures to SAVE-<kind>.npz")
@@ -254,24 +171,18 @@ def main() -> None:
     held_sizes = [round(float(v), 4) for v in held.uniform(TRAIN_SIZES[0], TRAIN_SIZES[-1], args.held_out)]
     tests = [(0.5, s) for s in held_sizes] + [(m, s) for m in TEST_MASSES for s in TEST_SIZES]
     specs = [(0.5, s) for s in TRAIN_SIZES] + [(0.5, s) for s in probe_sizes] + tests
-    models = make_models(specs)
-    frame_skip = gym.make("GalilAI/TriFingerPush-v0", engine="mujoco").unwrapped.frame_skip
-    plans = rng.uniform(-1.0, 1.0, size=(args.plans, args.pieces, N_JOINTS))
-    controller = PushController(np.tile(np.asarray(args.reach), 1), args.kp, args.kd)
-    pusher = ForcePush(args.kp, args.kd)
-    push_plans = np.stack([rng.uniform(-np.pi, np.pi, (args.plans, args.pushes)),
-                           rng.uniform(*args.force, (args.plans, args.pushes)),
-                           rng.uniform(0.012, 0.03, (args.plans, args.pushes))], axis=-1)
-    steps = args.pieces * args.hold // args.pushes
+    open_plans = rng.uniform(-1.0, 1.0, size=(args.plans, args.pieces, N_JOINTS))
+    push_plans = rng.uniform(PUSH_LOW, PUSH_HIGH, size=(args.plans, args.pushes, len(PUSH_LOW)))
+    steps = args.pieces * args.hold // args.pushes  # frames per push: every kind runs as long
     for kind in args.kinds:
         t0 = time.perf_counter()
         if kind == "push":
-            obs = np.array([[run_push(m, p, steps, frame_skip, pusher) for m in models] for p in push_plans])
+            obs = rollouts(kind, push_plans, steps, specs, args)
         else:
-            ctrl = controller if kind == "closed" else None
-            obs = np.array([[run(m, p, args.hold, frame_skip, ctrl) for m in models] for p in plans])
-        print(f"\n{kind}: {len(plans)} plans x {len(specs)} envs ({args.pieces} x {args.hold} steps) in "
-              f"{time.perf_counter() - t0:.0f}s; load average {tuple(round(x, 2) for x in os.getloadavg())}")
+            obs = rollouts(kind, open_plans, args.hold, specs, args)
+        print(f"\n{kind}: {args.plans} plans x {len(specs)} envs ({args.pieces * args.hold} steps) in "
+              f"{time.perf_counter() - t0:.0f}s on {args.workers} threads; load average "
+              f"{tuple(round(x, 2) for x in os.getloadavg())}")
         dep = report(kind, obs, tests, len(TRAIN_SIZES), args.probes, args.held_out)
         if args.save:  # departures (plans, envs after the training ones) and those envs' (mass, size)
             np.savez(f"{args.save}-{kind}.npz", departures=dep, specs=np.array(specs[len(TRAIN_SIZES):]),

@@ -1,10 +1,10 @@
-"""The experiment backend interface: open-loop action sequences in, observation trajectories out."""
+"""The experiment backend interface: open-loop action sequences (or a closed-loop policy) in, observation trajectories out."""
 
 from __future__ import annotations
 
 import io
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -12,7 +12,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Trajectories", "ExperimentBackend", "check_compatible", "copy_like", "signature_mismatch",
+__all__ = ["Trajectories", "ExperimentBackend", "ClosedLoopPolicy", "check_compatible", "copy_like", "signature_mismatch",
            "signature_fields_differing",
            "control_timing", "TIMING_ATTRIBUTES", "npz_bytes"]
 
@@ -42,6 +42,11 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     return buffer.getvalue()
+
+
+#: A closed-loop experiment's controller: ``(frames (rows, obs_dim), params (rows, param_dim),
+#: step) -> actions (rows, action_dim)``, one row per (plan, copy) pair.
+ClosedLoopPolicy = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -123,6 +128,16 @@ class ExperimentBackend(ABC):
     @abstractmethod
     def rollout(self, actions: np.ndarray) -> Trajectories:
         """Apply each of ``actions`` ``(plans, steps, action_dim)`` to every copy."""
+
+    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+        """Run ``policy`` in every copy under each of ``params`` ``(plans, steps, param_dim)``.
+
+        At step ``t`` the policy gets, for every (plan, copy) pair (row ``plan * copies + copy``),
+        what the copy's sensors show (this backend's frames, the observation before the step)
+        and ``params[plan, t]``, and returns the actions, clipped to the action bounds. Backends
+        that run only open-loop experiments raise ``NotImplementedError``.
+        """
+        raise NotImplementedError(f"the {self.name!r} backend runs open-loop experiments only")
 
     @classmethod
     def dump_copies(cls, copies: Sequence[Any]) -> dict[str, bytes] | None:

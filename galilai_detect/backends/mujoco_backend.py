@@ -15,7 +15,8 @@ import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from mujoco import rollout as mj_rollout
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, npz_bytes
+from galilai_detect.backends.base import (ClosedLoopPolicy, ExperimentBackend, Trajectories, check_compatible,
+                                          npz_bytes)
 from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.perception import held_steps
 from galilai_envs.structure import mujoco_structure_id
@@ -205,14 +206,61 @@ class MujocoBackend(ExperimentBackend):
                 held = held_steps(c.sensor_rate, steps)
                 with_start = np.concatenate([start[:, e, None], obs[:, e]], axis=1)
                 obs[:, e] = with_start[:, held]
-        # MuJoCo resets a diverging simulation to its initial state and carries on, so a jump
-        # back in time marks instability as surely as a NaN does.
+        return Trajectories(obs=obs, valid=self._valid(initial, frames, plans), initial=start)
+
+    def _valid(self, initial: np.ndarray, frames: np.ndarray, plans: int) -> np.ndarray:
+        """``(plans, envs)``: whether each row's states after every env step stayed finite and on time.
+
+        MuJoCo resets a diverging simulation to its initial state and carries on, so a jump back
+        in time marks instability as surely as a NaN does."""
+        steps = frames.shape[1]
         dt = np.tile(self._timestep, plans)[:, None] * self._frame_skip
         expected = initial[:, None, 0] + dt * np.arange(1, steps + 1)
         on_time = np.isclose(frames[..., self._time.start], expected, rtol=0, atol=1e-9)
         finite = np.isfinite(frames).all(axis=2)
-        valid = (on_time & finite).all(axis=1).reshape(plans, self.n_envs)
-        return Trajectories(obs=obs, valid=valid, initial=start)
+        return (on_time & finite).all(axis=1).reshape(plans, self.n_envs)
+
+    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+        """Closed-loop experiments: ``mujoco.rollout`` one env step at a time for every (plan, copy)
+        pair at once, the policy's actions computed between steps from what each copy's sensors
+        show (its observation hold included). Every step starts with a zero solver warm start, so
+        results depend on neither threads nor batch order."""
+        params = np.asarray(params, dtype=np.float64)
+        if params.ndim != 3 or params.shape[0] == 0 or params.shape[1] == 0:
+            raise ValueError(f"params must be (plans, steps, param_dim) with plans, steps >= 1, got shape {params.shape}")
+        plans, steps = params.shape[:2]
+        rows = plans * self.n_envs
+        models = [c.model for c in self.copies] * plans
+        initial = np.tile(np.stack([c.initial_state for c in self.copies]), (plans, 1))
+        per_row = np.repeat(params, self.n_envs, axis=0)  # row = plan * envs + env
+        low, high = self.copies[0].action_low, self.copies[0].action_high  # the actuators' (a subclass's plans may differ)
+        nu = len(low)
+        # the step each row's sensors last refreshed at, after every step (0: the start)
+        shown_at = np.stack([held_steps(c.sensor_rate, steps) if c.sensor_rate < 1.0 else np.arange(1, steps + 1)
+                             for c in self.copies])
+        shown_at = np.tile(shown_at, (plans, 1))  # (rows, steps)
+        history = np.empty((rows, steps + 1, self._qpos_qvel.stop - self._qpos_qvel.start))
+        history[:, 0] = initial[:, self._qpos_qvel]
+        frames = np.empty((rows, steps, initial.shape[1]))
+        warmstart = np.zeros((rows, self.copies[0].model.nv))
+        if self._pool is None:
+            self._pool = mj_rollout.Rollout(nthread=self._nthread)
+        state, seen, everyone = initial, history[:, 0], np.arange(rows)
+        for t in range(steps):
+            action = np.asarray(policy(seen, per_row[:, t], t), dtype=np.float64)
+            if action.shape != (rows, nu):
+                raise ValueError(f"the policy returned actions of shape {action.shape}, expected {(rows, nu)}")
+            # a diverged row's actions are meaningless (the row is marked invalid below): keep them finite
+            action = np.clip(np.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0), low, high)
+            control = np.repeat(action.astype(np.float32).astype(np.float64)[:, None], self._frame_skip, axis=1)
+            out, _ = self._pool.rollout(models, self._datas, state, control, initial_warmstart=warmstart)
+            state = out[:, -1]
+            frames[:, t] = state
+            history[:, t + 1] = state[:, self._qpos_qvel]
+            seen = history[everyone, shown_at[:, t]]
+        obs = np.ascontiguousarray(history[everyone[:, None], shown_at]).reshape(plans, self.n_envs, steps, -1)
+        return Trajectories(obs=obs, valid=self._valid(initial, frames, plans),
+                            initial=history[:, 0].reshape(plans, self.n_envs, -1))
 
     def close(self) -> None:
         if self._pool is not None:

@@ -1,0 +1,127 @@
+"""Force-controlled pushes: closed-loop experiments for TriFinger that meet the cube wherever it is.
+
+Open-loop torque plans touch the cube only by chance, and how often depends steeply on its size
+(the results page's block-mass study). A push here is three numbers: a direction in the table
+plane (rad), a force (N) and a height above the table (m). Over one piece of a plan the finger
+behind the cube (for that direction) moves behind the cube's *observed* centre in its first
+quarter, comes down to the height in the second, then pushes: along the direction it applies the
+set force through a damper (``force - kd v``), across it and in height a spring holds it on the
+line through the cube's centre. Once it meets the cube, both slide at the speed where the push
+less the damper equals the cube's friction, whatever the cube's size, so the outcome carries the
+cube's mass. The other fingers hold their rest positions.
+
+The controller reads what the robot observes (joint angles and velocities, the cube's position)
+and a *nominal* copy of the robot (its Jacobians, and the fingers' weight at nominal gravity),
+never an env's model: a copy's factors reach it only through what it sees. Torques are clipped to
+the motors' 0.36 N m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
+from galilai_envs.trifinger_factors import MAX_TORQUE
+from galilai_envs.trifinger_mujoco import CUBE, build_trifinger_model
+
+__all__ = ["TriFingerPushes", "PUSH_LOW", "PUSH_HIGH"]
+
+#: Bounds of one push: direction (rad), force (N), height of the fingertip above the table (m).
+#: Up to 1.2 N, a push slides every cube of the training masses against its friction (0.1 m g:
+#: 0.49 N at the nominal 0.5 kg); 12-30 mm is below the top of the smallest cube (47 mm).
+PUSH_LOW = np.array([-math.pi, 0.2, 0.012])
+PUSH_HIGH = np.array([math.pi, 1.2, 0.03])
+_N_JOINTS = 9
+#: The fingertips' angles about the arena centre at rest (the 0, 120 and 240 degree fingers).
+_REST_ANGLE = np.radians([33.0, -87.0, 153.0])
+#: How far behind the cube's centre the finger waits (m): clear of the largest cube (43.5 mm half-edge) and its tip.
+_BEHIND = 0.075
+
+
+class TriFingerPushes:
+    """Joint torques for force-controlled pushes, from observations (see the module docstring).
+
+    Args:
+        kp: the fingertip springs' stiffness (N/m).
+        kd: the fingertip dampers' coefficient (N s/m); a free push moves at ``force / kd``.
+    """
+
+    def __init__(self, kp: float = 300.0, kd: float = 5.0) -> None:
+        if not (math.isfinite(kp) and kp > 0 and math.isfinite(kd) and kd > 0):
+            raise ValueError(f"kp and kd must be positive, got {kp!r} and {kd!r}")
+        self.kp, self.kd = float(kp), float(kd)
+        self.model = build_trifinger_model()
+        self.data = mujoco.MjData(self.model)
+        lower = [self.model.body(f"finger_lower_link_{a}").id for a in (0, 120, 240)]
+        # the fingertip: the lowest geom of each lower link (the URDF's tip link, fused into it)
+        self.tips = [min((g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == b),
+                         key=lambda g: self.model.geom_pos[g, 2]) for b in lower]
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key(EXPERIMENT_KEYFRAME).id)
+        mujoco.mj_forward(self.model, self.data)
+        self.rest = np.array([self.data.geom_xpos[g] for g in self.tips])
+        self._jac = np.zeros((3, self.model.nv))
+        self._bias = np.zeros(self.model.nv)
+
+    def torques(self, joints: np.ndarray, velocities: np.ndarray, cube: np.ndarray, pushes: np.ndarray,
+                phase: float) -> np.ndarray:
+        """Motor commands in [-1, 1], ``(n, 9)``, for ``n`` robots.
+
+        Args:
+            joints, velocities: ``(n, 9)`` observed joint angles (rad) and velocities (rad/s).
+            cube: ``(n, 3)`` the cube's observed centre (m).
+            pushes: ``(n, 3)`` each robot's push (direction, force, height).
+            phase: how far into the push (0 to 1): behind, down, then push.
+        """
+        out = np.empty((len(joints), _N_JOINTS))
+        for i in range(len(joints)):
+            out[i] = self._one(joints[i], velocities[i], cube[i], pushes[i], phase)
+        return out
+
+    def _one(self, q: np.ndarray, qd: np.ndarray, cube: np.ndarray, push: np.ndarray, phase: float) -> np.ndarray:
+        m, d = self.model, self.data
+        d.qpos[:_N_JOINTS] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        angle, force, height = push
+        u = np.array([math.cos(angle), math.sin(angle), 0.0])
+        # the finger whose rest position lies most nearly behind the cube for this direction
+        pusher = int(np.argmin(np.abs(np.angle(np.exp(1j * (_REST_ANGLE - angle - math.pi))))))
+        torque = np.zeros(_N_JOINTS)
+        for i, g in enumerate(self.tips):
+            tip = d.geom_xpos[g]
+            mujoco.mj_jacGeom(m, d, self._jac, None, g)
+            jac = self._jac[:, :_N_JOINTS]
+            velocity = jac @ qd
+            if i != pusher:
+                f = self.kp * (self.rest[i] - tip) - self.kd * velocity
+            elif phase < 0.5:
+                behind = cube - _BEHIND * u
+                z = self.rest[i, 2] if phase < 0.25 else height
+                f = self.kp * (np.array([behind[0], behind[1], z]) - tip) - self.kd * velocity
+            else:
+                off = tip - cube
+                off[2] = tip[2] - height
+                across = off - (off @ u) * u  # off the push line, and off the height
+                f = force * u - self.kp * across - self.kd * velocity
+            torque += jac.T @ f
+        mujoco.mj_rne(m, d, 0, self._bias)  # the fingers' weight (cvel stays zero: no velocity terms)
+        return np.clip((torque + self._bias[:_N_JOINTS]) / MAX_TORQUE, -1.0, 1.0)
+
+    def mujoco_policy(self, model: mujoco.MjModel, hold: int):  # noqa: ANN201 - a ClosedLoopPolicy
+        """A closed-loop policy for :meth:`MujocoBackend.rollout_closed_loop
+        <galilai_detect.backends.MujocoBackend.rollout_closed_loop>` on copies of ``model`` (the
+        MuJoCo engine's build; only its layout is read): frames are ``[qpos, qvel]``, parameters
+        one push per frame, ``hold`` frames per push."""
+        if hold < 4:
+            raise ValueError(f"a push needs at least 4 frames (behind, down, push), got hold={hold!r}")
+        cube_q = int(model.joint(CUBE).qposadr[0])
+        nq = model.nq
+
+        def policy(frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
+            return self.torques(frames[:, :_N_JOINTS], frames[:, nq:nq + _N_JOINTS],
+                                frames[:, cube_q:cube_q + 3], params, (step % hold) / hold)
+
+        return policy
