@@ -115,13 +115,20 @@ class TriFingerPushes:
         <galilai_detect.backends.MujocoBackend.rollout_closed_loop>` on copies of ``model`` (the
         MuJoCo engine's build; only its layout is read): frames are ``[qpos, qvel]``, parameters
         one push per frame, ``hold`` frames per push."""
+        cube_q, nq = int(model.joint(CUBE).qposadr[0]), model.nq
+        return self._policy(hold, slice(0, _N_JOINTS), slice(nq, nq + _N_JOINTS), slice(cube_q, cube_q + 3))
+
+    def observation_policy(self, hold: int):  # noqa: ANN201 - a ClosedLoopPolicy
+        """The same on the envs' own observations (either engine's layout: joint angles,
+        velocities, then the cube's position), for a step loop."""
+        return self._policy(hold, slice(0, _N_JOINTS), slice(_N_JOINTS, 2 * _N_JOINTS),
+                            slice(2 * _N_JOINTS, 2 * _N_JOINTS + 3))
+
+    def _policy(self, hold: int, joints: slice, velocities: slice, cube: slice):  # noqa: ANN202
         if hold < 4:
             raise ValueError(f"a push needs at least 4 frames (behind, down, push), got hold={hold!r}")
-        cube_q = int(model.joint(CUBE).qposadr[0])
-        nq = model.nq
 
         def policy(frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
-            return self.torques(frames[:, :_N_JOINTS], frames[:, nq:nq + _N_JOINTS],
-                                frames[:, cube_q:cube_q + 3], params, (step % hold) / hold)
+            return self.torques(frames[:, joints], frames[:, velocities], frames[:, cube], params, (step % hold) / hold)
 
         return policy

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import galilai_envs  # noqa: F401
-from galilai_detect.backends import MujocoBackend, StepLoopBackend
+from galilai_detect.backends import MujocoBackend, ProcessPoolBackend, StepLoopBackend
 from galilai_detect.galilai.planner import expand_plan
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -54,6 +54,21 @@ def test_the_policy_sees_each_copy_s_last_frame_and_its_own_row():
     assert not np.allclose(traj.obs[:, 0], traj.obs[:, 1])  # the copies differ, and so do their actions
 
 
+def test_the_step_loop_runs_a_closed_loop_policy_like_the_mujoco_backend():
+    envs = [hopper(mass=m) for m in (0.6, 1.4)]
+
+    def policy(frames: np.ndarray, p: np.ndarray, t: int) -> np.ndarray:
+        return np.clip(-2.0 * frames[:, -3:] + p, -1, 1)  # the hinge velocities: last in both layouts
+
+    with MujocoBackend([MujocoBackend.copy_env(e) for e in envs]) as fast:
+        batched = fast.rollout_closed_loop(policy, params(2, 20))
+    with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as slow:
+        looped = slow.rollout_closed_loop(policy, params(2, 20))
+    # Hopper's own observation is the state without the root's x: frames 1: of the MuJoCo backend's
+    assert looped.valid.all() and looped.obs.shape == (2, 2, 20, 11)
+    np.testing.assert_allclose(looped.obs, batched.obs[..., 1:], atol=1e-6)
+
+
 def test_closed_loop_results_do_not_depend_on_the_thread_count():
     copies = [MujocoBackend.copy_env(hopper(mass=m)) for m in (0.5, 1.0, 1.5)]
 
@@ -65,7 +80,7 @@ def test_closed_loop_results_do_not_depend_on_the_thread_count():
                                       two.rollout_closed_loop(policy, params(4)).obs)
 
 
-def test_bad_params_or_policy_output_raise_and_step_loops_say_they_cannot():
+def test_bad_params_or_policy_output_raise_and_the_process_pool_says_it_cannot():
     copies = [MujocoBackend.copy_env(hopper()) for _ in range(2)]
     with MujocoBackend(copies) as backend:
         with pytest.raises(ValueError, match="plans, steps, param_dim"):
@@ -76,9 +91,9 @@ def test_bad_params_or_policy_output_raise_and_step_loops_say_they_cannot():
         traj = backend.rollout_closed_loop(lambda f, p, t: np.where(np.arange(len(p))[:, None] == 0, np.nan, p),
                                            params(1, 5))
         assert np.isfinite(traj.obs).all()
-    with StepLoopBackend([StepLoopBackend.copy_env(gym.make("Pendulum-v1"))]) as loop:
+    with ProcessPoolBackend([ProcessPoolBackend.copy_env(gym.make("Pendulum-v1"))], n_workers=1) as pool:
         with pytest.raises(NotImplementedError, match="open-loop"):
-            loop.rollout_closed_loop(lambda f, p, t: p, np.zeros((1, 3, 1)))
+            pool.rollout_closed_loop(lambda f, p, t: p, np.zeros((1, 3, 1)))
 
 
 # -- TriFinger's force pushes ------------------------------------------------------------------------
@@ -189,3 +204,31 @@ def test_a_closed_loop_policy_sees_the_held_observations_the_robot_sees():
     held = traj.obs[0, 1]
     np.testing.assert_array_equal(held[1], held[2])  # at half the rate, every other frame repeats
     assert not np.array_equal(traj.obs[0, 0, 1], traj.obs[0, 0, 2])
+
+
+@needs_trifinger
+def test_stepped_pushes_match_the_batched_ones_and_run_on_pybullet():
+    pytest.importorskip("pybullet")
+    from galilai_detect.backends import PybulletPushBackend, TriFingerPushBackend, backend_for
+    from galilai_detect.backends.push_backend import PUSH_FRAMES
+
+    plan = expand_plan(np.array([[[0.3, 0.7, 0.02]]]), PUSH_FRAMES)  # one push
+    envs = [trifinger(block_mass=m) for m in (0.5, 0.9)]
+    with TriFingerPushBackend([TriFingerPushBackend.copy_env(e) for e in envs]) as batched:
+        fast = batched.rollout(plan)
+    with PybulletPushBackend([PybulletPushBackend.copy_env(e) for e in envs]) as looped:
+        slow = looped.rollout(plan)
+    # the same controller and physics: the batched run differs by the reset's starting state and
+    # the solver's warm start only, so the cube travels about as far
+    np.testing.assert_allclose(cube_travel(fast.obs), cube_travel(slow.obs[..., 9:]), rtol=0.3)
+
+    bullet = [gym.make("GalilAI/TriFingerPush-v0", do={"block_mass": m}) for m in (0.3, 0.9)]
+    assert backend_for(bullet[0], "pybullet-push") is PybulletPushBackend
+    with pytest.raises(ValueError, match="cannot run"):
+        backend_for(bullet[0], "mujoco-push")
+    with PybulletPushBackend([PybulletPushBackend.copy_env(e) for e in bullet]) as backend:
+        traj = backend.rollout(plan)
+    assert traj.valid.all() and traj.obs.shape == (1, 2, PUSH_FRAMES, 31)
+    xy = traj.obs[0, :, :, 18:20]  # the cube's position in the envs' own observations
+    light, heavy = np.linalg.norm(xy - xy[:, :1], axis=-1).max(axis=-1)
+    assert light > 0.01 and heavy < 0.75 * light

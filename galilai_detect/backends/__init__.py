@@ -3,7 +3,8 @@
 :func:`backend_for` picks the fastest backend that can run an env: ``mujoco.rollout`` for
 Gymnasium MuJoCo envs whose action is the actuator control, a pool of worker processes for
 pybullet envs, a Python step loop otherwise (``backend="process"`` parallelises any picklable env).
-``backend="mujoco-push"`` runs TriFinger's closed-loop force pushes instead of open-loop torques.
+``backend="mujoco-push"`` and ``"pybullet-push"`` run TriFinger's closed-loop force pushes instead of
+open-loop torques.
 """
 
 from __future__ import annotations
@@ -13,11 +14,11 @@ import gymnasium as gym
 from galilai_detect.backends.base import ClosedLoopPolicy, ExperimentBackend, Trajectories
 from galilai_detect.backends.mujoco_backend import MujocoBackend, MujocoCopy
 from galilai_detect.backends.process_pool import PickledCopy, ProcessPoolBackend
-from galilai_detect.backends.push_backend import TriFingerPushBackend
+from galilai_detect.backends.push_backend import PybulletPushBackend, TriFingerPushBackend
 from galilai_detect.backends.step_loop import StepLoopBackend
 
 __all__ = ["ExperimentBackend", "Trajectories", "ClosedLoopPolicy", "MujocoBackend", "MujocoCopy", "StepLoopBackend",
-           "PickledCopy", "ProcessPoolBackend", "TriFingerPushBackend", "BACKENDS", "backend_for", "check_backend_name"]
+           "PickledCopy", "ProcessPoolBackend", "TriFingerPushBackend", "PybulletPushBackend", "BACKENDS", "backend_for", "check_backend_name"]
 
 #: By name, in order of preference.
 BACKENDS: dict[str, type[ExperimentBackend]] = {
@@ -25,6 +26,7 @@ BACKENDS: dict[str, type[ExperimentBackend]] = {
     ProcessPoolBackend.name: ProcessPoolBackend,
     StepLoopBackend.name: StepLoopBackend,
     TriFingerPushBackend.name: TriFingerPushBackend,  # asked for by name only
+    PybulletPushBackend.name: PybulletPushBackend,  # asked for by name only
 }
 
 

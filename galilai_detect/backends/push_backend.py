@@ -1,10 +1,11 @@
-"""TriFinger's force-controlled pushes as experiments: the MuJoCo backend, run closed loop.
+"""TriFinger's force-controlled pushes as experiments: the MuJoCo backend or a step loop, run closed loop.
 
-``backend="mujoco-push"`` makes a detector's experiments pushes instead of open-loop torques: a
-plan's pieces are pushes (direction, force, height; :mod:`galilai_envs.trifinger_pushes`), and
-each copy runs the push controller on what its own sensors show. Searches, views, calibration
-and saves are the MuJoCo backend's: only what a plan means changes. For TriFinger on the MuJoCo
-engine only (``gym.make("GalilAI/TriFingerPush-v0", engine="mujoco")``).
+``backend="mujoco-push"`` (TriFinger on the MuJoCo engine) and ``backend="pybullet-push"`` (on
+the pybullet engine, or any TriFinger env, stepped in Python) make a detector's experiments
+pushes instead of open-loop torques: a plan's pieces are pushes (direction, force, height;
+:mod:`galilai_envs.trifinger_pushes`), and each copy runs the push controller on what its own
+sensors show. Searches, views, calibration and saves are those of the backend underneath: only
+what a plan means changes.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-from galilai_detect.backends.base import Trajectories
+from galilai_detect.backends.base import ClosedLoopPolicy, Trajectories
 from galilai_detect.backends.mujoco_backend import MujocoBackend, MujocoCopy
+from galilai_detect.backends.step_loop import StepLoopBackend
 
-__all__ = ["TriFingerPushBackend", "PUSH_FRAMES"]
+__all__ = ["TriFingerPushBackend", "PybulletPushBackend", "PUSH_FRAMES"]
 
 #: Env steps of one push (behind the cube, down, push: 3.96 s, half of the paper's 198-step
 #: experiment). Shorter pushes reach small cubes too late: with 33 steps a push moved a 0.5 kg cube
@@ -25,13 +27,38 @@ __all__ = ["TriFingerPushBackend", "PUSH_FRAMES"]
 PUSH_FRAMES = 99
 
 
-def _is_trifinger_mujoco(env: gym.Env) -> bool:
-    from galilai_envs.trifinger_mujoco import CausalTriFingerPushMujocoEnv
+def _is_trifinger(env: gym.Env, engine: str | None = None) -> bool:
+    base = type(env.unwrapped)
+    names = {"mujoco": ("CausalTriFingerPushMujocoEnv",), "pybullet": ("CausalTriFingerPushEnv",)}
+    wanted = names[engine] if engine else sum(names.values(), ())
+    return base.__module__.startswith("galilai_envs.trifinger") and base.__name__ in wanted
 
-    return isinstance(env.unwrapped, CausalTriFingerPushMujocoEnv)
+
+class _Pushes:
+    """What both push backends share: push bounds, and a push keeping its first row's parameters."""
+
+    _low: np.ndarray
+    _high: np.ndarray
+    _policy: ClosedLoopPolicy
+
+    def _pushes(self) -> None:
+        from galilai_envs.trifinger_pushes import PUSH_HIGH, PUSH_LOW
+
+        self._low, self._high = PUSH_LOW.copy(), PUSH_HIGH.copy()
+
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._low, self._high
+
+    def rollout(self, actions: np.ndarray) -> Trajectories:
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 3 or actions.shape[2] != len(self._low) or not np.isfinite(actions).all():
+            raise ValueError(f"pushes must be finite, (plans, steps, {len(self._low)}), got shape {actions.shape}")
+        starts = np.arange(actions.shape[1]) // PUSH_FRAMES * PUSH_FRAMES  # each push keeps its first row
+        return self.rollout_closed_loop(self._policy, np.clip(actions[:, starts], self._low, self._high))  # type: ignore[attr-defined]
 
 
-class TriFingerPushBackend(MujocoBackend):
+class TriFingerPushBackend(_Pushes, MujocoBackend):
     """Force-controlled pushes in MuJoCo copies of TriFinger (see the module docstring).
 
     Actions are pushes, ``(plans, steps, 3)``: direction (rad), force (N), height (m), within
@@ -44,14 +71,14 @@ class TriFingerPushBackend(MujocoBackend):
 
     def __init__(self, copies: Sequence[MujocoCopy], n_workers: int | None = None) -> None:
         super().__init__(copies, n_workers)
-        from galilai_envs.trifinger_pushes import PUSH_HIGH, PUSH_LOW, TriFingerPushes
+        from galilai_envs.trifinger_pushes import TriFingerPushes
 
-        self._low, self._high = PUSH_LOW.copy(), PUSH_HIGH.copy()
+        self._pushes()
         self._policy = TriFingerPushes().mujoco_policy(self.copies[0].model, PUSH_FRAMES)
 
     @classmethod
     def supports(cls, env: gym.Env) -> bool:
-        return MujocoBackend.supports(env) and _is_trifinger_mujoco(env)
+        return MujocoBackend.supports(env) and _is_trifinger(env, "mujoco")
 
     @classmethod
     def prefers(cls, env: gym.Env) -> bool:
@@ -61,13 +88,28 @@ class TriFingerPushBackend(MujocoBackend):
     def signature(copy_: MujocoCopy) -> tuple:
         return ("mujoco-push", *MujocoBackend.signature(copy_)[1:])
 
-    @property
-    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._low, self._high
 
-    def rollout(self, actions: np.ndarray) -> Trajectories:
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.ndim != 3 or actions.shape[2] != len(self._low) or not np.isfinite(actions).all():
-            raise ValueError(f"pushes must be finite, (plans, steps, {len(self._low)}), got shape {actions.shape}")
-        starts = np.arange(actions.shape[1]) // PUSH_FRAMES * PUSH_FRAMES  # each push keeps its first row
-        return self.rollout_closed_loop(self._policy, np.clip(actions[:, starts], self._low, self._high))
+class PybulletPushBackend(_Pushes, StepLoopBackend):
+    """The same pushes in deep copies of a TriFinger env stepped in Python (its own observations):
+    for the pybullet engine, whose envs only a step loop runs. Slow: one row at a time."""
+
+    name = "pybullet-push"
+
+    def __init__(self, copies: Sequence[gym.Env], n_workers: int | None = None) -> None:
+        super().__init__(copies, n_workers)
+        from galilai_envs.trifinger_pushes import TriFingerPushes
+
+        self._pushes()
+        self._policy = TriFingerPushes().observation_policy(PUSH_FRAMES)
+
+    @classmethod
+    def supports(cls, env: gym.Env) -> bool:
+        return StepLoopBackend.supports(env) and _is_trifinger(env)
+
+    @classmethod
+    def prefers(cls, env: gym.Env) -> bool:
+        return False
+
+    @staticmethod
+    def signature(copy_: gym.Env) -> tuple:
+        return ("pybullet-push", *StepLoopBackend.signature(copy_)[1:])

@@ -13,14 +13,15 @@ import copy
 import os
 import threading
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, control_timing
+from galilai_detect.backends.base import (ClosedLoopPolicy, ExperimentBackend, Trajectories, check_compatible,
+                                          control_timing)
 from galilai_envs.structure import structure_id
 
 __all__ = ["StepLoopBackend"]
@@ -134,14 +135,45 @@ class StepLoopBackend(ExperimentBackend):
                     valid[p, e] = self._run(env, actions[p].astype(dtype), obs[p, e])
         return Trajectories(obs=obs, valid=valid, initial=initial)
 
+    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+        """Closed-loop experiments, one (plan, copy) pair at a time: each step's action is the
+        policy's answer to the copy's last observation (one row per call)."""
+        params = np.asarray(params, dtype=np.float64)
+        if params.ndim != 3 or params.shape[0] == 0 or params.shape[1] == 0:
+            raise ValueError(f"params must be (plans, steps, param_dim) with plans, steps >= 1, got shape {params.shape}")
+        plans, steps, _ = params.shape
+        dim = spaces.flatdim(self.copies[0].observation_space)
+        obs = np.zeros((plans, self.n_envs, steps, dim))
+        initial = np.zeros((plans, self.n_envs, dim))
+        valid = np.ones((plans, self.n_envs), dtype=bool)
+        low, high = StepLoopBackend.action_bounds.fget(self)  # the env's (a subclass's plans may differ)
+        dtype = self.copies[0].action_space.dtype
+        locks = [copy_lock(env) for env in self.copies]
+        for p in range(plans):
+            for e, env in enumerate(self.copies):
+                def act(seen: np.ndarray, t: int, p: int = p) -> np.ndarray:
+                    a = np.asarray(policy(seen[None], params[p, t][None], t), dtype=np.float64)
+                    if a.shape != (1, len(low)):
+                        raise ValueError(f"the policy returned actions of shape {a.shape}, expected {(1, len(low))}")
+                    return np.clip(np.nan_to_num(a[0], nan=0.0, posinf=0.0, neginf=0.0), low, high).astype(dtype)
+
+                with locks[e]:
+                    first, _ = env.reset(seed=RESET_SEED)
+                    initial[p, e] = spaces.flatten(env.observation_space, first)
+                    valid[p, e] = self._run_policy(env, act, obs[p, e], initial[p, e], steps)
+        return Trajectories(obs=obs, valid=valid, initial=initial)
+
     @staticmethod
-    def _run(env: gym.Env, actions: np.ndarray, out: np.ndarray) -> bool:
-        """Step the freshly reset ``env`` through ``actions`` into ``out``; False if it diverged."""
+    def _run_policy(env: gym.Env, act: Callable[[np.ndarray | None, int], np.ndarray], out: np.ndarray,
+                    first: np.ndarray | None, steps: int) -> bool:
+        """Step the freshly reset ``env`` (whose first observation is ``first``) ``steps`` times,
+        each action ``act(last observation, step)``, into ``out``; False if it diverged."""
         warned = _instability_warnings(env)
+        seen = first
         try:
-            for t, action in enumerate(actions):
-                o, reward, terminated, truncated, _ = env.step(action)
-                out[t] = spaces.flatten(env.observation_space, o)
+            for t in range(steps):
+                o, reward, terminated, truncated, _ = env.step(act(seen, t))
+                out[t] = seen = spaces.flatten(env.observation_space, o)
                 if not (np.isfinite(out[t]).all() and np.isfinite(np.asarray(reward, dtype=np.float64)).all()):
                     return False
                 if terminated or truncated:
@@ -150,3 +182,8 @@ class StepLoopBackend(ExperimentBackend):
         except DIVERGENCE_ERRORS:
             return False
         return _instability_warnings(env) == warned
+
+    @staticmethod
+    def _run(env: gym.Env, actions: np.ndarray, out: np.ndarray) -> bool:
+        """Step the freshly reset ``env`` through ``actions`` into ``out``; False if it diverged."""
+        return StepLoopBackend._run_policy(env, lambda _, t: actions[t], out, None, len(actions))
