@@ -139,6 +139,14 @@ class ExperimentBackend(ABC):
         """
         raise NotImplementedError(f"the {self.name!r} backend runs open-loop experiments only")
 
+    @staticmethod
+    def _check_params(params: np.ndarray) -> np.ndarray:
+        """A closed-loop experiment's ``params`` as floats, ``ValueError`` unless ``(plans, steps, param_dim)``."""
+        params = np.asarray(params, dtype=np.float64)
+        if params.ndim != 3 or params.shape[0] == 0 or params.shape[1] == 0:
+            raise ValueError(f"params must be (plans, steps, param_dim) with plans, steps >= 1, got shape {params.shape}")
+        return params
+
     @classmethod
     def dump_copies(cls, copies: Sequence[Any]) -> dict[str, bytes] | None:
         """The files that store ``copies`` for :meth:`load_copies`, ``{name: bytes}``, each checked

@@ -225,9 +225,7 @@ class MujocoBackend(ExperimentBackend):
         pair at once, the policy's actions computed between steps from what each copy's sensors
         show (its observation hold included). Every step starts with a zero solver warm start, so
         results depend on neither threads nor batch order."""
-        params = np.asarray(params, dtype=np.float64)
-        if params.ndim != 3 or params.shape[0] == 0 or params.shape[1] == 0:
-            raise ValueError(f"params must be (plans, steps, param_dim) with plans, steps >= 1, got shape {params.shape}")
+        params = self._check_params(params)
         plans, steps = params.shape[:2]
         rows = plans * self.n_envs
         models = [c.model for c in self.copies] * plans

@@ -138,9 +138,7 @@ class StepLoopBackend(ExperimentBackend):
     def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
         """Closed-loop experiments, one (plan, copy) pair at a time: each step's action is the
         policy's answer to the copy's last observation (one row per call)."""
-        params = np.asarray(params, dtype=np.float64)
-        if params.ndim != 3 or params.shape[0] == 0 or params.shape[1] == 0:
-            raise ValueError(f"params must be (plans, steps, param_dim) with plans, steps >= 1, got shape {params.shape}")
+        params = self._check_params(params)
         plans, steps, _ = params.shape
         dim = spaces.flatdim(self.copies[0].observation_space)
         obs = np.zeros((plans, self.n_envs, steps, dim))
