@@ -30,9 +30,10 @@ def _truthy(v: object) -> bool:
 
 
 def read(path: Path) -> list[Row]:
-    """The ``ok`` rows of a store or a ``results.csv``: (pane, detector, seed, unseen, seen, in
-    distribution, flagged, score); the pane is the store's directory name without a suffix."""
-    pane = path.parent.name.removesuffix("-iqm25")
+    """The ``ok`` rows of a store or a ``results.csv``: (robot, detector, seed, unseen, seen, in
+    distribution, flagged, score); the robot is the first word of the store's directory name
+    (``hopper-gravity-mass-iqm25``, or ``hopper``)."""
+    pane = path.parent.name.split("-")[0]
     if path.suffix == ".db":
         with sqlite3.connect(path) as db:
             rows = db.execute("select detector, seed, unseen_value, seen_value, in_distribution, is_ootd, score "
@@ -47,20 +48,20 @@ def read(path: Path) -> list[Row]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pnn", nargs="+", type=Path, required=True, help="the sub-grid sweeps' results.db / .csv")
-    parser.add_argument("--galilai", nargs="*", type=Path, default=[], help="full panes' results.db / .csv")
+    parser.add_argument("--galilai", nargs="*", type=Path, default=[], help="the gravity panes' results.db / .csv")
     parser.add_argument("--seeds", type=int, nargs="*", default=None, help="GalilAI seeds to read (default: all)")
     args = parser.parse_args()
     pnn = [r for p in args.pnn for r in read(p)]
-    robots = {r[0].removesuffix("-pnn-paper") for r in pnn}
-    cells = {(r[0].removesuffix("-pnn-paper"), round(r[3], 4), round(r[4], 4)) for r in pnn}
-    rows = [(r[0].removesuffix("-pnn-paper"), *r[1:]) for r in pnn]
+    robots = {r[0] for r in pnn}
+    cells = {(r[0], round(r[3], 4), round(r[4], 4)) for r in pnn}
+    rows = list(pnn)
     for p in args.galilai:
         rows += [r for r in read(p) if (r[0], round(r[3], 4), round(r[4], 4)) in cells
                  and (args.seeds is None or r[2] in args.seeds)]
     groups: dict[tuple[str, str], list[Row]] = defaultdict(list)
     for r in rows:
         groups[(r[0], r[1])].append(r)
-    print(f"{'pane':28s} {'detector':18s} seeds  in-distribution flagged  shifted flagged   AUROC")
+    print(f"{'robot':12s} {'detector':18s} seeds  in-distribution flagged  shifted flagged   AUROC")
     for robot in sorted(robots):
         for (pane, det), rs in sorted(groups.items()):
             if pane != robot:
@@ -71,7 +72,7 @@ def main() -> None:
             score = np.array([r[7] for r in ids + out])
             label = np.array([False] * len(ids) + [True] * len(out))
             a = auroc(score, label) if ids and out else float("nan")
-            print(f"{pane:28s} {det:18s} {len(seeds):5d}  {sum(r[6] for r in ids):3d}/{len(ids):<3d} "
+            print(f"{pane:12s} {det:18s} {len(seeds):5d}  {sum(r[6] for r in ids):3d}/{len(ids):<3d} "
                   f"{np.mean([r[6] for r in ids]):.2f}              {sum(r[6] for r in out):3d}/{len(out):<3d} "
                   f"{np.mean([r[6] for r in out]):.2f}   {a:.2f}")
     print("cells: the sub-grid's (mass 0.4, 1.0, 1.6 x gravity -15.684, -11.768, -9.81, -6.686)")

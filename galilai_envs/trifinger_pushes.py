@@ -70,7 +70,8 @@ class TriFingerPushes:
         """Motor commands in [-1, 1], ``(n, 9)``, for ``n`` robots.
 
         Args:
-            joints, velocities: ``(n, 9)`` observed joint angles (rad) and velocities (rad/s).
+            joints: ``(n, 9)`` observed joint angles (rad).
+            velocities: ``(n, 9)`` observed joint velocities (rad/s).
             cube: ``(n, 3)`` the cube's observed centre (m).
             pushes: ``(n, 3)`` each robot's push (direction, force, height).
             phase: how far into the push (0 to 1): behind, down, then push.
