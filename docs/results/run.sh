@@ -94,3 +94,16 @@ for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
   galilai bench run "$HERE/sweeps/iqm25/$pane-iqm25.toml" --out "$RUNS/iqm25/$pane-iqm25" --workers 2
 done
 # collect with: python docs/results/collect.py RUNS --groups iqm25
+
+# 10. TriFinger's block-mass pane (MuJoCo engine) with the default fit on closed-loop pushes
+#     (backend = "mujoco-push"), 4 seeds so far; and the PNN at the paper's settings on 12 cells of
+#     each robot's gravity pane (seed 0 so far; `--seeds N` extends both).
+galilai bench run "$HERE/sweeps/iqm25/trifinger-mujoco-block_mass-block_size-push.toml" \
+  --out "$RUNS/push/trifinger-mujoco-block_mass-block_size-push" --seeds 4 --workers 1
+# collect with: python docs/results/collect.py RUNS --groups push
+for robot in hopper walker2d halfcheetah; do
+  galilai bench run "$HERE/sweeps/pnn-paper/$robot-gravity-mass-pnn-paper.toml" --out "$RUNS/pnn-paper/$robot" \
+    --seeds 1 --workers 2
+done
+# compare with: python benchmarks/pnn_subgrid_compare.py --seeds 0 --pnn RUNS/pnn-paper/*/results.db \
+#   --galilai docs/results/iqm25/*-gravity-mass-iqm25/results.csv docs/results/panes10/*-gravity-mass/results.csv
