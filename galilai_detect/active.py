@@ -222,7 +222,7 @@ class ActiveDetector(Persistent, ABC):
 
         ``RuntimeError`` as :meth:`detect`; ``ValueError`` for no envs.
         """
-        envs = list(envs)
+        envs = envs if isinstance(envs, Sequence) else list(envs)  # a LazyEnvs stays lazy: one env at a time
         if not envs:
             raise ValueError("check needs at least one in-distribution env")
         return RateEstimate(sum(self.detect(env).is_ootd for env in envs), len(envs))
@@ -280,7 +280,7 @@ class ActiveDetector(Persistent, ABC):
             self._condition_calibration()
             if isinstance(train_envs, TaskDistribution) and self._calibration is not None and self.check_count:
                 held_out = self.check(train_envs.probe_envs(self.check_count, seed=derive_seed(seed, Stream.CHECK),
-                                                            axes=self.grid_axes))
+                                                            axes=self.grid_axes, lazy=True))
                 self._calibration = replace(self._calibration, held_out=held_out)
             if cache is not None:
                 cache.store(self)
@@ -306,9 +306,10 @@ class ActiveDetector(Persistent, ABC):
 
     def _grid_and_probes(self, train_envs: Sequence[gym.Env] | TaskDistribution,
                          probe_envs: Sequence[gym.Env] | None,
-                         seed: int) -> tuple[list[gym.Env], list[gym.Env] | None, str | None]:
+                         seed: int) -> tuple[list[gym.Env], Sequence[gym.Env] | None, str | None]:
         """The training envs (a distribution's grid), the probes and where they come from: the
-        user's, or (calibrated verdict) :attr:`probe_count` drawn from the distribution off its grid."""
+        user's, or (calibrated verdict) :attr:`probe_count` drawn from the distribution off its grid
+        (a :class:`~galilai_envs.distribution.LazyEnvs`: each made when the calibration reaches it)."""
         dist = train_envs if isinstance(train_envs, TaskDistribution) else None
         self.grid_axes = self._place(dist, seed) if dist is not None else None
         envs = list(dist.envs_at(dist.grid_from_axes(self.grid_axes)) if dist is not None else train_envs)
@@ -316,7 +317,7 @@ class ActiveDetector(Persistent, ABC):
             return envs, list(probe_envs), "user"
         if dist is not None and self.verdict == "calibrated":
             return envs, dist.probe_envs(self.probe_count, seed=derive_seed(seed, Stream.CALIBRATE),
-                                         axes=self.grid_axes), "distribution"
+                                         axes=self.grid_axes, lazy=True), "distribution"
         return envs, None, None
 
     def _place(self, dist: TaskDistribution, seed: int) -> dict[str, list[float]]:
@@ -377,7 +378,7 @@ class ActiveDetector(Persistent, ABC):
     def _is_fitted(self) -> bool: ...
 
     @abstractmethod
-    def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
+    def _fit(self, train_envs: list[gym.Env], probe_envs: Sequence[gym.Env] | None, source: str | None, seed: int,
              **options: Any) -> None: ...
 
     @abstractmethod

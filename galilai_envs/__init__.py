@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from galilai_envs.distribution import TaskDistribution
+from galilai_envs.distribution import LazyEnvs, TaskDistribution
 from galilai_envs.factors import CausalFactorsMixin, FactorSpec, factor_table
 from galilai_envs.locomotion import CausalHalfCheetahEnv, CausalHopperEnv, CausalWalker2dEnv
 from galilai_envs.robots import (
@@ -22,7 +22,7 @@ from galilai_envs.robots import (
 from galilai_envs.wrappers import CheckedReset, ScheduledIntervention
 
 __all__ = [
-    "CausalFactorsMixin", "FactorSpec", "factor_table", "ENV_IDS", "TaskDistribution",
+    "CausalFactorsMixin", "FactorSpec", "factor_table", "ENV_IDS", "TaskDistribution", "LazyEnvs",
     "CausalHopperEnv", "CausalWalker2dEnv", "CausalHalfCheetahEnv", "ScheduledIntervention", "CheckedReset",
     "ROBOTS", "CausalAntEnv", "CausalHumanoidEnv", "CausalHumanoidStandupEnv", "CausalSwimmerEnv", "CausalReacherEnv",
     "CausalPusherEnv", "CausalInvertedPendulumEnv", "CausalInvertedDoublePendulumEnv",

@@ -8,16 +8,43 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, overload
 
 import gymnasium as gym
 import numpy as np
 
 from galilai_envs.factors import env_factor_specs
 
-__all__ = ["TaskDistribution"]
+__all__ = ["TaskDistribution", "LazyEnvs"]
+
+
+class LazyEnvs(Sequence[gym.Env]):
+    """Envs made on demand, one per point: ``envs[i]`` makes a fresh env each time and keeps none.
+
+    For the many probe envs of a fit, examined one at a time: an env of a heavy engine holds a lot
+    (a pybullet TriFinger runs a physics server of its own, about 50 MB), and a default fit's 158
+    probes made at once, with their copies, took more than 15 GB. Use it like a list you read once.
+    """
+
+    def __init__(self, make: Callable[[Mapping[str, float]], gym.Env], points: Sequence[Mapping[str, float]]) -> None:
+        self._make, self.points = make, [dict(p) for p in points]
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @overload
+    def __getitem__(self, i: int) -> gym.Env: ...
+    @overload
+    def __getitem__(self, i: slice) -> "LazyEnvs": ...
+    def __getitem__(self, i: int | slice) -> "gym.Env | LazyEnvs":
+        if isinstance(i, slice):
+            return LazyEnvs(self._make, self.points[i])
+        return self._make(self.points[i])
+
+    def __repr__(self) -> str:
+        return f"LazyEnvs({len(self)} envs)"
 
 
 @dataclass(frozen=True)
@@ -79,11 +106,23 @@ class TaskDistribution:
         axes = {k: np.linspace(lo, hi, n).round(10).tolist() for k, (lo, hi) in self.seen.items()}
         return [dict(zip(axes, values, strict=True)) for values in itertools.product(*axes.values())]
 
-    def envs_at(self, points: list[dict[str, float]], **make_kwargs: Any) -> list[gym.Env]:
-        """One env per point, its seen factors fixed there (the held ones as in training)."""
+    @overload
+    def envs_at(self, points: Sequence[Mapping[str, float]], lazy: Literal[False] = False,
+                **make_kwargs: Any) -> list[gym.Env]: ...
+    @overload
+    def envs_at(self, points: Sequence[Mapping[str, float]], lazy: Literal[True], **make_kwargs: Any) -> LazyEnvs: ...
+    def envs_at(self, points: Sequence[Mapping[str, float]], lazy: bool = False,
+                **make_kwargs: Any) -> list[gym.Env] | LazyEnvs:
+        """One env per point, its seen factors fixed there (the held ones as in training); with
+        ``lazy``, a :class:`LazyEnvs` that makes each when it is read."""
         base_do = dict(self.env_kwargs.get("do") or {})
         kwargs = {k: v for k, v in self.env_kwargs.items() if k != "do"}
-        return [gym.make(self.env_id, do={**base_do, **point}, **kwargs, **make_kwargs) for point in points]
+
+        def make(point: Mapping[str, float]) -> gym.Env:
+            return gym.make(self.env_id, do={**base_do, **point}, **kwargs, **make_kwargs)
+
+        envs = LazyEnvs(make, points)
+        return envs if lazy else list(envs)
 
     def grid_envs(self, n: int = 9, **make_kwargs: Any) -> list[gym.Env]:
         """One env per grid point, the factors fixed there: the detector's training envs."""
@@ -114,10 +153,17 @@ class TaskDistribution:
             points.append(point)
         return points
 
+    @overload
     def probe_envs(self, n: int, seed: int, grid: int = 9, axes: Mapping[str, Any] | None = None,
-                   **make_kwargs: Any) -> list[gym.Env]:
-        """One env per :meth:`probe_points` point: in-distribution probes for calibration."""
-        return self.envs_at(self.probe_points(n, seed, grid, axes), **make_kwargs)
+                   lazy: Literal[False] = False, **make_kwargs: Any) -> list[gym.Env]: ...
+    @overload
+    def probe_envs(self, n: int, seed: int, grid: int = 9, axes: Mapping[str, Any] | None = None, *,
+                   lazy: Literal[True], **make_kwargs: Any) -> LazyEnvs: ...
+    def probe_envs(self, n: int, seed: int, grid: int = 9, axes: Mapping[str, Any] | None = None,
+                   lazy: bool = False, **make_kwargs: Any) -> list[gym.Env] | LazyEnvs:
+        """One env per :meth:`probe_points` point: in-distribution probes for calibration (with
+        ``lazy``, made as they are read: see :class:`LazyEnvs`)."""
+        return self.envs_at(self.probe_points(n, seed, grid, axes), lazy, **make_kwargs)  # type: ignore[call-overload]
 
     def grid_from_axes(self, axes: Mapping[str, Any]) -> list[dict[str, float]]:
         """Every combination of the given values per seen factor (each within its range)."""

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import json
+import weakref
 from dataclasses import replace
 
 import gymnasium as gym
@@ -361,3 +363,31 @@ def test_a_first_stage_statistic_needs_no_second_search():
                                          "local_views_median"}  # not "active": no verification
     assert d.info["p_value"] is not None
     assert d.score == d.info["statistics"]["nearest_ratio"]
+
+
+def test_lazy_probe_envs_are_the_probes_made_as_they_are_read():
+    eager, lazy = HOPPER_MASS.probe_envs(4, seed=1), HOPPER_MASS.probe_envs(4, seed=1, lazy=True)
+    assert len(lazy) == 4 and lazy[0] is not lazy[0]  # a fresh env at every read: none is kept
+    assert [e.unwrapped.causal_factors for e in lazy] == [e.unwrapped.causal_factors for e in eager]
+    assert [e.unwrapped.causal_factors for e in lazy[1:3]] == [e.unwrapped.causal_factors for e in eager[1:3]]
+    with pytest.raises(IndexError):
+        lazy[4]
+
+
+def test_a_fit_of_a_distribution_makes_its_probes_one_at_a_time(monkeypatch):
+    # A pybullet TriFinger holds a physics server of its own (about 50 MB): a default fit's 158
+    # probes and their copies, all made before the first was examined, took more than 15 GB.
+    live, most, make = weakref.WeakSet(), [0], gym.make
+
+    def counted(*args, **kwargs):
+        env = make(*args, **kwargs)
+        gc.collect()
+        live.add(env.unwrapped)
+        most[0] = max(most[0], len(live))
+        return env
+
+    monkeypatch.setattr(gym, "make", counted)
+    det = GalilAIDetector(search=SMALL, progress=False, grid_size=3, placement="even", n_probes=19,
+                          guarantee="marginal", n_check=6).fit(HOPPER_MASS, seed=0)
+    assert len(det.calibration.probe_statistics) == 19 and det.calibration.held_out.n == 6
+    assert most[0] <= 3 + 2, most  # the 3 training envs, and a probe (or held-out env) at a time

@@ -12,7 +12,8 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Trajectories", "ExperimentBackend", "ClosedLoopPolicy", "check_compatible", "copy_like", "signature_mismatch",
+__all__ = ["Trajectories", "ExperimentBackend", "ClosedLoopPolicy", "check_compatible", "copy_like", "LazyCopies",
+           "signature_mismatch",
            "signature_fields_differing",
            "control_timing", "TIMING_ATTRIBUTES", "npz_bytes"]
 
@@ -229,11 +230,12 @@ def signature_fields_differing(a: Sequence[Any], b: Sequence[Any]) -> str:
 
 
 def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple,
-              what: str = "probe env") -> list[Any]:
+              what: str = "probe env", start: int = 0) -> list[Any]:
     """Copies of ``envs`` for ``backend_cls``; ``ValueError`` naming the first that it cannot run or
-    whose spaces or structure differ from ``signature`` (that of the envs they are to run with)."""
+    whose spaces or structure differ from ``signature`` (that of the envs they are to run with),
+    numbered from ``start``."""
     copies = []
-    for i, env in enumerate(envs):
+    for i, env in enumerate(envs, start):
         if not backend_cls.supports(env):
             raise ValueError(f"{what} #{i} ({type(env.unwrapped).__name__}) cannot run on the "
                              f"{backend_cls.name!r} backend of the training envs")
@@ -243,6 +245,27 @@ def copy_like(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], sig
                              f"{signature_difference(backend_cls.signature(c), signature)}")
         copies.append(c)
     return copies
+
+
+class LazyCopies(Sequence[Any]):
+    """:func:`copy_like`'s copies of ``envs``, each made (and checked) when it is read and not kept.
+
+    A calibration examines its probes one at a time, so one probe copy lives at a time: a pybullet
+    copy holds a physics server of its own (about 50 MB), and a default fit's 158 probes copied at
+    once, beside the envs, did not fit in 24 GB.
+    """
+
+    def __init__(self, backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple,
+                 what: str = "probe env") -> None:
+        self._args, self._envs = (backend_cls, signature, what), envs
+
+    def __len__(self) -> int:
+        return len(self._envs)
+
+    def __getitem__(self, i: int) -> Any:  # type: ignore[override]  (no slices: read one at a time)
+        backend_cls, signature, what = self._args
+        i = range(len(self))[i]
+        return copy_like(backend_cls, [self._envs[i]], signature, what, start=i)[0]
 
 
 def _timing(signature: tuple) -> str:

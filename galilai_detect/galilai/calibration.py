@@ -27,7 +27,7 @@ __all__ = ["calibrate_on_probes", "calibrate_leave_one_out"]
 def calibrate_on_probes(examiner: Examiner, fitted: FittedGalilAI, statistic: Statistic, alpha: float,
                         copies: Sequence[Any], source: str, envs: Sequence[gym.Env]) -> Calibration:
     """The statistic on every probe copy (of ``envs``, named if one diverges)."""
-    return _calibrate(examiner, fitted, statistic, alpha, list(copies), [None] * len(copies), source, envs)
+    return _calibrate(examiner, fitted, statistic, alpha, copies, [None] * len(copies), source, envs)
 
 
 def calibrate_leave_one_out(examiner: Examiner, fitted: FittedGalilAI, statistic: Statistic, alpha: float,
@@ -37,12 +37,14 @@ def calibrate_leave_one_out(examiner: Examiner, fitted: FittedGalilAI, statistic
     return _calibrate(examiner, fitted, statistic, alpha, list(fitted.copies), list(range(n)), "leave-one-out", envs)
 
 
-def _calibrate(examiner: Examiner, fitted: FittedGalilAI, statistic: Statistic, alpha: float, copies: list[Any],
+def _calibrate(examiner: Examiner, fitted: FittedGalilAI, statistic: Statistic, alpha: float, copies: Sequence[Any],
                held_out: list[int | None], source: str, envs: Sequence[gym.Env]) -> Calibration:
+    if len(copies) != len(held_out):
+        raise ValueError(f"{len(copies)} copies for {len(held_out)} probes")
     values = []
-    for j, (copy, i) in enumerate(tqdm(list(zip(copies, held_out, strict=True)), desc="GalilAI calibrate",
-                                       leave=False, disable=not examiner.progress)):
-        ex = examiner.examine(fitted, copy, derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,
+    for j, i in enumerate(tqdm(held_out, desc="GalilAI calibrate", leave=False, disable=not examiner.progress)):
+        # copies[j] is made here when they are lazy (LazyCopies) and dropped after its examination
+        ex = examiner.examine(fitted, copies[j], derive_seed(fitted.seed, Stream.CALIBRATE, j + 1), exclude=i,
                               second_search=statistic.second_search, verify=statistic.verify)
         if ex is None:
             what = "probe env" if i is None else "training env"

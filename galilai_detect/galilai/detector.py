@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 
 from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed, grid_axes_from_meta
-from galilai_detect.backends.base import copy_like, signature_mismatch
+from galilai_detect.backends.base import LazyCopies, copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
 from galilai_detect.conformal import check_probe_count, probes_for_top_rank
 from galilai_detect.detection import Detection, unstable_detection
@@ -38,7 +38,7 @@ from galilai_detect.galilai.statistics import Examination, available, statistic_
 from galilai_detect.galilai.verdict import galilai_detection
 from galilai_detect.galilai.views import FIRST_PLANS, fit_views
 from galilai_detect.persistence import DetectorState
-from galilai_envs.distribution import TaskDistribution
+from galilai_envs.distribution import LazyEnvs, TaskDistribution
 
 __all__ = ["GalilAIDetector"]
 
@@ -310,7 +310,7 @@ class GalilAIDetector(ActiveDetector):
         return Examiner(self._distance_fn, self.belief, self.k, self.epsilon, self.detect_search, self.n_threads,
                         self.progress)
 
-    def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
+    def _fit(self, train_envs: list[gym.Env], probe_envs: Sequence[gym.Env] | None, source: str | None, seed: int,
              on_rollout: RolloutCallback | None = None) -> None:
         backend_cls, copies = training_copies(train_envs, self.backend)
         probes = None
@@ -333,9 +333,16 @@ class GalilAIDetector(ActiveDetector):
             self._calibration = calibrate_on_probes(self._examiner, self._fitted, self._statistic, self.alpha, probes,
                                                     source, probe_envs)
 
-    def _probe_copies(self, backend_cls: Any, reference: Any, envs: Sequence[gym.Env]) -> list[Any]:
+    def _probe_copies(self, backend_cls: Any, reference: Any, envs: Sequence[gym.Env]) -> Sequence[Any]:
+        """The probes' copies, made one at a time as the calibration reads them (:class:`LazyCopies`).
+        A list of envs is checked whole first, so a bad one is refused before any rollout; probes
+        drawn from the distribution (a :class:`LazyEnvs`) are checked as they are made."""
         check_probe_count(len(envs), self.alpha)
-        return copy_like(backend_cls, list(envs), backend_cls.signature(reference))
+        signature = backend_cls.signature(reference)
+        if not isinstance(envs, LazyEnvs):
+            for i, env in enumerate(envs):
+                copy_like(backend_cls, [env], signature, start=i)  # checked, then dropped
+        return LazyCopies(backend_cls, envs, signature)
 
     def _calibrate(self, envs: list[gym.Env], source: str, **options: Any) -> None:
         fitted = self.fitted

@@ -248,7 +248,7 @@ class PNNDetector(ActiveDetector):
         """
         return self._run_fit(train_envs, seed, probe_envs)
 
-    def _fit(self, train_envs: list[gym.Env], probe_envs: list[gym.Env] | None, source: str | None, seed: int,
+    def _fit(self, train_envs: list[gym.Env], probe_envs: Sequence[gym.Env] | None, source: str | None, seed: int,
              **options: Any) -> None:
         if probe_envs is not None and self.verdict == "calibrated":  # the paper's threshold takes any count
             check_probe_count(len(probe_envs), self.alpha)
