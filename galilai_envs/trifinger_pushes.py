@@ -19,6 +19,7 @@ the motors' 0.36 N m.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -27,7 +28,7 @@ from galilai_envs.mujoco_env import EXPERIMENT_KEYFRAME
 from galilai_envs.trifinger_factors import MAX_TORQUE
 from galilai_envs.trifinger_mujoco import CUBE, build_trifinger_model
 
-__all__ = ["TriFingerPushes", "PUSH_LOW", "PUSH_HIGH"]
+__all__ = ["TriFingerPushes", "PushPolicy", "PUSH_LOW", "PUSH_HIGH"]
 
 #: Bounds of one push: direction (rad), force (N), height of the fingertip above the table (m).
 #: Up to 1.2 N, a push slides every cube of the training masses against its friction (0.1 m g:
@@ -64,6 +65,10 @@ class TriFingerPushes:
         self.rest = np.array([self.data.geom_xpos[g] for g in self.tips])
         self._jac = np.zeros((3, self.model.nv))
         self._bias = np.zeros(self.model.nv)
+
+    def __reduce__(self) -> tuple:
+        # rebuilt from its gains (the nominal model is a constant): a few bytes to a worker process
+        return TriFingerPushes, (self.kp, self.kd)
 
     def torques(self, joints: np.ndarray, velocities: np.ndarray, cube: np.ndarray, pushes: np.ndarray,
                 phase: float) -> np.ndarray:
@@ -111,7 +116,7 @@ class TriFingerPushes:
         mujoco.mj_rne(m, d, 0, self._bias)  # the fingers' weight (cvel stays zero: no velocity terms)
         return np.clip((torque + self._bias[:_N_JOINTS]) / MAX_TORQUE, -1.0, 1.0)
 
-    def mujoco_policy(self, model: mujoco.MjModel, hold: int):  # noqa: ANN201 - a ClosedLoopPolicy
+    def mujoco_policy(self, model: mujoco.MjModel, hold: int) -> "PushPolicy":
         """A closed-loop policy for :meth:`MujocoBackend.rollout_closed_loop
         <galilai_detect.backends.MujocoBackend.rollout_closed_loop>` on copies of ``model`` (the
         MuJoCo engine's build; only its layout is read): frames are ``[qpos, qvel]``, parameters
@@ -119,17 +124,30 @@ class TriFingerPushes:
         cube_q, nq = int(model.joint(CUBE).qposadr[0]), model.nq
         return self._policy(hold, slice(0, _N_JOINTS), slice(nq, nq + _N_JOINTS), slice(cube_q, cube_q + 3))
 
-    def observation_policy(self, hold: int):  # noqa: ANN201 - a ClosedLoopPolicy
+    def observation_policy(self, hold: int) -> "PushPolicy":
         """The same on the envs' own observations (either engine's layout: joint angles,
         velocities, then the cube's position), for a step loop."""
         return self._policy(hold, slice(0, _N_JOINTS), slice(_N_JOINTS, 2 * _N_JOINTS),
                             slice(2 * _N_JOINTS, 2 * _N_JOINTS + 3))
 
-    def _policy(self, hold: int, joints: slice, velocities: slice, cube: slice):  # noqa: ANN202
+    def _policy(self, hold: int, joints: slice, velocities: slice, cube: slice) -> "PushPolicy":
         if hold < 4:
             raise ValueError(f"a push needs at least 4 frames (behind, down, push), got hold={hold!r}")
+        return PushPolicy(self, hold, joints, velocities, cube)
 
-        def policy(frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
-            return self.torques(frames[:, joints], frames[:, velocities], frames[:, cube], params, (step % hold) / hold)
 
-        return policy
+@dataclass(frozen=True)
+class PushPolicy:
+    """A closed-loop policy of pushes (:data:`~galilai_detect.backends.base.ClosedLoopPolicy`): the
+    controller fed frames laid out with the joint angles, velocities and the cube's centre at the
+    given slices, ``hold`` frames per push. Plain data, so it pickles to worker processes."""
+
+    controller: TriFingerPushes
+    hold: int
+    joints: slice
+    velocities: slice
+    cube: slice
+
+    def __call__(self, frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
+        return self.controller.torques(frames[:, self.joints], frames[:, self.velocities], frames[:, self.cube],
+                                       params, (step % self.hold) / self.hold)

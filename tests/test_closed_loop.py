@@ -80,7 +80,11 @@ def test_closed_loop_results_do_not_depend_on_the_thread_count():
                                       two.rollout_closed_loop(policy, params(4)).obs)
 
 
-def test_bad_params_or_policy_output_raise_and_the_process_pool_says_it_cannot():
+def replay(frames: np.ndarray, p: np.ndarray, t: int) -> np.ndarray:
+    return p  # module level: it pickles to worker processes
+
+
+def test_bad_params_or_policy_output_raise():
     copies = [MujocoBackend.copy_env(hopper()) for _ in range(2)]
     with MujocoBackend(copies) as backend:
         with pytest.raises(ValueError, match="plans, steps, param_dim"):
@@ -91,9 +95,24 @@ def test_bad_params_or_policy_output_raise_and_the_process_pool_says_it_cannot()
         traj = backend.rollout_closed_loop(lambda f, p, t: np.where(np.arange(len(p))[:, None] == 0, np.nan, p),
                                            params(1, 5))
         assert np.isfinite(traj.obs).all()
-    with ProcessPoolBackend([ProcessPoolBackend.copy_env(gym.make("Pendulum-v1"))], n_workers=1) as pool:
-        with pytest.raises(NotImplementedError, match="open-loop"):
-            pool.rollout_closed_loop(lambda f, p, t: p, np.zeros((1, 3, 1)))
+
+
+def test_the_process_pool_splits_closed_loop_plans_over_its_workers_as_the_step_loop_runs_them():
+    envs = [hopper(mass=m) for m in (0.6, 1.4)]
+    acts = params(3, 12)
+    with StepLoopBackend([StepLoopBackend.copy_env(e) for e in envs]) as loop:
+        expected = loop.rollout_closed_loop(replay, acts)
+    copies = [ProcessPoolBackend.copy_env(e) for e in envs]
+    for workers in (1, 2):
+        with ProcessPoolBackend(copies, n_workers=workers) as pool:
+            got = pool.rollout_closed_loop(replay, acts)
+            np.testing.assert_array_equal(got.obs, expected.obs)
+            np.testing.assert_array_equal(got.valid, expected.valid)
+    with ProcessPoolBackend(copies, n_workers=2) as pool:
+        with pytest.raises(ValueError, match="must pickle"):
+            pool.rollout_closed_loop(lambda f, p, t: p, acts)  # a lambda cannot reach a worker
+        with pytest.raises(ValueError, match="plans, steps, param_dim"):
+            pool.rollout_closed_loop(replay, np.zeros((3, 9)))
 
 
 # -- TriFinger's force pushes ------------------------------------------------------------------------
@@ -226,9 +245,12 @@ def test_stepped_pushes_match_the_batched_ones_and_run_on_pybullet():
     assert backend_for(bullet[0], "pybullet-push") is PybulletPushBackend
     with pytest.raises(ValueError, match="cannot run"):
         backend_for(bullet[0], "mujoco-push")
-    with PybulletPushBackend([PybulletPushBackend.copy_env(e) for e in bullet]) as backend:
-        traj = backend.rollout(plan)
-    assert traj.valid.all() and traj.obs.shape == (1, 2, PUSH_FRAMES, 31)
+    two_plans = np.concatenate([plan, expand_plan(np.array([[[-2.0, 1.0, 0.015]]]), PUSH_FRAMES)])
+    copies = [PybulletPushBackend.copy_env(e) for e in bullet]
+    with PybulletPushBackend(copies, n_workers=2) as backend, PybulletPushBackend(copies, n_workers=1) as one:
+        traj = backend.rollout(two_plans)
+        np.testing.assert_array_equal(traj.obs, one.rollout(two_plans).obs)  # one plan per worker, or both here
+    assert traj.valid.all() and traj.obs.shape == (2, 2, PUSH_FRAMES, 31)
     xy = traj.obs[0, :, :, 18:20]  # the cube's position in the envs' own observations
     light, heavy = np.linalg.norm(xy - xy[:, :1], axis=-1).max(axis=-1)
     assert light > 0.01 and heavy < 0.75 * light

@@ -13,7 +13,7 @@ import multiprocessing
 import os
 import pickle
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -21,7 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from galilai_detect.backends.base import ExperimentBackend, Trajectories, check_compatible, control_timing
+from galilai_detect.backends.base import (ClosedLoopPolicy, ExperimentBackend, Trajectories, check_compatible,
+                                          control_timing)
 from galilai_detect.backends.step_loop import StepLoopBackend
 from galilai_envs.structure import structure_id
 
@@ -53,6 +54,11 @@ def _start_worker(blobs: list[bytes]) -> None:
 def _run(actions: np.ndarray) -> Trajectories:
     assert _WORKER is not None
     return _WORKER.rollout(actions)
+
+
+def _run_closed_loop(policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+    assert _WORKER is not None
+    return _WORKER.rollout_closed_loop(policy, params)
 
 
 def _context() -> multiprocessing.context.BaseContext:
@@ -111,14 +117,34 @@ class ProcessPoolBackend(ExperimentBackend):
     def rollout(self, actions: np.ndarray) -> Trajectories:
         actions = self._check_actions(actions)
         if self._workers == 1:  # a pool of one only adds a process and the pickling of every batch
-            if self._local is None:
-                self._local = StepLoopBackend([pickle.loads(c.blob) for c in self.copies])
-            return self._local.rollout(actions)
+            return self._local_loop().rollout(actions)
+        return self._map(_run, actions)
+
+    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+        """The step loop's closed-loop experiments, the plans split over the workers; ``policy``
+        goes to each worker pickled (``ValueError`` if it does not pickle)."""
+        params = self._check_params(params)
+        if self._workers == 1:
+            return self._local_loop().rollout_closed_loop(policy, params)
+        try:
+            pickle.dumps(policy)
+        except Exception as e:  # a lambda or a closure: the user's to fix, before any worker starts
+            raise ValueError(f"a closed-loop policy run in worker processes must pickle ({e}); define it as a "
+                             "module-level function or a class instance, or use n_workers=1") from e
+        return self._map(_run_closed_loop, params, policy)
+
+    def _local_loop(self) -> StepLoopBackend:
+        if self._local is None:
+            self._local = StepLoopBackend([pickle.loads(c.blob) for c in self.copies])
+        return self._local
+
+    def _map(self, run: Callable[..., Trajectories], rows: np.ndarray, *before: object) -> Trajectories:
+        """``run(*before, chunk)`` on the workers for chunks of the plans, joined in order."""
         if self._pool is None:
             self._pool = ProcessPoolExecutor(self._workers, mp_context=_context(),
                                              initializer=_start_worker, initargs=([c.blob for c in self.copies],))
-        chunks = [c for c in np.array_split(actions, min(self._workers, len(actions))) if len(c)]
-        parts = list(self._pool.map(_run, chunks))
+        chunks = [c for c in np.array_split(rows, min(self._workers, len(rows))) if len(c)]
+        parts = list(self._pool.map(run, *([b] * len(chunks) for b in before), chunks))
         return Trajectories(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("obs", "valid", "initial")))
 
     def close(self) -> None:

@@ -1,8 +1,8 @@
 """TriFinger's force-controlled pushes as experiments: the MuJoCo backend or a step loop, run closed loop.
 
 ``backend="mujoco-push"`` (TriFinger on the MuJoCo engine) and ``backend="pybullet-push"`` (on
-the pybullet engine, or any TriFinger env, stepped in Python) make a detector's experiments
-pushes instead of open-loop torques: a plan's pieces are pushes (direction, force, height;
+the pybullet engine, or any TriFinger env, stepped in Python in worker processes) make a
+detector's experiments pushes instead of open-loop torques: a plan's pieces are pushes (direction, force, height;
 :mod:`galilai_envs.trifinger_pushes`), and each copy runs the push controller on what its own
 sensors show. Searches, views, calibration and saves are those of the backend underneath: only
 what a plan means changes.
@@ -11,12 +11,13 @@ what a plan means changes.
 from __future__ import annotations
 
 from collections.abc import Sequence
+
 import gymnasium as gym
 import numpy as np
 
 from galilai_detect.backends.base import ClosedLoopPolicy, Trajectories
 from galilai_detect.backends.mujoco_backend import MujocoBackend, MujocoCopy
-from galilai_detect.backends.step_loop import StepLoopBackend
+from galilai_detect.backends.process_pool import PickledCopy, ProcessPoolBackend
 
 __all__ = ["TriFingerPushBackend", "PybulletPushBackend", "PUSH_FRAMES"]
 
@@ -89,13 +90,14 @@ class TriFingerPushBackend(_Pushes, MujocoBackend):
         return ("mujoco-push", *MujocoBackend.signature(copy_)[1:])
 
 
-class PybulletPushBackend(_Pushes, StepLoopBackend):
-    """The same pushes in deep copies of a TriFinger env stepped in Python (its own observations):
-    for the pybullet engine, whose envs only a step loop runs. Slow: one row at a time."""
+class PybulletPushBackend(_Pushes, ProcessPoolBackend):
+    """The same pushes in copies of a TriFinger env stepped in Python (its own observations), for
+    the pybullet engine, whose envs only a step loop runs: the plans are split over ``n_workers``
+    processes as :class:`~galilai_detect.backends.process_pool.ProcessPoolBackend` splits them."""
 
     name = "pybullet-push"
 
-    def __init__(self, copies: Sequence[gym.Env], n_workers: int | None = None) -> None:
+    def __init__(self, copies: Sequence[PickledCopy], n_workers: int | None = None) -> None:
         super().__init__(copies, n_workers)
         from galilai_envs.trifinger_pushes import TriFingerPushes
 
@@ -104,12 +106,12 @@ class PybulletPushBackend(_Pushes, StepLoopBackend):
 
     @classmethod
     def supports(cls, env: gym.Env) -> bool:
-        return StepLoopBackend.supports(env) and _is_trifinger(env)
+        return ProcessPoolBackend.supports(env) and _is_trifinger(env)
 
     @classmethod
     def prefers(cls, env: gym.Env) -> bool:
         return False
 
     @staticmethod
-    def signature(copy_: gym.Env) -> tuple:
-        return ("pybullet-push", *StepLoopBackend.signature(copy_)[1:])
+    def signature(copy_: PickledCopy) -> tuple:
+        return ("pybullet-push", *ProcessPoolBackend.signature(copy_)[1:])
