@@ -120,45 +120,44 @@ class StepLoopBackend(ExperimentBackend):
 
     def rollout(self, actions: np.ndarray) -> Trajectories:
         actions = self._check_actions(actions)
-        plans, steps, _ = actions.shape
+        dtype = self.copies[0].action_space.dtype
+        return self._every_row(actions.shape[:2], lambda p, env, out, first: self._run(env, actions[p].astype(dtype), out))
+
+    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
+        """Closed-loop experiments, one (plan, copy) pair at a time: each step's action is the
+        policy's answer to the copy's last observation (one row per call)."""
+        params = self._check_params(params)
+        steps = params.shape[1]
+        low, high = StepLoopBackend.action_bounds.fget(self)  # the env's (a subclass's plans may differ)
+        dtype = self.copies[0].action_space.dtype
+
+        def run(p: int, env: gym.Env, out: np.ndarray, first: np.ndarray) -> bool:
+            def act(seen: np.ndarray, t: int) -> np.ndarray:
+                a = np.asarray(policy(seen[None], params[p, t][None], t), dtype=np.float64)
+                if a.shape != (1, len(low)):
+                    raise ValueError(f"the policy returned actions of shape {a.shape}, expected {(1, len(low))}")
+                return np.clip(np.nan_to_num(a[0], nan=0.0, posinf=0.0, neginf=0.0), low, high).astype(dtype)
+
+            return self._run_policy(env, act, out, first, steps)
+
+        return self._every_row(params.shape[:2], run)
+
+    def _every_row(self, shape: tuple[int, int], run: Callable[[int, gym.Env, np.ndarray, np.ndarray], bool]
+                   ) -> Trajectories:
+        """For every plan and copy, reset the copy and ``run(plan, copy, frames out, first
+        observation)`` (False: it diverged), holding the copy's lock for the whole turn."""
+        plans, steps = shape
         dim = spaces.flatdim(self.copies[0].observation_space)
         obs = np.zeros((plans, self.n_envs, steps, dim))
         initial = np.zeros((plans, self.n_envs, dim))
         valid = np.ones((plans, self.n_envs), dtype=bool)
-        dtype = self.copies[0].action_space.dtype
         locks = [copy_lock(env) for env in self.copies]
         for p in range(plans):
             for e, env in enumerate(self.copies):
                 with locks[e]:  # another thread may run this copy too: a reset and its steps are one turn
                     first, _ = env.reset(seed=RESET_SEED)
                     initial[p, e] = spaces.flatten(env.observation_space, first)
-                    valid[p, e] = self._run(env, actions[p].astype(dtype), obs[p, e])
-        return Trajectories(obs=obs, valid=valid, initial=initial)
-
-    def rollout_closed_loop(self, policy: ClosedLoopPolicy, params: np.ndarray) -> Trajectories:
-        """Closed-loop experiments, one (plan, copy) pair at a time: each step's action is the
-        policy's answer to the copy's last observation (one row per call)."""
-        params = self._check_params(params)
-        plans, steps, _ = params.shape
-        dim = spaces.flatdim(self.copies[0].observation_space)
-        obs = np.zeros((plans, self.n_envs, steps, dim))
-        initial = np.zeros((plans, self.n_envs, dim))
-        valid = np.ones((plans, self.n_envs), dtype=bool)
-        low, high = StepLoopBackend.action_bounds.fget(self)  # the env's (a subclass's plans may differ)
-        dtype = self.copies[0].action_space.dtype
-        locks = [copy_lock(env) for env in self.copies]
-        for p in range(plans):
-            for e, env in enumerate(self.copies):
-                def act(seen: np.ndarray, t: int, p: int = p) -> np.ndarray:
-                    a = np.asarray(policy(seen[None], params[p, t][None], t), dtype=np.float64)
-                    if a.shape != (1, len(low)):
-                        raise ValueError(f"the policy returned actions of shape {a.shape}, expected {(1, len(low))}")
-                    return np.clip(np.nan_to_num(a[0], nan=0.0, posinf=0.0, neginf=0.0), low, high).astype(dtype)
-
-                with locks[e]:
-                    first, _ = env.reset(seed=RESET_SEED)
-                    initial[p, e] = spaces.flatten(env.observation_space, first)
-                    valid[p, e] = self._run_policy(env, act, obs[p, e], initial[p, e], steps)
+                    valid[p, e] = run(p, env, obs[p, e], initial[p, e])
         return Trajectories(obs=obs, valid=valid, initial=initial)
 
     @staticmethod
