@@ -81,40 +81,46 @@ class TriFingerPushes:
             pushes: ``(n, 3)`` each robot's push (direction, force, height).
             phase: how far into the push (0 to 1): behind, down, then push.
         """
-        out = np.empty((len(joints), _N_JOINTS))
-        for i in range(len(joints)):
-            out[i] = self._one(joints[i], velocities[i], cube[i], pushes[i], phase)
-        return out
+        n = len(joints)
+        tips, jacs, weight = self._kinematics(np.asarray(joints, dtype=np.float64))
+        angle, force, height = (np.asarray(pushes, dtype=np.float64)[:, k] for k in range(3))
+        u = np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], axis=1)
+        # the finger whose rest position lies most nearly behind the cube for each push's direction
+        pusher = np.argmin(np.abs(np.angle(np.exp(1j * (_REST_ANGLE - angle[:, None] - math.pi)))), axis=1)
+        velocity = np.einsum("nfij,nj->nfi", jacs, velocities)  # (robots, fingers, xyz) fingertip velocities
+        force_on = self.kp * (self.rest - tips) - self.kd * velocity  # every finger held at rest ...
+        rows = np.arange(n)
+        tip, v = tips[rows, pusher], velocity[rows, pusher]
+        if phase < 0.5:  # ... but the pusher: behind the cube, then down to the push's height
+            behind = cube - _BEHIND * u
+            z = self.rest[pusher, 2] if phase < 0.25 else height
+            push = self.kp * (np.column_stack([behind[:, 0], behind[:, 1], z]) - tip) - self.kd * v
+        else:  # ... which pushes: the set force along the line, springs across it and in height
+            off = tip - cube
+            off[:, 2] = tip[:, 2] - height
+            across = off - np.sum(off * u, axis=1, keepdims=True) * u
+            push = force[:, None] * u - self.kp * across - self.kd * v
+        force_on[rows, pusher] = push
+        torque = np.einsum("nfij,nfi->nj", jacs, force_on)
+        return np.clip((torque + weight) / MAX_TORQUE, -1.0, 1.0)
 
-    def _one(self, q: np.ndarray, qd: np.ndarray, cube: np.ndarray, push: np.ndarray, phase: float) -> np.ndarray:
-        m, d = self.model, self.data
-        d.qpos[:_N_JOINTS] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        angle, force, height = push
-        u = np.array([math.cos(angle), math.sin(angle), 0.0])
-        # the finger whose rest position lies most nearly behind the cube for this direction
-        pusher = int(np.argmin(np.abs(np.angle(np.exp(1j * (_REST_ANGLE - angle - math.pi))))))
-        torque = np.zeros(_N_JOINTS)
-        for i, g in enumerate(self.tips):
-            tip = d.geom_xpos[g]
-            mujoco.mj_jacGeom(m, d, self._jac, None, g)
-            jac = self._jac[:, :_N_JOINTS]
-            velocity = jac @ qd
-            if i != pusher:
-                f = self.kp * (self.rest[i] - tip) - self.kd * velocity
-            elif phase < 0.5:
-                behind = cube - _BEHIND * u
-                z = self.rest[i, 2] if phase < 0.25 else height
-                f = self.kp * (np.array([behind[0], behind[1], z]) - tip) - self.kd * velocity
-            else:
-                off = tip - cube
-                off[2] = tip[2] - height
-                across = off - (off @ u) * u  # off the push line, and off the height
-                f = force * u - self.kp * across - self.kd * velocity
-            torque += jac.T @ f
-        mujoco.mj_rne(m, d, 0, self._bias)  # the fingers' weight (cvel stays zero: no velocity terms)
-        return np.clip((torque + self._bias[:_N_JOINTS]) / MAX_TORQUE, -1.0, 1.0)
+    def _kinematics(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each row of joint angles, the nominal robot's fingertip positions ``(n, 3, 3)``,
+        their Jacobians in the fingers' joints ``(n, 3, 3, 9)`` and the joint torques that hold
+        the fingers' weight at nominal gravity ``(n, 9)``: MuJoCo's own kinematics, row by row."""
+        m, d, n = self.model, self.data, len(joints)
+        tips, jacs, weight = np.empty((n, 3, 3)), np.empty((n, 3, 3, _N_JOINTS)), np.empty((n, _N_JOINTS))
+        for r in range(n):
+            d.qpos[:_N_JOINTS] = joints[r]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            for i, g in enumerate(self.tips):
+                tips[r, i] = d.geom_xpos[g]
+                mujoco.mj_jacGeom(m, d, self._jac, None, g)
+                jacs[r, i] = self._jac[:, :_N_JOINTS]
+            mujoco.mj_rne(m, d, 0, self._bias)  # cvel stays zero: the weight alone, no velocity terms
+            weight[r] = self._bias[:_N_JOINTS]
+        return tips, jacs, weight
 
     def mujoco_policy(self, model: mujoco.MjModel, hold: int) -> "PushPolicy":
         """A closed-loop policy for :meth:`MujocoBackend.rollout_closed_loop

@@ -160,6 +160,9 @@ def test_push_torques_are_bounded_and_depend_only_on_what_is_observed():
         out = pushes.torques(joints, velocities, cube, plan, phase)
         assert out.shape == (8, 9) and np.isfinite(out).all() and np.abs(out).max() <= 1.0
         np.testing.assert_array_equal(out, TriFingerPushes().torques(joints, velocities, cube, plan, phase))
+        for i in (0, 5):  # each robot's torques are its own, whatever else is in the batch
+            row = pushes.torques(joints[i:i + 1], velocities[i:i + 1], cube[i:i + 1], plan[i:i + 1], phase)
+            np.testing.assert_allclose(row[0], out[i], rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="positive"):
         TriFingerPushes(kp=0.0)
     with pytest.raises(ValueError, match="4 frames"):
