@@ -589,6 +589,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="default docs/results/active-vs-passive/quick (with --quick) or .../full")
     parser.add_argument("--replot", action="store_true", help="redraw the figures and tables of --out's rows.json")
+    parser.add_argument("--null", type=int, default=None,
+                        help="fresh in-distribution passive episodes for the false-alarm rate (default 100; quick 20)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("docs/results/active-vs-passive") / ("quick" if args.quick else "full")
@@ -598,6 +600,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{summary_table(saved_rows)}\n\n{cost_table(saved)}")
         return
     config = dataclasses.replace(QUICK if args.quick else FULL, policy=args.policy)
+    if args.null is not None:
+        config = dataclasses.replace(config, null=args.null)
     import torch
 
     torch.set_num_threads(1)
