@@ -38,7 +38,6 @@ import os
 import time
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 
 import galilai_envs  # noqa: F401
@@ -68,22 +67,13 @@ class RandomTargets:
 
     def policy(self, nq: int, cube_q: int):  # noqa: ANN201 - a ClosedLoopPolicy
         p = self.nominal
-        m, d = p.model, p.data
 
         def act(frames: np.ndarray, params: np.ndarray, step: int) -> np.ndarray:
-            out = np.empty((len(frames), N_JOINTS))
-            for r, (f, a) in enumerate(zip(frames, params, strict=True)):
-                d.qpos[:N_JOINTS] = f[:N_JOINTS]
-                mujoco.mj_kinematics(m, d)
-                mujoco.mj_comPos(m, d)
-                torque = np.zeros(N_JOINTS)
-                for i, g in enumerate(p.tips):
-                    mujoco.mj_jacGeom(m, d, p._jac, None, g)
-                    jac = p._jac[:, :N_JOINTS]
-                    target = f[cube_q:cube_q + 3] + self.reach * a[3 * i:3 * i + 3]
-                    torque += jac.T @ (p.kp * (target - d.geom_xpos[g]) - p.kd * (jac @ f[nq:nq + N_JOINTS]))
-                out[r] = np.clip(torque / MAX_TORQUE, -1.0, 1.0)
-            return out
+            tips, jacs, _ = p.kinematics(frames[:, :N_JOINTS])  # no weight compensation in this kind
+            targets = frames[:, None, cube_q:cube_q + 3] + self.reach * params.reshape(len(params), 3, 3)
+            velocity = np.einsum("nfij,nj->nfi", jacs, frames[:, nq:nq + N_JOINTS])
+            torque = np.einsum("nfij,nfi->nj", jacs, p.kp * (targets - tips) - p.kd * velocity)
+            return np.clip(torque / MAX_TORQUE, -1.0, 1.0)
 
         return act
 

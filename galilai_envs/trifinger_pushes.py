@@ -82,7 +82,7 @@ class TriFingerPushes:
             phase: how far into the push (0 to 1): behind, down, then push.
         """
         n = len(joints)
-        tips, jacs, weight = self._kinematics(np.asarray(joints, dtype=np.float64))
+        tips, jacs, weight = self.kinematics(np.asarray(joints, dtype=np.float64))
         angle, force, height = (np.asarray(pushes, dtype=np.float64)[:, k] for k in range(3))
         u = np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], axis=1)
         # the finger whose rest position lies most nearly behind the cube for each push's direction
@@ -104,7 +104,7 @@ class TriFingerPushes:
         torque = np.einsum("nfij,nfi->nj", jacs, force_on)
         return np.clip((torque + weight) / MAX_TORQUE, -1.0, 1.0)
 
-    def _kinematics(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def kinematics(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For each row of joint angles, the nominal robot's fingertip positions ``(n, 3, 3)``,
         their Jacobians in the fingers' joints ``(n, 3, 3, 9)`` and the joint torques that hold
         the fingers' weight at nominal gravity ``(n, 9)``: MuJoCo's own kinematics, row by row."""
