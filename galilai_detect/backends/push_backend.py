@@ -2,9 +2,9 @@
 
 ``backend="mujoco-push"`` (TriFinger on the MuJoCo engine) and ``backend="pybullet-push"`` (on
 the pybullet engine, or any TriFinger env, stepped in Python in worker processes) make a
-detector's experiments pushes instead of open-loop torques: a plan's pieces are pushes (direction, force, height;
-:mod:`galilai_envs.trifinger_pushes`), and each copy runs the push controller on what its own
-sensors show. Searches, views, calibration and saves are those of the backend underneath: only
+detector's experiments pushes instead of open-loop torques: a plan's pieces are pushes
+(direction, force, height; :mod:`galilai_envs.trifinger_pushes`), and each copy runs the push
+controller on what its own sensors show. Searches, views, calibration and saves are those of the backend underneath: only
 what a plan means changes.
 """
 
