@@ -74,7 +74,12 @@ def _wait_for(what, timeout: float = 60.0, procs: tuple[subprocess.Popen, ...] =
 
 def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[int, int, int, int]:
     """Wait for a driver; ``(ok, errors, planned, left to other drivers)`` of its summary."""
-    out, err = proc.communicate(timeout=timeout)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        _kill(proc)
+        out, err = proc.communicate()
+        raise AssertionError(f"a driver ran past {timeout} s; its output:\n{out[-2000:]}\n{err[-3000:]}") from None
     assert proc.returncode == 0, err[-3000:]
     ok, errors, planned = map(int, SUMMARY.search(out).groups())
     others = re.search(r"(\d+) left to other drivers", out)
@@ -93,11 +98,29 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+def _stopped(pid: int) -> bool:
+    """Every thread of ``pid`` is stopped (state ``T`` in ``/proc/PID/task/*/stat``)."""
+    states = [stat.read_text().rsplit(")", 1)[1].split()[0] for stat in Path(f"/proc/{pid}/task").glob("*/stat")]
+    return bool(states) and all(s == "T" for s in states)
+
+
+def _stop(pid: int) -> None:
+    """SIGSTOP ``pid`` and wait until all its threads have stopped: the kill returns before the
+    signal is acted on, and a thread that runs on meanwhile could take a lock after the caller
+    checked for one."""
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 30
+    while not _stopped(pid):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"process {pid} did not stop within 30 s")
+        time.sleep(0.001)
+
+
 def _freeze(proc: subprocess.Popen, db: Path) -> None:
     """SIGSTOP ``proc`` outside a transaction (a process frozen inside one would hold the store's
     write lock, and block every driver until it is killed or resumed)."""
     while True:
-        os.kill(proc.pid, signal.SIGSTOP)
+        _stop(proc.pid)
         conn = sqlite3.connect(db, timeout=0.2, isolation_level=None)
         try:
             conn.execute("BEGIN IMMEDIATE")
