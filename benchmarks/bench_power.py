@@ -65,6 +65,9 @@ ROBOTS = {**{name: (env_id, {}) for name, env_id in LOCOMOTION.items()},
 #: the shipped pane's training range
 PANES = {**LOCOMOTION_PANES, "block_mass": ("block_size", (0.047, 0.087), {"block_mass": (0.5, 0.5)})}
 #: robot -> the panes that apply to it
+#: TriFinger's open-loop torques, named: the variants without a backend were measured on them
+#: (the calibrated default since runs TriFinger's experiments as pushes)
+OPEN_LOOP = {"trifinger": "process", "trifinger-mujoco": "mujoco"}
 ROBOT_PANES = {**{name: tuple(LOCOMOTION_PANES) for name in LOCOMOTION}, "trifinger": ("block_mass",),
                "trifinger-mujoco": ("block_mass",)}
 
@@ -126,7 +129,7 @@ def run(args: argparse.Namespace) -> None:
                     det = GalilAIDetector(search=CEMConfig(n_iterations=2), statistic=statistic, alpha=args.alpha,
                                           grid_size=n_grid, placement=placement, n_probes=args.probes,
                                           guarantee="marginal", n_check=0, progress=False,
-                                          backend=backend[0] if backend else None)
+                                          backend=backend[0] if backend else OPEN_LOOP.get(robot))
                     t0 = time.perf_counter()
                     det.fit(dist, seed=seed)  # placement, search, views, and calibration on probes off the grid
                     fit_time = time.perf_counter() - t0

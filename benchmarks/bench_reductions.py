@@ -30,7 +30,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from bench_power import FIFTHS, PANES, ROBOT_PANES, ROBOTS, _done, cases, off_grid
+from bench_power import FIFTHS, OPEN_LOOP, PANES, ROBOT_PANES, ROBOTS, _done, cases, off_grid
 from bench_verdict import clopper_pearson
 
 import galilai_envs  # noqa: F401
@@ -90,7 +90,9 @@ def run(args: argparse.Namespace) -> None:
                 env_id, env_kwargs = ROBOTS[robot]
                 dist = TaskDistribution(env_id, {seen: (lo, hi)}, env_kwargs)
                 # the default fit; its own calibration (the fewest probes alpha allows) is not read here
-                det = GalilAIDetector(alpha=args.alpha, n_probes=19, guarantee="marginal", n_check=0, progress=False)
+                # (TriFinger on open-loop torques, named: the reductions were compared on them)
+                det = GalilAIDetector(alpha=args.alpha, n_probes=19, guarantee="marginal", n_check=0, progress=False,
+                                      backend=OPEN_LOOP.get(robot))
                 t0 = time.perf_counter()
                 det.fit(dist, seed=seed)
                 fit_time = time.perf_counter() - t0

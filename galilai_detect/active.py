@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 import gymnasium as gym
 import numpy as np
 
-from galilai_detect.backends import BACKENDS, backend_for, check_backend_name
+from galilai_detect.backends import BACKENDS, ExperimentBackend, backend_for, check_backend_name
 from galilai_detect.checks import check_bool, check_optional_int
 from galilai_detect.conformal import Calibration, RateEstimate, check_alpha, check_delta, fewest_probes, min_probes
 from galilai_detect.detection import Detection
@@ -327,11 +327,26 @@ class ActiveDetector(Persistent, ABC):
         search = getattr(self, "search", None) or CEMConfig()  # both detectors' experiments are the search's
         env = dist.make()
         try:
-            hold, backend_cls = experiment_hold(search, env), backend_for(env, self.backend)
+            hold, backend_cls = experiment_hold(search, env), self._backend_for(env)
         finally:
             env.close()
         return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), search.n_actions, hold,
                             self.n_threads)
+
+    def _backend_for(self, env: gym.Env) -> type[ExperimentBackend]:
+        """The backend this detector's experiments run on for ``env`` (:meth:`_backend_name`)."""
+        return backend_for(env, self._backend_name(env))
+
+    def _backend_name(self, env: gym.Env | None) -> str | None:
+        """``backend`` if named, else the detector's own default for ``env``
+        (:meth:`_default_backend`); ``None``: the fastest that runs it."""
+        if self.backend is not None or env is None:
+            return self.backend
+        return self._default_backend(env)
+
+    def _default_backend(self, env: gym.Env) -> str | None:
+        """The backend ``backend=None`` means for ``env`` (``None``: the fastest that runs it)."""
+        return None
 
     @contextmanager
     def _unchanged_on_failure(self) -> Iterator[None]:

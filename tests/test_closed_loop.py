@@ -176,7 +176,7 @@ def test_a_detector_runs_pushes_by_backend_name_and_saves_them(tmp_path):
     from galilai_envs.trifinger_pushes import PUSH_HIGH, PUSH_LOW
 
     assert backend_for(trifinger(), "mujoco-push") is TriFingerPushBackend
-    assert backend_for(trifinger()) is MujocoBackend  # open-loop torques stay the default
+    assert backend_for(trifinger()) is MujocoBackend  # the fastest backend; detectors choose pushes (below)
     with pytest.raises(ValueError, match="cannot run"):
         backend_for(hopper(), "mujoco-push")
     tiny = CEMConfig(n_plans=4, n_iterations=1, n_actions=2, hold=99)  # two pushes per experiment
@@ -191,6 +191,28 @@ def test_a_detector_runs_pushes_by_backend_name_and_saves_them(tmp_path):
     again = GalilAIDetector.load(tmp_path / "pushes")
     assert again.backend == "mujoco-push"
     assert again.detect(test_env).score == first.score
+
+
+@needs_trifinger
+def test_the_calibrated_verdict_pushes_trifinger_by_default_and_the_paper_keeps_its_torques():
+    from galilai_detect import CEMConfig, GalilAIDetector, PNNDetector
+    from galilai_detect.backends import TriFingerPushBackend, push_backend_for
+
+    assert push_backend_for(trifinger()) == "mujoco-push" and push_backend_for(hopper()) is None
+    tiny = CEMConfig(n_plans=4, n_iterations=1, n_actions=2, hold=99)
+    train = [trifinger(block_size=s) for s in (0.05, 0.065, 0.08)]
+    probes = [trifinger(block_size=s) for s in np.linspace(0.05, 0.08, 19)]
+
+    def fitted(**kw) -> type:
+        det = GalilAIDetector(search=tiny, k=2, progress=False, n_threads=1, guarantee="marginal", **kw)
+        return det.fit(train, seed=0, probe_envs=None if kw.get("verdict") == "paper" else probes).fitted.backend
+
+    assert fitted() is TriFingerPushBackend
+    assert fitted(verdict="paper") is MujocoBackend  # the paper's method, reproducible by name
+    assert fitted(backend="mujoco") is MujocoBackend  # open-loop torques under the calibrated verdict
+    assert GalilAIDetector(search=tiny, progress=False, n_threads=1).fit([hopper(), hopper(mass=1.5)],
+                                                                         seed=0).fitted.backend is MujocoBackend
+    assert PNNDetector(verdict="paper")._backend_for(train[0]) is MujocoBackend  # the PNN's paper method too
 
 
 @needs_trifinger

@@ -4,7 +4,8 @@
 Gymnasium MuJoCo envs whose action is the actuator control, a pool of worker processes for
 pybullet envs, a Python step loop otherwise (``backend="process"`` parallelises any picklable env).
 ``backend="mujoco-push"`` and ``"pybullet-push"`` run TriFinger's closed-loop force pushes instead of
-open-loop torques.
+open-loop torques (:func:`push_backend_for` names the one for an env: GalilAI's calibrated verdict
+picks it by default).
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from galilai_detect.backends.push_backend import PybulletPushBackend, TriFingerP
 from galilai_detect.backends.step_loop import StepLoopBackend
 
 __all__ = ["ExperimentBackend", "Trajectories", "ClosedLoopPolicy", "MujocoBackend", "MujocoCopy", "StepLoopBackend",
-           "PickledCopy", "ProcessPoolBackend", "TriFingerPushBackend", "PybulletPushBackend", "BACKENDS", "backend_for", "check_backend_name"]
+           "PickledCopy", "ProcessPoolBackend", "TriFingerPushBackend", "PybulletPushBackend", "BACKENDS", "backend_for", "check_backend_name",
+           "push_backend_for"]
 
 #: By name, in order of preference.
 BACKENDS: dict[str, type[ExperimentBackend]] = {
@@ -52,3 +54,12 @@ def backend_for(env: gym.Env, name: str | None = None) -> type[ExperimentBackend
     raise ValueError(f"no experiment backend can run {type(env.unwrapped).__name__} "
                      "(experiments need a continuous Box action space)")
 
+
+
+def push_backend_for(env: gym.Env) -> str | None:
+    """The name of the push backend that runs ``env`` (``"mujoco-push"`` for TriFinger on the
+    MuJoCo engine, ``"pybullet-push"`` on pybullet), or ``None`` for an env without pushes."""
+    for cls in (TriFingerPushBackend, PybulletPushBackend):  # the MuJoCo one first: it also runs pybullet's kind
+        if cls.supports(env):
+            return cls.name
+    return None

@@ -23,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 
 from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed, grid_axes_from_meta
+from galilai_detect.backends import push_backend_for
 from galilai_detect.backends.base import LazyCopies, copy_like, signature_mismatch
 from galilai_detect.checks import check_int, is_real
 from galilai_detect.conformal import check_probe_count, probes_for_top_rank
@@ -65,7 +66,12 @@ class GalilAIDetector(ActiveDetector):
         belief: belief-set rule, ``"knn"`` (default), ``"cluster"`` or ``"epsilon"``.
         k: belief-set size for ``"knn"`` (at most the number of training envs).
         epsilon: radius for ``"epsilon"``.
-        backend: force an experiment backend by name (default: the fastest that runs the env).
+        backend: force an experiment backend by name. Default: under the calibrated verdict, the
+            env's closed-loop pushes where it has them (TriFinger: ``"mujoco-push"`` or
+            ``"pybullet-push"``, :func:`~galilai_detect.backends.push_backend_for`), else the
+            fastest backend that runs the env; under ``verdict="paper"``, always the fastest (the
+            paper's open-loop torques). ``backend="mujoco"`` (or ``"process"`` on pybullet) keeps
+            TriFinger's open-loop torques under the calibrated verdict.
         n_threads: workers of the experiment backend: threads of the MuJoCo backend, processes of
             the process pool (default: every core), at most :func:`~galilai_detect.active.max_threads`.
             Results do not depend on it.
@@ -305,6 +311,13 @@ class GalilAIDetector(ActiveDetector):
         for a searched one (each would cost a detection's search)."""
         return 0 if self._statistic.second_search or self._statistic.verify else 100
 
+    def _default_backend(self, env: gym.Env) -> str | None:
+        """The calibrated verdict experiments with pushes where the env offers them (TriFinger:
+        :func:`~galilai_detect.backends.push_backend_for`), which detect its block mass, damping
+        and perception shifts where open-loop torques miss many (the docs' TriFinger results); the
+        paper's verdict keeps the paper's open-loop torques."""
+        return push_backend_for(env) if self.verdict == "calibrated" else None
+
     @property
     def _examiner(self) -> Examiner:
         return Examiner(self._distance_fn, self.belief, self.k, self.epsilon, self.detect_search, self.n_threads,
@@ -312,7 +325,7 @@ class GalilAIDetector(ActiveDetector):
 
     def _fit(self, train_envs: list[gym.Env], probe_envs: Sequence[gym.Env] | None, source: str | None, seed: int,
              on_rollout: RolloutCallback | None = None) -> None:
-        backend_cls, copies = training_copies(train_envs, self.backend)
+        backend_cls, copies = training_copies(train_envs, self._backend_name(train_envs[0] if train_envs else None))
         probes = None
         if probe_envs is not None:  # under either verdict, as calibrate(probe_envs) would (checked before any rollout)
             probes = self._probe_copies(backend_cls, copies[0], probe_envs)
