@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from galilai_detect.backends import BACKENDS, ExperimentBackend, backend_for, check_backend_name
+from galilai_detect.backends.base import LazyCopies, copy_like
 from galilai_detect.checks import check_bool, check_optional_int
 from galilai_detect.conformal import Calibration, RateEstimate, check_alpha, check_delta, fewest_probes, min_probes
 from galilai_detect.detection import Detection
@@ -40,7 +41,7 @@ from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
 from galilai_detect.galilai.planner import CEMConfig
 from galilai_detect.galilai.search import experiment_hold
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
-from galilai_envs.distribution import TaskDistribution
+from galilai_envs.distribution import LazyEnvs, TaskDistribution
 
 __all__ = ["ActiveDetector", "VERDICTS", "GUARANTEES", "MAX_DEFAULT_PROBES", "THREADS_PER_CORE", "MIN_MAX_THREADS", "max_threads",
            "check_threads", "check_detect_seed", "grid_axes_from_meta"]
@@ -332,6 +333,17 @@ class ActiveDetector(Persistent, ABC):
             env.close()
         return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), search.n_actions, hold,
                             self.n_threads)
+
+    @staticmethod
+    def _lazy_copies(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple) -> LazyCopies:
+        """The probes' copies, made one at a time as a calibration reads them (:class:`LazyCopies`).
+        A list of envs is checked whole first, so a bad one is refused before any rollout; probes
+        drawn from a distribution (a :class:`~galilai_envs.distribution.LazyEnvs`) are checked as
+        they are made."""
+        if not isinstance(envs, LazyEnvs):
+            for i, env in enumerate(envs):
+                copy_like(backend_cls, [env], signature, start=i)  # checked, then dropped
+        return LazyCopies(backend_cls, envs, signature)
 
     def _backend_for(self, env: gym.Env) -> type[ExperimentBackend]:
         """The backend this detector's experiments run on for ``env`` (:meth:`_backend_name`)."""

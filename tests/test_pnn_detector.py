@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import gc
 import json
+import weakref
 
 import gymnasium as gym
 import numpy as np
@@ -131,6 +133,28 @@ def tiny_envs():
 def tiny(tiny_envs) -> PNNDetector:
     train, probes = tiny_envs
     return PNNDetector(**TINY).fit(train, seed=0, probe_envs=probes)
+
+
+def test_a_calibration_copies_its_probes_one_at_a_time(monkeypatch, tiny_envs):
+    # a pybullet TriFinger copy holds a physics server of its own (about 50 MB): every probe copied
+    # before the first was rolled out cost gigabytes on a fit of a distribution
+    from galilai_detect.backends import MujocoBackend
+
+    train, probes = tiny_envs
+    made: list[weakref.ref] = []
+    most, copy_env = [0], MujocoBackend.copy_env
+
+    def counted(env: gym.Env):
+        c = copy_env(env)
+        gc.collect()
+        made.append(weakref.ref(c))
+        most[0] = max(most[0], sum(r() is not None for r in made))
+        return c
+
+    monkeypatch.setattr(MujocoBackend, "copy_env", staticmethod(counted))
+    det = PNNDetector(**TINY).fit(train, seed=0, probe_envs=probes)
+    assert len(det.calibration_scores) == len(probes)
+    assert most[0] <= len(train) + 2, most  # the training copies, and a probe's (the next one made as it is dropped); 12 before
 
 
 def test_a_stacked_calibration_gives_the_same_scores(tiny, tiny_envs):

@@ -24,7 +24,7 @@ import gymnasium as gym
 
 from galilai_detect.active import MAX_DEFAULT_PROBES, ActiveDetector, check_detect_seed, grid_axes_from_meta
 from galilai_detect.backends import push_backend_for
-from galilai_detect.backends.base import LazyCopies, copy_like, signature_mismatch
+from galilai_detect.backends.base import signature_mismatch
 from galilai_detect.checks import check_int, is_real
 from galilai_detect.conformal import check_probe_count, probes_for_top_rank
 from galilai_detect.detection import Detection, unstable_detection
@@ -39,7 +39,7 @@ from galilai_detect.galilai.statistics import Examination, available, statistic_
 from galilai_detect.galilai.verdict import galilai_detection
 from galilai_detect.galilai.views import FIRST_PLANS, fit_views
 from galilai_detect.persistence import DetectorState
-from galilai_envs.distribution import LazyEnvs, TaskDistribution
+from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["GalilAIDetector"]
 
@@ -351,11 +351,7 @@ class GalilAIDetector(ActiveDetector):
         A list of envs is checked whole first, so a bad one is refused before any rollout; probes
         drawn from the distribution (a :class:`LazyEnvs`) are checked as they are made."""
         check_probe_count(len(envs), self.alpha)
-        signature = backend_cls.signature(reference)
-        if not isinstance(envs, LazyEnvs):
-            for i, env in enumerate(envs):
-                copy_like(backend_cls, [env], signature, start=i)  # checked, then dropped
-        return LazyCopies(backend_cls, envs, signature)
+        return self._lazy_copies(backend_cls, envs, backend_cls.signature(reference))
 
     def _calibrate(self, envs: list[gym.Env], source: str, **options: Any) -> None:
         fitted = self.fitted

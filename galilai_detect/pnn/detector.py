@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from galilai_detect.active import ActiveDetector, check_detect_seed, grid_axes_from_meta
 from galilai_detect.backends import BACKENDS, ExperimentBackend, Trajectories
-from galilai_detect.backends.base import copy_like, signature_mismatch
+from galilai_detect.backends.base import signature_mismatch
 from galilai_detect.checks import check_int, is_int, is_real
 from galilai_detect.conformal import Calibration, check_probe_count
 from galilai_detect.detection import Detection, check_stable, unstable_detection
@@ -255,7 +255,7 @@ class PNNDetector(ActiveDetector):
         backend_cls, copies = training_copies(train_envs, self.backend)
         # Probes of another robot, spaces or timing are refused under either verdict, before any rollout.
         signature = backend_cls.signature(copies[0])
-        probe_copies = None if probe_envs is None else copy_like(backend_cls, probe_envs, signature)
+        probe_copies = None if probe_envs is None else self._lazy_copies(backend_cls, probe_envs, signature)
         rollouts: list[Trajectories] = []  # the search's own rollouts: the training data, not rolled again
         # GalilAI's first search with the same seed: both detectors see the same experiments.
         experiment = learn_experiment(backend_cls, copies, train_envs, self.search, seed, n_threads=self.n_threads,
@@ -304,7 +304,7 @@ class PNNDetector(ActiveDetector):
             check_probe_count(len(envs), self.alpha)
         assert self._signature is not None
         if copies is None:
-            copies = copy_like(self._backend_cls, envs, self._signature)
+            copies = self._lazy_copies(self._backend_cls, envs, self._signature)
         if self.verdict == "paper":
             spread = np.unique(np.linspace(0, len(copies) - 1, min(self.calibration_envs, len(copies))).round())
             self._paper_threshold([copies[int(i)] for i in spread], [envs[int(i)] for i in spread], seeds)
