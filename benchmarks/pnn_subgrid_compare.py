@@ -33,14 +33,14 @@ def read(path: Path) -> list[Row]:
     """The ``ok`` rows of a store or a ``results.csv``: (robot, detector, seed, unseen, seen, in
     distribution, flagged, score); the robot is the first word of the store's directory name
     (``hopper-gravity-mass-iqm25``, or ``hopper``)."""
-    pane = path.parent.name.split("-")[0]
+    robot = path.parent.name.split("-")[0]
     if path.suffix == ".db":
         with sqlite3.connect(path) as db:
             rows = db.execute("select detector, seed, unseen_value, seen_value, in_distribution, is_ootd, score "
                               "from results where status = 'ok'").fetchall()
-        return [(pane, d, int(s), float(u), float(v), bool(i), bool(f), float(sc)) for d, s, u, v, i, f, sc in rows]
+        return [(robot, d, int(s), float(u), float(v), bool(i), bool(f), float(sc)) for d, s, u, v, i, f, sc in rows]
     with path.open() as f:
-        return [(pane, r["detector"], int(r["seed"]), float(r["unseen_value"]), float(r["seen_value"]),
+        return [(robot, r["detector"], int(r["seed"]), float(r["unseen_value"]), float(r["seen_value"]),
                  _truthy(r["in_distribution"]), _truthy(r["is_ootd"]), float(r["score"]))
                 for r in csv.DictReader(f) if r["status"] == "ok"]
 
