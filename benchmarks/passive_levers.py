@@ -85,6 +85,9 @@ def main() -> None:
     if args.report:
         print(report(args.report))
         return
+    import torch
+
+    torch.set_num_threads(1)  # as active_vs_passive.py runs: the policy's actions then match its episodes bit for bit
     print(f"load average {os.getloadavg()}")
     done = set()
     if args.out.exists():
