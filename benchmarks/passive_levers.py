@@ -13,6 +13,12 @@ so the variants differ only in the monitor. Rows are stored as JSON lines (resum
 
     python benchmarks/passive_levers.py --robot halfcheetah --seeds 0 1 --out docs/results/active-vs-passive/levers.jsonl
     python benchmarks/passive_levers.py --report docs/results/active-vs-passive/levers.jsonl
+    python benchmarks/passive_levers.py --robot halfcheetah --overhead base train200-wide   # alone: a timing
+
+``--overhead`` times a monitored step (the policy, the simulator and the monitor's score) for each
+named variant's model beside the bare step, alternated round by round in one process. The cost of
+scoring depends on the model's shape, not on its weights, so each model is trained for one epoch on
+10 episodes only.
 """
 
 from __future__ import annotations
@@ -25,7 +31,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from active_vs_passive import FULL, ROBOTS, load, passive_side
+from _timing import policy_step_time
+from active_vs_passive import FULL, PASSIVE_DETECTOR, ROBOTS, collect, load, passive_env, passive_side
+
+from galilai_detect.passive import OODMonitorWrapper, make_policy
+from galilai_detect.registry import make_passive_detector
 
 #: variant -> (training episodes, PEDM keyword arguments on top of the comparison's)
 VARIANTS: dict[str, tuple[int, dict[str, Any]]] = {
@@ -56,6 +66,38 @@ def run(robot: str, seed: int, variant: str) -> dict[str, Any]:
             "fit_s": result["fit"]["wall_time"], "wall_s": time.perf_counter() - t0, "load": load()}
 
 
+def overhead(robot: str, variants: list[str], steps: int = 1000, rounds: int = 5) -> str:
+    """Microseconds per step, bare and monitored by each variant's model (medians over ``rounds``
+    alternated rounds), with the ratios to the bare step."""
+    name, params = PASSIVE_DETECTOR
+    policy = FULL.policy
+    episodes = collect(passive_env(robot, FULL.steps), 10, 1, FULL.steps, policy)
+    detectors = {}
+    for v in variants:
+        detector = make_passive_detector(name, {**params, "seed": 0, **VARIANTS[v][1], "epochs": 1})
+        detector.fit(episodes)
+        detectors[v] = detector
+
+    def step_time(env, seed: int) -> float:
+        try:
+            return policy_step_time(env, make_policy(policy, env, seed=seed), steps, seed)
+        finally:
+            env.close()
+
+    times: dict[str, list[float]] = {"bare": [], **{v: [] for v in variants}}
+    for r in range(rounds):
+        times["bare"].append(step_time(passive_env(robot, steps + 1), r))
+        for v, detector in detectors.items():  # a threshold never reached: the cost of scoring alone
+            times[v].append(step_time(OODMonitorWrapper(passive_env(robot, steps + 1), detector, 1e300), r))
+    bare = sorted(times["bare"])[rounds // 2]
+    lines = [f"{robot}: {steps} steps x {rounds} alternated rounds, medians; load average {os.getloadavg()}"]
+    for k, ts in times.items():
+        t = sorted(ts)[rounds // 2]
+        hidden = "" if k == "bare" else f" (hidden {VARIANTS[k][1].get('hidden_sizes', (200, 200))})"
+        lines.append(f"  {k:<16} {t * 1e6:8.0f} us per step  x{t / bare:.2f} of bare{hidden}")
+    return "\n".join(lines)
+
+
 def report(path: Path) -> str:
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     lines = ["per-step AUROC of the raw score; CUSUM: detected / median delay (steps); false alarms per episode "
@@ -81,9 +123,16 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--out", type=Path, default=Path("docs/results/active-vs-passive/levers.jsonl"))
     parser.add_argument("--report", type=Path, help="print the table of a finished --out and exit")
+    parser.add_argument("--overhead", nargs="+", choices=list(VARIANTS), help="time a monitored step of these variants")
     args = parser.parse_args()
     if args.report:
         print(report(args.report))
+        return
+    if args.overhead:
+        import torch
+
+        torch.set_num_threads(1)
+        print(overhead(args.robot, args.overhead))
         return
     import torch
 
