@@ -39,7 +39,7 @@ from galilai_detect.fit_cache import fit_cache
 from galilai_detect.persistence import DetectorState, Persistent, check_number
 from galilai_detect.galilai.placement import PLACEMENTS, even_axes, outcome_axes
 from galilai_detect.galilai.planner import CEMConfig
-from galilai_detect.galilai.search import experiment_hold
+from galilai_detect.galilai.search import experiment_hold, training_copies
 from galilai_detect.seeding import Stream, derive_seed, make_rng, resolve_seed
 from galilai_envs.distribution import LazyEnvs, TaskDistribution
 
@@ -349,12 +349,15 @@ class ActiveDetector(Persistent, ABC):
         """The backend this detector's experiments run on for ``env`` (:meth:`_backend_name`)."""
         return backend_for(env, self._backend_name(env))
 
-    def _backend_name(self, env: gym.Env | None) -> str | None:
+    def _backend_name(self, env: gym.Env) -> str | None:
         """``backend`` if named, else the detector's own default for ``env``
         (:meth:`_default_backend`); ``None``: the fastest that runs it."""
-        if self.backend is not None or env is None:
-            return self.backend
-        return self._default_backend(env)
+        return self.backend if self.backend is not None else self._default_backend(env)
+
+    def _training_copies(self, train_envs: Sequence[gym.Env]) -> tuple[type[ExperimentBackend], list[Any]]:
+        """:func:`~galilai_detect.galilai.search.training_copies` on the backend :meth:`_backend_name`
+        picks for the first training env (too few envs: refused there, before any rollout)."""
+        return training_copies(train_envs, self._backend_name(train_envs[0]) if train_envs else self.backend)
 
     def _default_backend(self, env: gym.Env) -> str | None:
         """The backend ``backend=None`` means for ``env`` (``None``: the fastest that runs it)."""

@@ -90,9 +90,14 @@ def _computations(log: Path) -> Counter:
     return Counter(tuple(line.split()[1:]) for line in log.read_text().splitlines())
 
 
+def _state(stat: Path) -> str:
+    """The state letter of a ``/proc/.../stat`` file (after the command name, which may hold spaces)."""
+    return stat.read_text().rsplit(")", 1)[1].split()[0]
+
+
 def _alive(pid: int) -> bool:
     try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        state = _state(Path(f"/proc/{pid}/stat"))
     except (FileNotFoundError, ProcessLookupError, IndexError):
         return False
     return state not in ("Z", "X")
@@ -100,7 +105,7 @@ def _alive(pid: int) -> bool:
 
 def _stopped(pid: int) -> bool:
     """Every thread of ``pid`` is stopped (state ``T`` in ``/proc/PID/task/*/stat``)."""
-    states = [stat.read_text().rsplit(")", 1)[1].split()[0] for stat in Path(f"/proc/{pid}/task").glob("*/stat")]
+    states = [_state(stat) for stat in Path(f"/proc/{pid}/task").glob("*/stat")]
     return bool(states) and all(s == "T" for s in states)
 
 

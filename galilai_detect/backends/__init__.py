@@ -55,11 +55,10 @@ def backend_for(env: gym.Env, name: str | None = None) -> type[ExperimentBackend
                      "(experiments need a continuous Box action space)")
 
 
-
 def push_backend_for(env: gym.Env) -> str | None:
     """The name of the push backend that runs ``env`` (``"mujoco-push"`` for TriFinger on the
     MuJoCo engine, ``"pybullet-push"`` on pybullet), or ``None`` for an env without pushes."""
-    for cls in (TriFingerPushBackend, PybulletPushBackend):  # the MuJoCo one first: it also runs pybullet's kind
+    for cls in (TriFingerPushBackend, PybulletPushBackend):  # MuJoCo's first: the stepped one runs either engine
         if cls.supports(env):
             return cls.name
     return None

@@ -83,7 +83,7 @@ class TriFingerPushBackend(_Pushes, MujocoBackend):
 
     @classmethod
     def prefers(cls, env: gym.Env) -> bool:
-        return False  # asked for by name: open-loop torques stay every env's default
+        return False  # backend_for's own pick stays open-loop torques; GalilAI's calibrated verdict asks for pushes
 
     @staticmethod
     def signature(copy_: MujocoCopy) -> tuple:

@@ -33,7 +33,7 @@ from galilai_detect.galilai.calibration import calibrate_leave_one_out, calibrat
 from galilai_detect.galilai.distances import DistanceFn, resolve_distance
 from galilai_detect.galilai.examination import Examiner
 from galilai_detect.galilai.planner import CEMConfig
-from galilai_detect.galilai.search import Experiment, RolloutCallback, learn_experiment, search_config, training_copies
+from galilai_detect.galilai.search import Experiment, RolloutCallback, learn_experiment, search_config
 from galilai_detect.galilai.state import FittedGalilAI, calibration_from_state, check_replay, fitted_from_state, galilai_state
 from galilai_detect.galilai.statistics import Examination, available, statistic_entry
 from galilai_detect.galilai.verdict import galilai_detection
@@ -325,7 +325,7 @@ class GalilAIDetector(ActiveDetector):
 
     def _fit(self, train_envs: list[gym.Env], probe_envs: Sequence[gym.Env] | None, source: str | None, seed: int,
              on_rollout: RolloutCallback | None = None) -> None:
-        backend_cls, copies = training_copies(train_envs, self._backend_name(train_envs[0] if train_envs else None))
+        backend_cls, copies = self._training_copies(train_envs)
         probes = None
         if probe_envs is not None:  # under either verdict, as calibrate(probe_envs) would (checked before any rollout)
             probes = self._probe_copies(backend_cls, copies[0], probe_envs)

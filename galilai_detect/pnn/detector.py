@@ -38,7 +38,7 @@ from galilai_detect.checks import check_int, is_int, is_real
 from galilai_detect.conformal import Calibration, check_probe_count
 from galilai_detect.detection import Detection, check_stable, unstable_detection
 from galilai_detect.galilai.planner import CEMConfig, expand_plan
-from galilai_detect.galilai.search import learn_experiment, search_config, training_copies
+from galilai_detect.galilai.search import learn_experiment, search_config
 from galilai_detect.persistence import DetectorState, check_number, state_array, state_value
 from galilai_detect.pnn.data import transitions_from_rollouts
 from galilai_detect.pnn.ensemble import ProbabilisticEnsemble, ensemble_from_state, ensemble_state, fit_ensembles
@@ -252,7 +252,7 @@ class PNNDetector(ActiveDetector):
              **options: Any) -> None:
         if probe_envs is not None and self.verdict == "calibrated":  # the paper's threshold takes any count
             check_probe_count(len(probe_envs), self.alpha)
-        backend_cls, copies = training_copies(train_envs, self.backend)
+        backend_cls, copies = self._training_copies(train_envs)
         # Probes of another robot, spaces or timing are refused under either verdict, before any rollout.
         signature = backend_cls.signature(copies[0])
         probe_copies = None if probe_envs is None else self._lazy_copies(backend_cls, probe_envs, signature)
