@@ -25,6 +25,7 @@ Writes ``rows.json``, ``rows.csv`` and PNG plots into ``--out`` (default
 
     python benchmarks/active_vs_passive.py --quick          # reduced search, fewer episodes (minutes)
     python benchmarks/active_vs_passive.py                  # the paper's 20 x 20 search
+    python benchmarks/active_vs_passive.py --train 200 --hidden 400 400 400 --out .../full-larger  # larger monitor
 """
 
 from __future__ import annotations
@@ -591,6 +592,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--replot", action="store_true", help="redraw the figures and tables of --out's rows.json")
     parser.add_argument("--null", type=int, default=None,
                         help="fresh in-distribution passive episodes for the false-alarm rate (default 100; quick 20)")
+    parser.add_argument("--train", type=int, default=None,
+                        help="passive training episodes (default 50; quick 30; the larger monitor of passive_levers: 200)")
+    parser.add_argument("--hidden", type=int, nargs="+", default=None,
+                        help="the passive model's hidden layer sizes (default PEDM's 200 200; the larger monitor: 400 400 400)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("docs/results/active-vs-passive") / ("quick" if args.quick else "full")
@@ -602,6 +607,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     config = dataclasses.replace(QUICK if args.quick else FULL, policy=args.policy)
     if args.null is not None:
         config = dataclasses.replace(config, null=args.null)
+    if args.train is not None:
+        config = dataclasses.replace(config, train=args.train)
+    if args.hidden is not None:
+        config = dataclasses.replace(config, detector_params={**config.detector_params,
+                                                              "hidden_sizes": tuple(args.hidden)})
     import torch
 
     torch.set_num_threads(1)
