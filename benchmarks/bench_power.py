@@ -43,7 +43,8 @@ from galilai_envs import TaskDistribution
 
 #: variant -> (training values per seen factor, their placement, statistic[, backend]); the fit's search
 #: runs the 2 iterations the views statistics read (the first 40 plans, as the paper's 20-iteration one
-#: starts); a backend, if named, is how the experiments run (``mujoco-push``: TriFinger's closed-loop pushes)
+#: starts); a backend, if named, is how the experiments run (``default``: the detector's own, on TriFinger
+#: its closed-loop pushes on either engine; unnamed: TriFinger's open-loop torques, :data:`OPEN_LOOP`)
 VARIANTS = {
     "views9": (9, "even", "multi_experiment"),
     "views17": (17, "even", "multi_experiment"),
@@ -53,7 +54,9 @@ VARIANTS = {
     "local-outcome17": (17, "outcome", "local_views"),
     "local-outcome25": (25, "outcome", "local_views"),
     "iqm-outcome25": (25, "outcome", "local_views_iqm"),
-    "push-iqm-outcome25": (25, "outcome", "local_views_iqm", "mujoco-push"),
+    "push-iqm-outcome25": (25, "outcome", "local_views_iqm", "default"),
+    "iqm-robust25": (25, "outcome_iqm", "local_views_iqm"),  # the default: placed by what most experiments see
+    "push-iqm-robust25": (25, "outcome_iqm", "local_views_iqm", "default"),
     "active9": (9, "even", "active"),
     "active17": (17, "even", "active"),
 }
@@ -129,7 +132,8 @@ def run(args: argparse.Namespace) -> None:
                     det = GalilAIDetector(search=CEMConfig(n_iterations=2), statistic=statistic, alpha=args.alpha,
                                           grid_size=n_grid, placement=placement, n_probes=args.probes,
                                           guarantee="marginal", n_check=0, progress=False,
-                                          backend=backend[0] if backend else OPEN_LOOP.get(robot))
+                                          backend=(None if backend == ["default"] else backend[0]) if backend
+                                          else OPEN_LOOP.get(robot))
                     t0 = time.perf_counter()
                     det.fit(dist, seed=seed)  # placement, search, views, and calibration on probes off the grid
                     fit_time = time.perf_counter() - t0

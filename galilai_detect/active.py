@@ -125,8 +125,10 @@ class ActiveDetector(Persistent, ABC):
         grid_size: training envs per seen factor when ``fit`` gets a distribution; the paper's is 9.
         placement: where ``fit`` puts them, one of :data:`~galilai_detect.galilai.placement.PLACEMENTS`:
             ``"even"``, evenly spaced values (:meth:`~galilai_envs.TaskDistribution.grid_envs`,
-            the paper's); ``"outcome"``, spaced evenly in what a few random experiments see
-            (:func:`~galilai_detect.galilai.placement.outcome_axes`, seeded from the fit's seed).
+            the paper's); ``"outcome_iqm"``, spaced evenly in what a few random experiments see,
+            by the interquartile mean over them of their distances
+            (:func:`~galilai_detect.galilai.placement.outcome_axes`, seeded from the fit's seed);
+            ``"outcome"``, the same by one distance over all of them (the previous default).
         n_check: held-out in-distribution envs ``fit`` draws from a distribution, after the
             probes, to report this fit's own false-positive rate with an exact interval
             (``calibration.held_out``); 0: none (default: :attr:`check_count`).
@@ -332,7 +334,7 @@ class ActiveDetector(Persistent, ABC):
         finally:
             env.close()
         return outcome_axes(dist, self.grid_size, backend_cls, make_rng(seed, Stream.PLACE), search.n_actions, hold,
-                            self.n_threads)
+                            self.n_threads, robust=self.placement == "outcome_iqm")
 
     @staticmethod
     def _lazy_copies(backend_cls: type[ExperimentBackend], envs: Sequence[gym.Env], signature: tuple) -> LazyCopies:

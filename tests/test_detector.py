@@ -249,6 +249,36 @@ def test_the_outcome_placement_is_seeded_within_the_range_and_the_probes_avoid_i
     assert min(abs(p["mass"] - v) for p in probes for v in values) > 1e-3 * 1.8
 
 
+def test_the_default_placement_follows_most_experiments_and_the_previous_one_is_kept_by_name():
+    """Walker2d's mass, seed 1: a few experiments under which one end of the lightest interval
+    falls and the other does not made the previous placement (one distance over all experiments)
+    leave 0.20-0.26 unsplit, where gravity shifts then went unflagged; the default's interquartile
+    mean over experiments splits it. The previous placement still places what it did, by name."""
+    walker = TaskDistribution("GalilAI/Walker2d-v0", {"mass": (0.2, 2.0)})
+    assert GalilAIDetector().placement == "outcome_iqm" and GalilAIDetector(verdict="paper").placement == "even"
+    default = GalilAIDetector(progress=False)._place(walker, 1)["mass"]
+    previous = GalilAIDetector(progress=False, placement="outcome")._place(walker, 1)["mass"]
+    assert len(default) == len(previous) == 25 and default[0] == previous[0] == 0.2
+    assert previous[:6] == [0.2, 0.25625, 0.284375, 0.2984375, 0.3125, 0.340625]
+    assert 0.2 < default[1] < previous[1]
+
+
+def test_the_placements_distance_is_what_most_experiments_see():
+    from galilai_detect.galilai.placement import _gap, _robust_gap
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(8, 30))
+    b = a + 0.1  # every experiment moves a little ...
+    far = b.copy()
+    far[0] += 50.0  # ... and one of them a lot (one end falls under it)
+    scale = np.ones(30)
+    assert _robust_gap(a, far, scale) == pytest.approx(_robust_gap(a, b, scale))  # trimmed away
+    assert _gap(a, far, scale) > 100 * _gap(a, b, scale)  # the previous distance is that one experiment's
+    diverged = far.copy()
+    diverged[3, 0] = np.nan
+    assert _robust_gap(a, diverged, scale) == float("inf")  # a divergence is never trimmed
+
+
 def test_the_views_default_fit_runs_only_the_search_iterations_its_verdict_reads():
     """The views are the search's first 40 plans: a 2-iteration search evaluates the same ones a
     longer search starts with, so the verdict is the same at a fraction of the fit."""

@@ -100,9 +100,10 @@ class GalilAIDetector(ActiveDetector):
             a statistic of the views alone (its fit costs two search iterations, and a denser grid
             is what evens its power over the seen range: Walker2d's lightest fifth needs 25, see
             the docs' measurements); the paper's 9 otherwise.
-        placement: where: ``"even"`` (the paper's evenly spaced values) or ``"outcome"`` (closer
-            where the outcome moves fast: :mod:`~galilai_detect.galilai.placement`). Default:
-            ``"outcome"`` for a statistic of the views alone, ``"even"`` otherwise.
+        placement: where: ``"even"`` (the paper's evenly spaced values), ``"outcome_iqm"`` (closer
+            where what most random experiments see moves fast: :mod:`~galilai_detect.galilai.placement`)
+            or ``"outcome"`` (the same by one distance over all of them, the previous default).
+            Default: ``"outcome_iqm"`` for a statistic of the views alone, ``"even"`` otherwise.
         n_check: held-out in-distribution envs ``fit`` draws from a distribution to report the
             fit's own false-positive rate, ``calibration.held_out`` (default: 100 for a statistic
             of the views alone, whose envs cost one rollout each; 0 for a searched statistic).
@@ -155,7 +156,7 @@ class GalilAIDetector(ActiveDetector):
         self.statistic = statistic
         views_only = verdict == "calibrated" and self._statistic.views
         grid_size = grid_size if grid_size is not None else (VIEWS_GRID if views_only else 9)
-        placement = placement if placement is not None else ("outcome" if views_only else "even")
+        placement = placement if placement is not None else ("outcome_iqm" if views_only else "even")
         super().__init__(verdict=verdict, alpha=alpha, n_probes=n_probes, backend=backend, n_threads=n_threads,
                          progress=progress, guarantee=guarantee, delta=delta, grid_size=grid_size,
                          placement=placement, n_check=n_check)

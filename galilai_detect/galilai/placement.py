@@ -12,6 +12,19 @@ the range, whichever is larger; an interval a quarter of the even spacing wide i
 again (a contact that starts in it makes a jump no split removes). It reads trajectories only, as
 the detector does; the values are the distribution's own.
 
+Two distances between trajectories, by name (:data:`PLACEMENTS`):
+
+| `placement` | the distance between two envs' outcomes | |
+|---|---|---|
+| `"outcome_iqm"` | the interquartile mean over the experiments of each one's distance | the calibrated default: follows what most experiments see |
+| `"outcome"` | one distance over all the experiments' trajectories together | the previous default, kept by name (the results published before the change were made with it) |
+
+On a robot that falls, one experiment under which one end of an interval falls and the other does
+not outweighs all the others in the one distance, so where the values gathered depended on which
+few random experiments were drawn: Walker2d's mass, one fit in eight left its lightest interval
+unsplit (0.20-0.26 of a range 0.2-2.0) and missed gravity shifts there. The interquartile mean
+drops a quarter of the experiments on each side, as the default statistic reads its views.
+
 With several seen factors, each factor's values are placed with the others at the middle of
 their ranges; the grid is their product.
 """
@@ -23,12 +36,14 @@ import numpy as np
 
 from galilai_detect.backends import ExperimentBackend
 from galilai_detect.galilai.planner import expand_plan
+from galilai_detect.galilai.statistics import interquartile_mean
 from galilai_envs.distribution import TaskDistribution
 
 __all__ = ["PLACEMENTS", "PLACEMENT_PLANS", "outcome_axes", "even_axes"]
 
-#: ``placement=`` values: evenly in the factor (the paper's), or evenly in outcome.
-PLACEMENTS = ("even", "outcome")
+#: ``placement=`` values: evenly in the factor (the paper's), or evenly in outcome (by the
+#: interquartile mean over experiments of their distances, or by one distance over all of them).
+PLACEMENTS = ("even", "outcome_iqm", "outcome")
 #: Random experiments the outcome placement compares trajectories under.
 PLACEMENT_PLANS = 8
 _START = 3  # values the placement starts from (ends and middle)
@@ -40,9 +55,13 @@ def even_axes(dist: TaskDistribution, n: int) -> dict[str, list[float]]:
 
 
 def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBackend], rng: np.random.Generator,
-                 n_actions: int, hold: int, n_threads: int | None = None) -> dict[str, list[float]]:
+                 n_actions: int, hold: int, n_threads: int | None = None,
+                 robust: bool = True) -> dict[str, list[float]]:
     """``n`` values per seen factor, spaced evenly in the outcome of :data:`PLACEMENT_PLANS`
-    random plans (``n_actions`` actions held ``hold`` frames, drawn from ``rng``)."""
+    random plans (``n_actions`` actions held ``hold`` frames, drawn from ``rng``); the distance
+    between two envs' outcomes is the interquartile mean over plans of each plan's distance
+    (``robust``, placement ``"outcome_iqm"``) or one distance over all plans (``"outcome"``)."""
+    gap = _robust_gap if robust else _gap
     if n <= _START:
         return even_axes(dist, n)
     mid = {k: (lo + hi) / 2 for k, (lo, hi) in dist.seen.items()}
@@ -60,16 +79,16 @@ def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBac
                     low, high = backend.action_bounds
                     plans = rng.uniform(low, high, size=(PLACEMENT_PLANS, n_actions, len(low)))
                 traj = backend.rollout(expand_plan(plans, hold))
-            # (plans, envs, frames, obs) -> per env, flattened; a diverged rollout counts as far
+            # (plans, envs, frames, obs) -> per env, (plans, frames x obs); a diverged rollout counts as far
             obs = np.where(traj.valid[..., None, None], traj.obs, np.nan)
-            return [obs[:, i].ravel() for i in range(len(vs))]
+            return [obs[:, i].reshape(len(obs), -1) for i in range(len(vs))]
 
         outcomes = outcome(values)
         scale = np.nanstd(np.stack(outcomes), axis=0)
         scale = np.maximum(scale, 1e-3 * np.nanmax(scale) + 1e-12)  # as the verification standardises
         narrowest = (hi - lo) / (4 * (n - 1))  # a jump in outcome (a contact) is not split forever
         while len(values) < n:
-            gaps = np.array([_gap(a, b, scale) for a, b in zip(outcomes[:-1], outcomes[1:], strict=True)])
+            gaps = np.array([gap(a, b, scale) for a, b in zip(outcomes[:-1], outcomes[1:], strict=True)])
             widths = np.diff(values)
             share = gaps / gaps[np.isfinite(gaps)].sum() if np.isfinite(gaps).any() else np.zeros_like(gaps)
             # an interval's share of the outcome's length or of the range, whichever is larger: values
@@ -84,6 +103,14 @@ def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBac
     return axes
 
 
+def _robust_gap(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
+    """The interquartile mean over plans of the standardised distance between two envs'
+    trajectories (``(plans, frames x obs)`` each); ``inf`` if either diverged under any plan."""
+    d = (a - b) / scale
+    return float(np.inf) if np.isnan(d).any() else interquartile_mean(np.linalg.norm(d, axis=1))
+
+
 def _gap(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
+    """The standardised distance between two envs' trajectories over all plans together."""
     d = (a - b) / scale
     return float(np.inf) if np.isnan(d).any() else float(np.linalg.norm(d))
