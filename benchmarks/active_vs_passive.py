@@ -25,7 +25,7 @@ Writes ``rows.json``, ``rows.csv`` and PNG plots into ``--out`` (default
 
     python benchmarks/active_vs_passive.py --quick          # reduced search, fewer episodes (minutes)
     python benchmarks/active_vs_passive.py                  # the paper's 20 x 20 search
-    python benchmarks/active_vs_passive.py --train 200 --hidden 400 400 400 --out .../full-larger  # larger monitor
+    python benchmarks/active_vs_passive.py --train 50 --hidden 200 200 --out DIR   # PEDM's own size, as before
 """
 
 from __future__ import annotations
@@ -147,8 +147,10 @@ class Config:
 #: ``--quick``: a reduced search (8 plans x 3 iterations) and fewer, shorter episodes.
 QUICK = Config(n_plans=8, n_iterations=3, n_test_envs=10, n_null_envs=20, train=30, calibration=45, drift=5,
                test=20, null=20, steps=200, shift_step=(30, 150), overhead_steps=300)
-#: The full run: the paper's 20 x 20 search.
-FULL = Config()
+#: The full run: the paper's 20 x 20 search, and the larger passive monitor (200 training episodes, three
+#: layers of 400: what HalfCheetah's gravity shifts needed, ``passive_levers.py``); ``--train 50 --hidden 200 200``
+#: is PEDM's own size, the monitor of the runs before.
+FULL = Config(train=200, detector_params={"hidden_sizes": (400, 400, 400)})
 
 
 def load() -> float:
@@ -593,9 +595,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--null", type=int, default=None,
                         help="fresh in-distribution passive episodes for the false-alarm rate (default 100; quick 20)")
     parser.add_argument("--train", type=int, default=None,
-                        help="passive training episodes (default 50; quick 30; the larger monitor of passive_levers: 200)")
+                        help="passive training episodes (default 200; quick 30; PEDM's own size of earlier runs: 50)")
     parser.add_argument("--hidden", type=int, nargs="+", default=None,
-                        help="the passive model's hidden layer sizes (default PEDM's 200 200; the larger monitor: 400 400 400)")
+                        help="the passive model's hidden layer sizes (default 400 400 400; quick and PEDM's own: 200 200)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("docs/results/active-vs-passive") / ("quick" if args.quick else "full")
