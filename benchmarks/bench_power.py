@@ -296,8 +296,8 @@ def draw(figures: dict, alpha: float, rule: str, path: Path) -> None:
             if i == len(robots) - 1:
                 ax.set_xlabel("fifth of the seen range (1: lowest)", fontsize=7)
         axes[i, 0].legend(fontsize=6, loc="upper right", frameon=False)
-    fig.suptitle(f"rate per fifth of the seen factor (mass or friction), both panes pooled; exact 95% intervals; "
-                 f"dashed: the target ({rule})", fontsize=8)
+    fig.suptitle(f"rate per fifth of the seen factor (mass or friction), both panes pooled; exact 95% intervals;\n"
+                 f"dashed: the target ({rule})", fontsize=8)  # two lines: one is wider than the figure
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     print(f"figure: {path}")
