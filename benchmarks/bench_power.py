@@ -19,6 +19,11 @@ in every fifth.
 
     python benchmarks/bench_power.py --out docs/results/power/power.jsonl --variants views9 views17 --seeds 0 1 2 3 4 5 6 7
     python benchmarks/bench_power.py --report docs/results/power/power.jsonl
+    # the default (robust outcome placement) on the locomotion robots, and on TriFinger's pushes:
+    python benchmarks/bench_power.py --robots walker2d hopper halfcheetah --variants iqm-robust25 \
+        --out docs/results/power/power-robust25.jsonl
+    python benchmarks/bench_power.py --robots trifinger-mujoco --panes block_mass --variants push-iqm-robust25 \
+        --probes 99 --out docs/results/power/power-push-robust25.jsonl
 """
 
 from __future__ import annotations

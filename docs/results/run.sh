@@ -107,3 +107,13 @@ for robot in hopper walker2d halfcheetah; do
 done
 # compare with: python benchmarks/pnn_subgrid_compare.py --seeds 0 --pnn RUNS/pnn-paper/*/results.db \
 #   --galilai docs/results/iqm25/*-gravity-mass-iqm25/results.csv docs/results/panes10/*-gravity-mass/results.csv
+
+# 11. The default with the robust outcome placement (placement = "outcome_iqm"), 10 seeds, on the
+#     nine MuJoCo panes (docs/results/sweeps/robust25/), as step 9 ran the previous one.
+export GALILAI_FIT_CACHE="$RUNS/fitcache-robust25"
+for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
+            hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
+            hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
+  galilai bench run "$HERE/sweeps/robust25/$pane-robust25.toml" --out "$RUNS/robust25/$pane-robust25" --workers 2
+done
+# collect with: python docs/results/collect.py RUNS --groups robust25
