@@ -264,7 +264,7 @@ def test_the_default_placement_follows_most_experiments_and_the_previous_one_is_
 
 
 def test_the_placements_distance_is_what_most_experiments_see():
-    from galilai_detect.galilai.placement import _gap, _robust_gap
+    from galilai_detect.galilai.placement import _gap
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(8, 30))
@@ -272,11 +272,11 @@ def test_the_placements_distance_is_what_most_experiments_see():
     far = b.copy()
     far[0] += 50.0  # ... and one of them a lot (one end falls under it)
     scale = np.ones(30)
-    assert _robust_gap(a, far, scale) == pytest.approx(_robust_gap(a, b, scale))  # trimmed away
-    assert _gap(a, far, scale) > 100 * _gap(a, b, scale)  # the previous distance is that one experiment's
+    assert _gap(a, far, scale, robust=True) == pytest.approx(_gap(a, b, scale, robust=True))  # trimmed away
+    assert _gap(a, far, scale, robust=False) > 100 * _gap(a, b, scale, robust=False)  # the previous: that experiment's
     diverged = far.copy()
     diverged[3, 0] = np.nan
-    assert _robust_gap(a, diverged, scale) == float("inf")  # a divergence is never trimmed
+    assert _gap(a, diverged, scale, robust=True) == float("inf")  # a divergence is never trimmed
 
 
 def test_the_views_default_fit_runs_only_the_search_iterations_its_verdict_reads():

@@ -61,7 +61,6 @@ def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBac
     random plans (``n_actions`` actions held ``hold`` frames, drawn from ``rng``); the distance
     between two envs' outcomes is the interquartile mean over plans of each plan's distance
     (``robust``, placement ``"outcome_iqm"``) or one distance over all plans (``"outcome"``)."""
-    gap = _robust_gap if robust else _gap
     if n <= _START:
         return even_axes(dist, n)
     mid = {k: (lo + hi) / 2 for k, (lo, hi) in dist.seen.items()}
@@ -88,7 +87,7 @@ def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBac
         scale = np.maximum(scale, 1e-3 * np.nanmax(scale) + 1e-12)  # as the verification standardises
         narrowest = (hi - lo) / (4 * (n - 1))  # a jump in outcome (a contact) is not split forever
         while len(values) < n:
-            gaps = np.array([gap(a, b, scale) for a, b in zip(outcomes[:-1], outcomes[1:], strict=True)])
+            gaps = np.array([_gap(a, b, scale, robust) for a, b in zip(outcomes[:-1], outcomes[1:], strict=True)])
             widths = np.diff(values)
             share = gaps / gaps[np.isfinite(gaps)].sum() if np.isfinite(gaps).any() else np.zeros_like(gaps)
             # an interval's share of the outcome's length or of the range, whichever is larger: values
@@ -103,14 +102,11 @@ def outcome_axes(dist: TaskDistribution, n: int, backend_cls: type[ExperimentBac
     return axes
 
 
-def _robust_gap(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
-    """The interquartile mean over plans of the standardised distance between two envs'
-    trajectories (``(plans, frames x obs)`` each); ``inf`` if either diverged under any plan."""
+def _gap(a: np.ndarray, b: np.ndarray, scale: np.ndarray, robust: bool) -> float:
+    """The standardised distance between two envs' trajectories (``(plans, frames x obs)`` each):
+    the interquartile mean over plans of each plan's (``robust``), or one over all plans together;
+    ``inf`` if either diverged under any plan."""
     d = (a - b) / scale
-    return float(np.inf) if np.isnan(d).any() else interquartile_mean(np.linalg.norm(d, axis=1))
-
-
-def _gap(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
-    """The standardised distance between two envs' trajectories over all plans together."""
-    d = (a - b) / scale
-    return float(np.inf) if np.isnan(d).any() else float(np.linalg.norm(d))
+    if np.isnan(d).any():
+        return float(np.inf)
+    return interquartile_mean(np.linalg.norm(d, axis=1)) if robust else float(np.linalg.norm(d))
