@@ -87,12 +87,17 @@ galilai bench run trifinger-block_mass-block_size --out "$RUNS/panes10/trifinger
 #    departures, 158 probes under the conditional guarantee, 100 held-out checks), 10 seeds, on the
 #    nine MuJoCo panes (docs/results/sweeps/iqm25/). GALILAI_FIT_CACHE lets the horizontal-gravity
 #    panes load the fits of the gravity panes (the same distribution and seeds) instead of redoing them.
+# nine_panes GROUP: docs/results/sweeps/GROUP/<pane>-GROUP.toml for the nine MuJoCo panes, gravity panes
+# first (their fits are the cache the horizontal-gravity panes load), into RUNS/GROUP.
+nine_panes() {
+  for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
+              hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
+              hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
+    galilai bench run "$HERE/sweeps/$1/$pane-$1.toml" --out "$RUNS/$1/$pane-$1" --workers 2
+  done
+}
 export GALILAI_FIT_CACHE="$RUNS/fitcache"
-for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
-            hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
-            hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
-  galilai bench run "$HERE/sweeps/iqm25/$pane-iqm25.toml" --out "$RUNS/iqm25/$pane-iqm25" --workers 2
-done
+nine_panes iqm25
 # collect with: python docs/results/collect.py RUNS --groups iqm25
 
 # 10. TriFinger's block-mass pane (MuJoCo engine) with the default fit on closed-loop pushes
@@ -111,9 +116,8 @@ done
 # 11. The default with the robust outcome placement (placement = "outcome_iqm"), 10 seeds, on the
 #     nine MuJoCo panes (docs/results/sweeps/robust25/), as step 9 ran the previous one.
 export GALILAI_FIT_CACHE="$RUNS/fitcache-robust25"
-for pane in hopper-gravity-mass walker2d-gravity-mass halfcheetah-gravity-mass \
-            hopper-gravity_x-mass walker2d-gravity_x-mass halfcheetah-gravity_x-mass \
-            hopper-mass-friction walker2d-mass-friction halfcheetah-mass-friction; do
-  galilai bench run "$HERE/sweeps/robust25/$pane-robust25.toml" --out "$RUNS/robust25/$pane-robust25" --workers 2
-done
-# collect with: python docs/results/collect.py RUNS --groups robust25
+nine_panes robust25
+# TriFinger's MuJoCo block-mass pane on pushes with it, 4 seeds
+galilai bench run "$HERE/sweeps/robust25/trifinger-mujoco-block_mass-block_size-push-robust25.toml" \
+  --out "$RUNS/push-robust25/trifinger-mujoco-block_mass-block_size-push-robust25" --seeds 4 --workers 2
+# collect with: python docs/results/collect.py RUNS --groups robust25 push-robust25
