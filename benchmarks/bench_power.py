@@ -80,6 +80,14 @@ ROBOT_PANES = {**{name: tuple(LOCOMOTION_PANES) for name in LOCOMOTION}, "trifin
                "trifinger-mujoco": ("block_mass",)}
 
 
+def _backend(named: list[str], robot: str) -> str | None:
+    """A variant's backend: the one it names, the detector's own for ``"default"`` (``None``), and
+    TriFinger's open-loop torques for a variant that names none (:data:`OPEN_LOOP`)."""
+    if not named:
+        return OPEN_LOOP.get(robot)
+    return None if named[0] == "default" else named[0]
+
+
 def off_grid(rng: np.random.Generator, low: float, high: float, grid: np.ndarray) -> float:
     while True:
         v = float(rng.uniform(low, high))
@@ -137,8 +145,7 @@ def run(args: argparse.Namespace) -> None:
                     det = GalilAIDetector(search=CEMConfig(n_iterations=2), statistic=statistic, alpha=args.alpha,
                                           grid_size=n_grid, placement=placement, n_probes=args.probes,
                                           guarantee="marginal", n_check=0, progress=False,
-                                          backend=(None if backend == ["default"] else backend[0]) if backend
-                                          else OPEN_LOOP.get(robot))
+                                          backend=_backend(backend, robot))
                     t0 = time.perf_counter()
                     det.fit(dist, seed=seed)  # placement, search, views, and calibration on probes off the grid
                     fit_time = time.perf_counter() - t0
