@@ -294,19 +294,28 @@ def unlabelled(t: Transitions) -> Transitions:
     return Transitions(t.obs, t.actions, t.next_obs, t.episode, t.step)
 
 
+def alternated_step_times(robot: str, detectors: Mapping[str, Any], steps: int, policy: str,
+                          rounds: int) -> dict[str, list[float]]:
+    """Seconds per step (policy included), bare (``"bare"``) and monitored by each detector, one
+    of each per round and round by round, so that all of them see the same load."""
+    def time_steps(env: gym.Env, seed: int) -> float:
+        try:
+            return policy_step_time(env, make_policy(policy, env, seed=seed), steps, seed)
+        finally:
+            env.close()
+
+    times: dict[str, list[float]] = {"bare": [], **{name: [] for name in detectors}}
+    for r in range(rounds):
+        times["bare"].append(time_steps(passive_env(robot, steps + 1), r))
+        for name, detector in detectors.items():  # a threshold never reached: the cost of scoring alone
+            times[name].append(time_steps(OODMonitorWrapper(passive_env(robot, steps + 1), detector, 1e300), r))
+    return times
+
+
 def step_overhead(robot: str, detector: Any, steps: int, policy: str, rounds: int = 3) -> dict[str, float]:
     """Bare and monitored step times (policy included), alternated round by round under the same load."""
-    bare, monitored = [], []
-
-    def time_steps(env: gym.Env, seed: int) -> float:
-        elapsed = policy_step_time(env, make_policy(policy, env, seed=seed), steps, seed)
-        env.close()
-        return elapsed
-
-    for r in range(rounds):
-        bare.append(time_steps(passive_env(robot, steps + 1), r))
-        # a threshold never reached: the cost of scoring alone
-        monitored.append(time_steps(OODMonitorWrapper(passive_env(robot, steps + 1), detector, 1e300), r))
+    times = alternated_step_times(robot, {"monitored": detector}, steps, policy, rounds)
+    bare, monitored = times["bare"], times["monitored"]
     b, m = float(np.median(bare)), float(np.median(monitored))
     return {"bare_us": b * 1e6, "monitored_us": m * 1e6,
             "ratio": float(np.median(np.array(monitored) / np.array(bare))), "load": load()}

@@ -31,10 +31,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from _timing import policy_step_time
-from active_vs_passive import FULL, PASSIVE_DETECTOR, ROBOTS, collect, load, passive_env, passive_side
+from active_vs_passive import FULL, PASSIVE_DETECTOR, ROBOTS, alternated_step_times, collect, load, passive_env, passive_side
 
-from galilai_detect.passive import OODMonitorWrapper, make_policy
 from galilai_detect.registry import make_passive_detector
 
 #: variant -> (training episodes, PEDM keyword arguments on top of the comparison's)
@@ -78,17 +76,7 @@ def overhead(robot: str, variants: list[str], steps: int = 1000, rounds: int = 5
         detector.fit(episodes)
         detectors[v] = detector
 
-    def step_time(env, seed: int) -> float:
-        try:
-            return policy_step_time(env, make_policy(policy, env, seed=seed), steps, seed)
-        finally:
-            env.close()
-
-    times: dict[str, list[float]] = {"bare": [], **{v: [] for v in variants}}
-    for r in range(rounds):
-        times["bare"].append(step_time(passive_env(robot, steps + 1), r))
-        for v, detector in detectors.items():  # a threshold never reached: the cost of scoring alone
-            times[v].append(step_time(OODMonitorWrapper(passive_env(robot, steps + 1), detector, 1e300), r))
+    times = alternated_step_times(robot, detectors, steps, policy, rounds)
     bare = sorted(times["bare"])[rounds // 2]
     lines = [f"{robot}: {steps} steps x {rounds} alternated rounds, medians; load average {os.getloadavg()}"]
     for k, ts in times.items():
